@@ -1,0 +1,1 @@
+"""Policies, evaluation and the ``tacgraph`` command line."""
