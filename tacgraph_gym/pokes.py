@@ -86,22 +86,12 @@ class Poke:
         )
 
 
-#: The paper's protocol: three angled pokes into the environment. One into the plate in front
-#: of the step's wall, one onto the wall's top edge, one onto the step from the other side.
+#: The paper's protocol: three angled pokes into the environment, each made to touch at one
+#: place (the paper's single-contact assumption): the tip onto the plate in front of the
+#: step's wall, leaning away from it; onto the step's top near its edge, leaning toward +x;
+#: and onto the step's top from the side, leaning toward +y.
 PAPER_POKES: tuple[Poke, ...] = (
-    Poke(
-        tilt_rad=float(np.deg2rad(20.0)),
-        azimuth_rad=float(np.deg2rad(180.0)),
-        target_xy_m=(-0.012, 0.0),
-    ),
-    Poke(
-        tilt_rad=float(np.deg2rad(25.0)),
-        azimuth_rad=float(np.deg2rad(0.0)),
-        target_xy_m=(0.0, 0.008),
-    ),
-    Poke(
-        tilt_rad=float(np.deg2rad(20.0)),
-        azimuth_rad=float(np.deg2rad(90.0)),
-        target_xy_m=(0.015, -0.01),
-    ),
+    Poke(tilt_rad=float(np.deg2rad(20.0)), azimuth_rad=float(np.pi), target_xy_m=(-0.015, 0.0)),
+    Poke(tilt_rad=float(np.deg2rad(25.0)), azimuth_rad=0.0, target_xy_m=(0.008, -0.012)),
+    Poke(tilt_rad=float(np.deg2rad(20.0)), azimuth_rad=float(np.pi / 2), target_xy_m=(0.02, 0.01)),
 )

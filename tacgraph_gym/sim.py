@@ -270,9 +270,18 @@ class BulletSim:
         )  # PyBullet reports friction as applied to body B along its friction directions
         normal = np.maximum(data[:, 10], 0.0)
         weights = normal / normal.sum() if normal.sum() > 0 else np.full(len(data), 1 / len(data))
+        mean_point = weights @ midpoints
+        force = forces.sum(axis=0)
+        # Move the mean point onto the wrench's central axis (the nearest point whose force
+        # alone gives the contacts' torque): exact for one patch or a line contact, whose
+        # friction forces are not parallel; the paper's single-contact summary.
+        torque_about_mean = np.cross(midpoints - mean_point, forces).sum(axis=0)
+        force_sq = float(force @ force)
+        if force_sq > 1e-12:
+            mean_point = mean_point + np.cross(force, torque_about_mean) / force_sq
         return ContactSummary(
-            point_world=weights @ midpoints,
-            force_world=forces.sum(axis=0),
+            point_world=mean_point,
+            force_world=force,
             torque_world=np.cross(midpoints, forces).sum(axis=0),
             max_penetration_m=float(max(0.0, -data[:, 9].min())),
             count=len(points),

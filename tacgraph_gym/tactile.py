@@ -375,15 +375,16 @@ class PadRenderer:
             self._render_pad(side, gripper_T_object, in_hand_T, gap, rng) for side in SIDES
         )
 
-    def _cast(self, pad_T_object: np.ndarray) -> np.ndarray:
-        """Casts every pad ray against the object.
+    def _cast(self, pad_T_object: np.ndarray, first_ray: int = 0) -> np.ndarray:
+        """Casts the pad rays from ``first_ray`` on against the object.
 
         Returns:
             (R,) indentation depth under each ray (pixels, then markers), m, in
             [0, gel_thickness_m].
         """
         object_T_pad = invert_pose(pad_T_object)
-        origins = transform_points(object_T_pad, self._pad_ray_origins)
+        pad_origins = self._pad_ray_origins[first_ray:]
+        origins = transform_points(object_T_pad, pad_origins)
         direction = object_T_pad[:3, 2].copy()
         triangle = self._intersector.intersects_first(
             origins, np.broadcast_to(direction, origins.shape)
@@ -399,7 +400,7 @@ class PadRenderer:
         normal, offset = pad_n_face[triangle[hit]], pad_offset[triangle[hit]]
         cos = normal[:, 2]  # against the ray direction, +z of the pad
         entering = cos < -_GRAZING_COS
-        xy = self._pad_ray_origins[hit, :2]
+        xy = pad_origins[hit, :2]
         z_hit = (offset - normal[:, 0] * xy[:, 0] - normal[:, 1] * xy[:, 1]) / np.where(
             entering, cos, -1.0
         )
@@ -434,9 +435,16 @@ class PadRenderer:
         )
         points_gripper = transform_points(gripper_T_pad, pad_p_contact)
 
+        # Markers are printed on the gel, which sticks to the object: each follows the
+        # material point it touched in the rest grasp, so cast the marker rays at rest.
+        gripper_T_object_rest = invert_pose(in_hand_T) @ gripper_T_object
+        marker_depth_rest_m = self._cast(
+            invert_pose(gripper_T_pad) @ gripper_T_object_rest, first_ray=n_pixels
+        )
         marker_shift_px = self._marker_shift(
             contact,
             depth_all[n_pixels:],
+            marker_depth_rest_m,
             gripper_T_pad,
             in_hand_T,
         )
@@ -459,6 +467,7 @@ class PadRenderer:
         self,
         contact: np.ndarray,
         marker_depth_m: np.ndarray,
+        marker_depth_rest_m: np.ndarray,
         gripper_T_pad: np.ndarray,
         in_hand_T: np.ndarray,
     ) -> np.ndarray:
@@ -466,7 +475,8 @@ class PadRenderer:
 
         Args:
             contact: (H, W) bool contact patch.
-            marker_depth_m: (M,) indentation under each marker's centre, m.
+            marker_depth_m: (M,) indentation under each marker's centre now, m.
+            marker_depth_rest_m: (M,) the same in the rest grasp, m.
             gripper_T_pad: (4, 4) pad pose.
             in_hand_T: (4, 4) in-hand displacement, gripper frame.
         """
@@ -474,11 +484,9 @@ class PadRenderer:
         if not contact.any():
             return np.zeros((n_markers, 2))
         in_contact = marker_depth_m > self.config.contact_threshold_m
-        # The gel surface point under each marker: on the object where it touches, else the
-        # undeformed gel surface.
-        pad_p_marker = np.column_stack(
-            [self._marker_pad_xy, np.where(in_contact, -marker_depth_m, 0.0)]
-        )
+        # The gel surface point under each marker in the rest grasp: on the object where it
+        # touched, else the undeformed gel surface.
+        pad_p_marker = np.column_stack([self._marker_pad_xy, -marker_depth_rest_m])
         gripper_p_marker = transform_points(gripper_T_pad, pad_p_marker)
         # in_hand_T p - p, written so that an identity displacement gives exactly zero.
         gripper_motion = gripper_p_marker @ (in_hand_T[:3, :3] - np.eye(3)).T + in_hand_T[:3, 3]

@@ -37,7 +37,7 @@ from tacgraph_gym.environment import (
     build_fixture,
     load_environment,
 )
-from tacgraph_gym.grasp import GraspSampler, GripperConfig
+from tacgraph_gym.grasp import Grasp, GraspSampler, GripperConfig
 from tacgraph_gym.objects import load_object
 from tacgraph_gym.pokes import PAPER_POKES, Poke
 from tacgraph_gym.sim import BulletSim
@@ -350,7 +350,9 @@ class TactileWorld:
         max_force = [0.0]
 
         def over_force(_state) -> bool:
-            force = np.linalg.norm(self._sim.contacts("object", "fixture").force_world)
+            contact = self._sim.contacts("object", "fixture")
+            self._note_penetration(contact.max_penetration_m)
+            force = np.linalg.norm(contact.force_world)
             max_force[0] = max(max_force[0], force)
             return force > cfg.force_limit_n
 
@@ -418,6 +420,13 @@ class TactileWorld:
         self.close()
 
     @property
+    def max_penetration_m(self) -> float:
+        """Deepest penetration of the object into the environment or fixture since reset, m
+        (sampled every few steps of each move, and at every observation)."""
+        self._check_episode()
+        return self._episode.max_penetration_m
+
+    @property
     def gap_m(self) -> float:
         """Distance between the undeformed gels in the current grasp."""
         self._check_episode()
@@ -478,6 +487,7 @@ class TactileWorld:
         while travelled < distance_m:
             if obstacle is not None and step_index % 5 == 0:
                 near = self._sim.closest_distance("object", obstacle, motion.slow_zone_m)
+                self._note_penetration(-near)
                 # Touch down slowly, then let the speed follow the force still to go: fast
                 # while sliding with little force, slow as the threshold nears.
                 speed = fast
@@ -527,10 +537,15 @@ class TactileWorld:
                 return
 
     # ------------------------------------------------------------------------- observation
+    def _note_penetration(self, depth_m: float) -> None:
+        episode = self._episode
+        episode.max_penetration_m = max(episode.max_penetration_m, float(depth_m))
+
     def _truth(self) -> Truth:
         state, _ = self._spring_state()
         contact = self._sim.contacts("object", "environment")
         fixture = self._sim.contacts("object", "fixture")
+        self._note_penetration(max(contact.max_penetration_m, fixture.max_penetration_m))
         if fixture.count and not contact.count:
             contact = fixture
         in_contact = contact.count > 0 and np.linalg.norm(contact.force_world) > 1e-6
@@ -620,9 +635,12 @@ class TactileWorld:
 
 @dataclass
 class _Episode:
+    """Mutable per-episode state: the grasp, the step counter, the worst penetration."""
+
     seed: int
-    grasp: object
-    t: int
+    grasp: Grasp
+    t: int = 0
+    max_penetration_m: float = 0.0
 
 
 def _rotation_axis(direction: np.ndarray) -> np.ndarray:
