@@ -18,8 +18,9 @@ from PIL import Image  # noqa: E402
 
 from tacgraph_gym.world import PAPER_POKES, Frame, TactileWorld, WorldConfig  # noqa: E402
 
-#: Marker arrows are drawn this many times longer than the shift, so 1 px reads.
-MARKER_ARROW_SCALE = 5.0
+#: Marker arrows are drawn at most this many times longer than the shift, so 1 px reads;
+#: large fields are drawn shorter so the longest arrow spans about one marker pitch.
+MAX_ARROW_SCALE = 5.0
 
 
 def render_episode(
@@ -68,21 +69,21 @@ def _pad_panel(frame: Frame, name: str, path: Path) -> Path:
         figure.colorbar(image, ax=axes[row, 1], shrink=0.8)
         axes[row, 2].imshow(reading.rgb, alpha=0.35)
         rest, shift = reading.marker_rest_px, reading.marker_shift_px
+        peak = np.linalg.norm(shift, axis=1).max()
+        pitch_px = np.diff(np.unique(rest[:, 0]))[0]  # marker spacing along the columns
+        scale = min(MAX_ARROW_SCALE, pitch_px / peak) if peak > 0 else MAX_ARROW_SCALE
         axes[row, 2].quiver(
             rest[:, 0],
             rest[:, 1],
-            shift[:, 0] * MARKER_ARROW_SCALE,
-            shift[:, 1] * MARKER_ARROW_SCALE,
+            shift[:, 0] * scale,
+            shift[:, 1] * scale,
             color="crimson",
             angles="xy",
             scale_units="xy",
             scale=1.0,
             width=0.006,
         )
-        peak = np.linalg.norm(shift, axis=1).max()
-        axes[row, 2].set_title(
-            f"{side} pad: marker shift x{MARKER_ARROW_SCALE:.0f} (max {peak:.2f} px)"
-        )
+        axes[row, 2].set_title(f"{side} pad: marker shift x{scale:.1f} (max {peak:.2f} px)")
         for axis in axes[row]:
             axis.set_xticks([])
             axis.set_yticks([])

@@ -286,6 +286,16 @@ def test_insertion_discriminates_a_3mm_error(name):
     assert shifted_rate <= 0.05
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", INSERTION_OBJECTS)
+def test_insertion_rates_over_fifty_grasps(name):
+    """The issue's rates: >= 98 % with the true rest pose, <= 5 % with a 3 mm error."""
+    with TactileWorld(WorldConfig(object=name)) as world:
+        true_rate, shifted_rate = _insertion_rates(world, range(100, 150))
+    assert true_rate >= 0.98
+    assert shifted_rate <= 0.05
+
+
 def test_insertion_works_for_a_custom_mesh(tmp_path):
     hexagon = trimesh.creation.cylinder(radius=0.012, height=0.07, sections=6)
     hexagon.apply_translation([0.0, 0.0, 0.035])
