@@ -218,6 +218,16 @@ class TactileWorld:
         self._seeds = np.random.SeedSequence()
 
         self._sim = BulletSim(config.time_step_s)
+        try:
+            self._build_scene()
+        except BaseException:
+            self._sim.close()  # nothing half-built is left connected
+            raise
+        self._closed = False
+        self._episode = None
+
+    def _build_scene(self) -> None:
+        config = self.config
         self._sim.add_static(
             "environment",
             self.environment.convex_parts,
@@ -243,8 +253,6 @@ class TactileWorld:
             friction=config.friction,
         )
         self._add_gripper_visuals()
-        self._closed = False
-        self._episode = None
 
     # ------------------------------------------------------------------------- public API
     def reset(self, seed: int | None = None) -> Frame:
