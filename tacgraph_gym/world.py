@@ -128,7 +128,7 @@ class WorldConfig:
     insertion: InsertionConfig = field(default_factory=InsertionConfig)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Truth:
     """Ground truth from the simulator at one frame.
 
@@ -150,7 +150,7 @@ class Truth:
     grasp_wrench: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
     """What the robot observes at one step, and the truth behind it.
 
@@ -162,6 +162,7 @@ class Frame:
         truth: Ground truth.
         poke: The poke that produced this frame (None at t = 0).
         travel_m: How far the gripper moved along the poke before stopping (0 at t = 0).
+        gripper_gap_m: Distance between the two undeformed gels (the finger opening).
     """
 
     t: int
@@ -172,6 +173,7 @@ class Frame:
     truth: Truth
     poke: Poke | None = None
     travel_m: float = 0.0
+    gripper_gap_m: float = 0.0
 
     @property
     def in_contact(self) -> bool:
@@ -584,6 +586,7 @@ class TactileWorld:
             truth=truth,
             poke=poke,
             travel_m=float(travel_m),
+            gripper_gap_m=float(self._episode.grasp.gap_m),
         )
         self._episode.t += 1
         return frame

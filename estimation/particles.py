@@ -1,0 +1,187 @@
+"""Rest-pose particles: a grasp-direction heuristic, refined by ICP (paper section IV-D).
+
+A parallel gripper holds an object between two flat gels, so at the touched points the pads'
+normals (gripper ±y) are anti-parallel to the object's surface normals, and the two touched
+sides are one object width apart along the closing axis (after Bauza et al., Tac2Pose). The
+candidates are: closing axes along object face normals whose width matches the observed width
+between the two pads' deepest points; rotations about the closing axis over the half circle in
+which the object's insertion axis (object -z) points out of the hand; and a few offsets along
+the fingers. Each is refined by point-to-surface ICP (Gauss-Newton on the object SDF of the
+observed points, damped so the directions the touch leaves open stay where they started), and
+the best distinct ones are kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from estimation.factors import geometric_consistency_error
+from estimation.se3 import make_pose
+
+
+@dataclass(frozen=True)
+class ParticleConfig:
+    """How the initial rest-pose particles are drawn. Lengths in m, angles in rad.
+
+    Attributes:
+        directions: Closing-axis candidates (distinct face normals) to try.
+        rotations: Rotations about the closing axis per direction, over half a turn.
+        offsets: Offsets along the fingers per (direction, rotation).
+        tip_range_m: Where along gripper +z the object's far end may start.
+        width_tolerance_m: Face pairs whose width differs more from the observed one are skipped.
+        icp_iterations: Damped Gauss-Newton steps per candidate.
+        icp_damping: Levenberg damping, relative to the Gauss-Newton matrix's trace.
+        distinct_m, distinct_rad: Particles closer than both are duplicates.
+    """
+
+    directions: int = 8
+    rotations: int = 8
+    offsets: int = 2
+    tip_range_m: tuple[float, float] = (0.03, 0.06)
+    width_tolerance_m: float = 0.003
+    icp_iterations: int = 12
+    icp_damping: float = 1e-3
+    distinct_m: float = 0.002
+    distinct_rad: float = 0.05
+
+
+def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float):
+    """Point-to-surface ICP: damped Gauss-Newton on sum_i SDF(o_r⁻¹ P_i)².
+
+    Returns:
+        The refined (4, 4) rest pose and its mean squared residual (m²).
+    """
+    pose = rest_T.copy()
+    residual, _ = geometric_consistency_error(pose, points_gripper, object_sdf)
+    cost = float(np.mean(residual**2))
+    for _ in range(iterations):
+        residual, jac = geometric_consistency_error(pose, points_gripper, object_sdf, jacobian=True)
+        hessian = jac.T @ jac
+        lam = damping * np.trace(hessian) / 6 + 1e-12
+        step = np.linalg.solve(hessian + lam * np.eye(6), -jac.T @ residual)
+        candidate = pose @ _exp(step)
+        new_residual, _ = geometric_consistency_error(candidate, points_gripper, object_sdf)
+        new_cost = float(np.mean(new_residual**2))
+        if new_cost >= cost:
+            break
+        pose, cost = candidate, new_cost
+        if np.linalg.norm(step) < 1e-7:
+            break
+    return pose, cost
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    """Pose3 exponential map of (ω, v) (first-order translation: fine for small ICP steps)."""
+    rotation = Rotation.from_rotvec(xi[:3]).as_matrix()
+    return make_pose(rotation, xi[3:])
+
+
+def initial_rest_poses(
+    object_mesh,
+    object_sdf,
+    points_gripper: np.ndarray,
+    gap_m: float,
+    count: int,
+    rng: np.random.Generator,
+    config: ParticleConfig = ParticleConfig(),
+    extra: list[np.ndarray] | None = None,
+) -> list[tuple[np.ndarray, float]]:
+    """Draws, refines and selects ``count`` rest-pose particles.
+
+    Args:
+        object_mesh: The object's mesh (object frame).
+        object_sdf: Its SDF.
+        points_gripper: (N, 3) observed points at t = 0, gripper frame.
+        gap_m: Distance between the gels.
+        count: How many particles to return.
+        rng: Draws the face samples.
+        config: The heuristic's settings.
+        extra: Rest poses to include as candidates (e.g. a known prior); always kept.
+
+    Returns:
+        ``count`` (or fewer, if not enough distinct ones exist) (rest pose, ICP cost) pairs,
+        best first.
+    """
+    left = points_gripper[points_gripper[:, 1] < 0]
+    right = points_gripper[points_gripper[:, 1] >= 0]
+    y_low = left[:, 1].min() if len(left) else -gap_m / 2
+    y_high = right[:, 1].max() if len(right) else gap_m / 2
+    width = y_high - y_low
+    centroid_x = float(np.mean(points_gripper[:, 0]))
+    vertices = np.asarray(object_mesh.vertices)
+
+    directions = _closing_directions(object_mesh, vertices, width, rng, config)
+    candidates = []
+    angles = (np.arange(config.rotations) + 0.5) / config.rotations * np.pi - np.pi / 2
+    tips = np.linspace(*config.tip_range_m, config.offsets)
+    for direction in directions:
+        base = _closing_frame(direction)
+        for angle in angles:
+            spin = Rotation.from_rotvec(angle * direction).as_matrix()
+            object_R_gripper = spin @ base
+            gripper_R_object = object_R_gripper.T
+            rotated = vertices @ gripper_R_object.T
+            t_y = 0.5 * (y_low + y_high) - 0.5 * (rotated[:, 1].max() + rotated[:, 1].min())
+            t_x = centroid_x - 0.5 * (rotated[:, 0].max() + rotated[:, 0].min())
+            for tip in tips:
+                t_z = tip - rotated[:, 2].max()
+                candidates.append(make_pose(gripper_R_object, [t_x, t_y, t_z]))
+
+    refined = []
+    for pose in candidates:
+        pose, cost = icp_refine(
+            pose, points_gripper, object_sdf, config.icp_iterations, config.icp_damping
+        )
+        refined.append((pose, cost, False))
+    for pose in extra or []:
+        pose, cost = icp_refine(
+            np.asarray(pose, float), points_gripper, object_sdf, config.icp_iterations, config.icp_damping
+        )
+        refined.append((pose, cost, True))
+
+    refined.sort(key=lambda item: (not item[2], item[1]))
+    chosen: list[tuple[np.ndarray, float]] = []
+    for pose, cost, _ in refined:
+        if len(chosen) == count:
+            break
+        if all(not _close(pose, other, config) for other, _ in chosen):
+            chosen.append((pose, cost))
+    chosen.sort(key=lambda item: item[1])
+    return chosen
+
+
+def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:
+    """Distinct object-frame directions d (gripper +y) whose width matches the observed one."""
+    faces = rng.choice(len(mesh.faces), size=256, p=mesh.area_faces / mesh.area_faces.sum())
+    normals = mesh.face_normals[faces]
+    chosen: list[np.ndarray] = []
+    fallback: list[np.ndarray] = []
+    for normal in np.vstack([normals, -normals]):
+        extent = vertices @ normal
+        matches = abs(extent.max() - extent.min() - width) <= config.width_tolerance_m
+        pool = chosen if matches else fallback
+        if all(np.dot(normal, other) < np.cos(np.deg2rad(5.0)) for other in pool):
+            pool.append(normal)
+        if len(chosen) >= config.directions:
+            break
+    return chosen if chosen else fallback[: config.directions]
+
+
+def _closing_frame(direction: np.ndarray) -> np.ndarray:
+    """object_R_gripper with gripper +y along ``direction`` and +z near object -z."""
+    z_nominal = np.array([0.0, 0.0, -1.0])
+    z_axis = z_nominal - np.dot(z_nominal, direction) * direction
+    if np.linalg.norm(z_axis) < 1e-6:
+        z_axis = np.array([1.0, 0.0, 0.0]) - direction[0] * direction
+    z_axis /= np.linalg.norm(z_axis)
+    x_axis = np.cross(direction, z_axis)
+    return np.column_stack([x_axis, direction, z_axis])
+
+
+def _close(a: np.ndarray, b: np.ndarray, config: ParticleConfig) -> bool:
+    delta = np.linalg.inv(a) @ b
+    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
+    return np.linalg.norm(a[:3, 3] - b[:3, 3]) < config.distinct_m and angle < config.distinct_rad

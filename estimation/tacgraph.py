@@ -1,0 +1,341 @@
+"""TacGraph: the paper's factor-graph estimator of in-hand pose and extrinsic contact.
+
+The graph (paper eq. 3): one rest-pose variable o_r; the geometric consistency factor h1 of
+the t = 0 point cloud; at every later step a non-penetration factor h2; at contact steps a
+contact point c_t and force f_t with the contact-kinematics factor h3 and the force-balance
+factor h4. Weak priors on o_r, c_t and f_t keep every linear system determined (iSAM2 has no
+damping; an unobserved direction would otherwise be singular); they add a negligible cost.
+
+Inference (paper IV-D): K rest-pose particles from the grasp-direction heuristic, each refined
+by ICP, each with its own iSAM2 updated incrementally at every step. Each particle is scored by
+its factor-graph cost H; the estimate is the argmin; weights ∝ exp(-H) (relative to the best).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from estimation.factors import (
+    contact_kinematics_factor,
+    force_balance_factor,
+    geometric_consistency_factor,
+    non_penetration_factor,
+)
+from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
+from estimation.particles import ParticleConfig, initial_rest_poses
+from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
+from estimation.se3 import check_rigid_transform, invert_pose, transform_points
+
+REST = gtsam.symbol("o", 0)
+
+
+def _contact_key(t: int) -> int:
+    return gtsam.symbol("c", t)
+
+
+def _force_key(t: int) -> int:
+    return gtsam.symbol("f", t)
+
+
+@dataclass(frozen=True)
+class RelinearizeThreshold:
+    """iSAM2 relinearises a variable once its estimate moves further than this from its
+    linearisation point. The factors are smooth at these scales (the error of a stale
+    linearisation is second order: ~0.01 mm here), and past them every factor on o_r would be
+    relinearised at every step, making an update O(T).
+
+    Attributes:
+        rest: (rad, m) for o_r's rotation and translation components.
+        contact_m: For c_t.
+        force_n: For f_t.
+    """
+
+    rest: tuple[float, float] = (0.005, 5e-4)
+    contact_m: float = 1e-3
+    force_n: float = 0.2
+
+
+@dataclass(frozen=True)
+class TacGraphConfig:
+    """TacGraph's settings. Sigmas are the factors' noise models (paper's Σ_i), SI units.
+
+    Attributes:
+        particles: K, the number of rest-pose particles.
+        point_sigma_m: h1, per observed point (sensor noise plus model error).
+        penetration_sigma_m: h2, per penetrating object sample.
+        contact_sigma_m: h3, both rows.
+        force_sigma_n, torque_sigma_nm: h4 rows.
+        rest_prior_sigma: Weak prior on o_r about its initial value: (rad, m).
+        contact_prior_sigma_m: Weak prior on c_t about its initial guess.
+        force_prior_sigma_n: Weak prior on f_t about the measured force.
+        max_points: h1 uses a random subset of this many observed points.
+        object_samples: Object surface samples for h2.
+        penetration_margin_m: h2 keeps the samples within this distance of the environment at
+            the step's initial estimate (the others cannot touch it).
+        isam_iterations: Extra iSAM2 relinearise-and-solve passes per step.
+        relinearize: iSAM2's relinearisation thresholds per variable type.
+        retire_weight: Particles whose weight falls below this stop being updated (0 keeps
+            all; costs only grow with new factors, so a retired particle cannot come back).
+        object_sdf: Grid settings of the object's SDF.
+    """
+
+    particles: int = 16
+    point_sigma_m: float = 1e-3
+    penetration_sigma_m: float = 5e-4
+    contact_sigma_m: float = 5e-4
+    force_sigma_n: float = 0.2
+    torque_sigma_nm: float = 0.004
+    rest_prior_sigma: tuple[float, float] = (1.0, 0.05)
+    contact_prior_sigma_m: float = 0.02
+    force_prior_sigma_n: float = 2.0
+    max_points: int = 300
+    object_samples: int = 400
+    penetration_margin_m: float = 0.01
+    isam_iterations: int = 1
+    relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
+    retire_weight: float = 0.0
+    object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
+    particle: ParticleConfig = field(default_factory=ParticleConfig)
+
+
+class _ParticleGraph:
+    """One particle: its own iSAM2 and a copy of its factors for scoring."""
+
+    def __init__(self, rest_T: np.ndarray, threshold: RelinearizeThreshold):
+        params = gtsam.ISAM2Params()
+        params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams())
+        thresholds = gtsam.ISAM2ThresholdMap()
+        rotation_rad, translation_m = threshold.rest
+        thresholds.insert(("o", np.array([rotation_rad] * 3 + [translation_m] * 3)))
+        thresholds.insert(("c", np.full(3, threshold.contact_m)))
+        thresholds.insert(("f", np.full(3, threshold.force_n)))
+        params.setRelinearizeThreshold(thresholds)
+        params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(params)
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.rest_T = rest_T
+        self.values = None
+        self.cost = np.inf
+        self.alive = True
+        self.retired = False
+        self.rest_threshold = np.repeat(threshold.rest, 3)
+        self.scored_rest = None
+
+    def add(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int):
+        try:
+            self.isam.update(factors, values)
+            for _ in range(iterations):
+                self.isam.update()
+            self.values = self.isam.calculateEstimate()
+        except RuntimeError:  # indeterminant system, or a solver failure: this particle is out
+            self.alive, self.cost = False, np.inf
+            return
+        for index in range(factors.size()):
+            self.graph.add(factors.at(index))
+        self.rest_T = self.values.atPose3(REST).matrix()
+        self.cost = self._cost(factors)
+        self.alive = bool(np.isfinite(self.cost) and np.all(np.isfinite(self.rest_T)))
+
+    def _cost(self, new_factors) -> float:
+        """H at the current estimate. Re-evaluating every factor is O(T); like iSAM2's own
+        relinearisation, old factors are re-scored only once o_r has moved by more than the
+        threshold since they were last scored, otherwise only the new factors are added."""
+        rest = gtsam.Pose3(self.rest_T)
+        moved = self.scored_rest is None or np.any(
+            np.abs(self.scored_rest.localCoordinates(rest)) > self.rest_threshold
+        )
+        if moved:
+            self.scored_rest = rest
+            cost = self.graph.error(self.values)
+        else:
+            cost = self.cost + new_factors.error(self.values)
+        return float(cost) if np.isfinite(cost) else np.inf
+
+
+class TacGraph(Estimator):
+    """The TacGraph estimator. See the module docstring."""
+
+    name = "tacgraph"
+
+    def __init__(self, config: TacGraphConfig = TacGraphConfig()):
+        super().__init__()
+        self.config = config
+
+    # ------------------------------------------------------------------------- reset
+    def reset(self, scene, observation, rng, initial_rest_poses: list | None = None) -> Estimate:
+        """Starts an episode; ``initial_rest_poses`` adds known candidates to the particles."""
+        self._extra = [check_rigid_transform("initial rest pose", p) for p in initial_rest_poses or []]
+        return super().reset(scene, observation, rng)
+
+    def _reset(self, scene: Scene, observation: Observation, rng: np.random.Generator) -> Estimate:
+        cfg = self.config
+        start = time.perf_counter()
+        self._object_sdf = signed_distance_field(scene.object_mesh, cfg.object_sdf)
+        self._environment_sdf = ExactSignedDistance(scene.environment_mesh)
+        samples, _ = scene.object_mesh.sample(cfg.object_samples, return_index=True, seed=0)
+        self._object_samples = np.asarray(samples)
+        self._t = 0
+
+        points = observation.points_gripper
+        if observation.vision_points_world is not None:
+            gripper_T_world = invert_pose(observation.world_T_gripper)
+            points = np.vstack([points, transform_points(gripper_T_world, observation.vision_points_world)])
+        if len(points) > cfg.max_points:
+            points = points[np.sort(rng.choice(len(points), cfg.max_points, replace=False))]
+        self._points = points
+
+        seeds = initial_rest_poses(
+            scene.object_mesh,
+            self._object_sdf,
+            points,
+            observation.gripper_gap_m,
+            cfg.particles,
+            rng,
+            cfg.particle,
+            self._extra,
+        )
+        self._particles = []
+        for rest_T, _ in seeds:
+            particle = _ParticleGraph(rest_T, cfg.relinearize)
+            factors = gtsam.NonlinearFactorGraph()
+            rotation_sigma, translation_sigma = cfg.rest_prior_sigma
+            prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([rotation_sigma] * 3 + [translation_sigma] * 3)
+            )
+            factors.add(gtsam.PriorFactorPose3(REST, gtsam.Pose3(rest_T), prior_noise))
+            factors.add(geometric_consistency_factor(REST, points, self._object_sdf, cfg.point_sigma_m))
+            self._add_penetration(factors, particle, observation)
+            values = gtsam.Values()
+            values.insert(REST, gtsam.Pose3(rest_T))
+            particle.add(factors, values, cfg.isam_iterations)
+            self._particles.append(particle)
+        self.init_ms = 1e3 * (time.perf_counter() - start)
+        return self._estimate_from(observation)
+
+    # ------------------------------------------------------------------------- update
+    def _update(self, observation: Observation) -> Estimate:
+        cfg = self.config
+        self._t += 1
+        t = self._t
+        for particle in self._particles:
+            if not particle.alive or particle.retired:
+                continue
+            factors = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            self._add_penetration(factors, particle, observation)
+            if observation.in_contact:
+                contact0, force0 = self._contact_guess(particle.rest_T, observation)
+                values.insert(_contact_key(t), contact0)
+                values.insert(_force_key(t), force0)
+                factors.add(
+                    gtsam.PriorFactorPoint3(
+                        _contact_key(t),
+                        contact0,
+                        gtsam.noiseModel.Isotropic.Sigma(3, cfg.contact_prior_sigma_m),
+                    )
+                )
+                factors.add(
+                    gtsam.PriorFactorPoint3(
+                        _force_key(t),
+                        force0,
+                        gtsam.noiseModel.Isotropic.Sigma(3, cfg.force_prior_sigma_n),
+                    )
+                )
+                factors.add(
+                    contact_kinematics_factor(
+                        REST,
+                        _contact_key(t),
+                        observation.world_T_gripper,
+                        observation.in_hand_T,
+                        self._environment_sdf,
+                        self._object_sdf,
+                        cfg.contact_sigma_m,
+                    )
+                )
+                factors.add(
+                    force_balance_factor(
+                        _contact_key(t),
+                        _force_key(t),
+                        observation.world_T_gripper,
+                        observation.grasp_wrench,
+                        cfg.force_sigma_n,
+                        cfg.torque_sigma_nm,
+                    )
+                )
+            if factors.size() == 0:
+                continue
+            particle.add(factors, values, cfg.isam_iterations)
+        return self._estimate_from(observation)
+
+    # ------------------------------------------------------------------------- helpers
+    def _add_penetration(self, factors, particle: _ParticleGraph, observation: Observation) -> None:
+        """h2 on the object samples that are near the environment at this step."""
+        world_T_object = observation.world_T_gripper @ observation.in_hand_T @ particle.rest_T
+        world_p = transform_points(world_T_object, self._object_samples)
+        near = self._environment_sdf.value(world_p) < self.config.penetration_margin_m
+        if near.any():
+            factors.add(
+                non_penetration_factor(
+                    REST,
+                    observation.world_T_gripper,
+                    observation.in_hand_T,
+                    self._object_samples[near],
+                    self._environment_sdf,
+                    self.config.penetration_sigma_m,
+                )
+            )
+
+    def _contact_guess(self, rest_T, observation: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """c_t: the object sample deepest into (or closest to) the environment, projected onto
+        it; f_t: the measured force in the world frame."""
+        world_T_object = observation.world_T_gripper @ observation.in_hand_T @ rest_T
+        world_p = transform_points(world_T_object, self._object_samples)
+        value, gradient = self._environment_sdf.value_and_gradient(world_p)
+        index = int(np.argmin(value))
+        contact = world_p[index] - value[index] * gradient[index]
+        force = observation.world_T_gripper[:3, :3] @ observation.grasp_wrench[:3]
+        return contact, force
+
+    def _estimate_from(self, observation: Observation) -> Estimate:
+        particles = self._particles
+        costs = np.array([p.cost if p.alive else np.inf for p in particles])
+        trusted = bool(np.isfinite(costs).any())
+        best_index = int(np.argmin(costs)) if trusted else 0
+        best = particles[best_index]
+        finite = np.isfinite(costs)
+        weights = np.zeros(len(particles))
+        if trusted:
+            weights[finite] = np.exp(-(costs[finite] - costs[best_index]))
+            weights /= weights.sum()
+        retire = self.config.retire_weight
+        for particle, weight in zip(particles, weights, strict=True):
+            particle.retired = retire > 0 and weight < retire
+        order = np.argsort(costs, kind="stable")
+        listing = tuple(
+            Particle(particles[i].rest_T.copy(), float(costs[i]), float(weights[i])) for i in order
+        )
+        rest_T = best.rest_T
+        contact = force = None
+        if trusted and observation.in_contact and best.values.exists(_contact_key(self._t)):
+            contact = np.asarray(best.values.atPoint3(_contact_key(self._t)), float)
+            force = np.asarray(best.values.atPoint3(_force_key(self._t)), float)
+        covariance = None
+        if trusted:
+            try:
+                covariance = np.asarray(best.isam.marginalCovariance(REST))
+            except RuntimeError:
+                covariance = None
+        return Estimate(
+            gripper_T_object_rest=rest_T.copy(),
+            world_T_object=observation.world_T_gripper @ observation.in_hand_T @ rest_T,
+            contact_point_world=contact,
+            contact_force_world=force,
+            rest_covariance=covariance,
+            particles=listing,
+            trusted=trusted,
+            t=self._t,
+        )

@@ -1,0 +1,224 @@
+"""TacGraph's factors: residuals on hand-worked cases, Jacobians against numerical derivatives."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+import trimesh
+from gtsam.utils.numerical_derivative import (
+    numericalDerivative11,
+    numericalDerivative21,
+    numericalDerivative22,
+)
+
+from estimation.factors import (
+    contact_kinematics_error,
+    contact_kinematics_factor,
+    force_balance_error,
+    force_balance_factor,
+    geometric_consistency_error,
+    geometric_consistency_factor,
+    non_penetration_error,
+    non_penetration_factor,
+)
+from estimation.se3 import make_pose, pose_from_rotvec
+
+
+class SphereSdf:
+    """|x - c| - r: an exact SDF with a smooth gradient away from the centre."""
+
+    def __init__(self, radius_m=0.02, center_m=(0.0, 0.0, 0.0)):
+        self.radius, self.center = radius_m, np.asarray(center_m)
+
+    def value(self, points):
+        return np.linalg.norm(points - self.center, axis=1) - self.radius
+
+    def value_and_gradient(self, points):
+        delta = points - self.center
+        norm = np.linalg.norm(delta, axis=1)
+        return norm - self.radius, delta / norm[:, None]
+
+
+class PlaneSdf:
+    """z - height: the floor."""
+
+    def __init__(self, height_m=0.0):
+        self.height = height_m
+
+    def value(self, points):
+        return points[:, 2] - self.height
+
+    def value_and_gradient(self, points):
+        gradient = np.zeros_like(points)
+        gradient[:, 2] = 1.0
+        return points[:, 2] - self.height, gradient
+
+
+def _random_pose(rng, scale_m=0.02) -> np.ndarray:
+    return pose_from_rotvec(rng.normal(0, 0.5, 3), rng.normal(0, scale_m, 3))
+
+
+# ----------------------------------------------------------------------------- h1
+def test_h1_residual_by_hand():
+    # A point 5 mm outside a 20 mm sphere, rest pose shifting the object 1 mm along x.
+    rest = make_pose(translation_m=[0.001, 0.0, 0.0])
+    points = np.array([[0.026, 0.0, 0.0], [0.001, 0.0, 0.0]])
+    residual, _ = geometric_consistency_error(rest, points, SphereSdf())
+    np.testing.assert_allclose(residual, [0.005, -0.02], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_h1_jacobian_matches_numerical(seed):
+    rng = np.random.default_rng(seed)
+    sdf = SphereSdf()
+    rest = _random_pose(rng)
+    points = rng.normal(0, 0.03, (12, 3))
+
+    def error(pose: gtsam.Pose3) -> np.ndarray:
+        return geometric_consistency_error(pose.matrix(), points, sdf)[0]
+
+    _, analytic = geometric_consistency_error(rest, points, sdf, jacobian=True)
+    numeric = numericalDerivative11(error, gtsam.Pose3(rest), 1e-6)
+    np.testing.assert_allclose(analytic, numeric, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- h2
+def test_h2_residual_by_hand():
+    # Object points 2 mm below and 3 mm above the floor: only the first penetrates.
+    samples = np.array([[0.0, 0.0, -0.002], [0.0, 0.0, 0.003]])
+    residual, _ = non_penetration_error(np.eye(4), np.eye(4), np.eye(4), samples, PlaneSdf())
+    np.testing.assert_allclose(residual, [-0.002, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_h2_jacobian_matches_numerical(seed):
+    rng = np.random.default_rng(seed)
+    sdf = SphereSdf(radius_m=0.05, center_m=(0.0, 0.0, 0.0))
+    rest, world_T_gripper, in_hand_T = (_random_pose(rng, 0.01) for _ in range(3))
+    samples = rng.normal(0, 0.04, (20, 3))
+    value, _ = non_penetration_error(rest, world_T_gripper, in_hand_T, samples, sdf)
+    # Away from the hinge's kink: keep samples clearly in or out.
+    world_T_object = world_T_gripper @ in_hand_T @ rest
+    raw = sdf.value(samples @ world_T_object[:3, :3].T + world_T_object[:3, 3])
+    samples = samples[np.abs(raw) > 1e-4]
+
+    def error(pose: gtsam.Pose3) -> np.ndarray:
+        return non_penetration_error(pose.matrix(), world_T_gripper, in_hand_T, samples, sdf)[0]
+
+    _, analytic = non_penetration_error(rest, world_T_gripper, in_hand_T, samples, sdf, jacobian=True)
+    numeric = numericalDerivative11(error, gtsam.Pose3(rest), 1e-7)
+    np.testing.assert_allclose(analytic, numeric, atol=1e-6)
+    assert np.any(value < 0) and np.any(value == 0)
+
+
+# ----------------------------------------------------------------------------- h3
+def test_h3_residual_by_hand():
+    # The object (a 20 mm sphere at the rest pose origin) is held 30 mm above the floor;
+    # a contact guess 1 mm above the floor under it is 1 mm from the floor and 9 mm from it.
+    world_T_gripper = make_pose(translation_m=[0.0, 0.0, 0.03])
+    contact = np.array([0.0, 0.0, 0.001])
+    residual, _, _ = contact_kinematics_error(
+        np.eye(4), contact, world_T_gripper, np.eye(4), PlaneSdf(), SphereSdf()
+    )
+    np.testing.assert_allclose(residual, [0.001, 0.009], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_h3_jacobians_match_numerical(seed):
+    rng = np.random.default_rng(seed)
+    env, obj = SphereSdf(0.05, (0.0, 0.0, -0.05)), SphereSdf(0.02)
+    rest, world_T_gripper, in_hand_T = (_random_pose(rng, 0.01) for _ in range(3))
+    contact = rng.normal(0, 0.02, 3)
+
+    def error(pose: gtsam.Pose3, point: np.ndarray) -> np.ndarray:
+        return contact_kinematics_error(pose.matrix(), point, world_T_gripper, in_hand_T, env, obj)[0]
+
+    _, jac_rest, jac_contact = contact_kinematics_error(
+        rest, contact, world_T_gripper, in_hand_T, env, obj, jacobian=True
+    )
+    pose = gtsam.Pose3(rest)
+    np.testing.assert_allclose(jac_rest, numericalDerivative21(error, pose, contact, 1e-7), atol=1e-6)
+    np.testing.assert_allclose(
+        jac_contact, numericalDerivative22(error, pose, contact, 1e-7), atol=1e-6
+    )
+
+
+# ----------------------------------------------------------------------------- h4
+def test_h4_residual_by_hand():
+    # 2 N straight up, applied 50 mm below and 10 mm beside a gripper at the origin
+    # (identity pose): torque = p × f = (0.01, 0, -0.05) × (0, 0, 2) = (0, -0.02, 0).
+    residual, _, _ = force_balance_error(
+        np.array([0.01, 0.0, -0.05]), np.array([0.0, 0.0, 2.0]), np.eye(4), np.zeros(6)
+    )
+    np.testing.assert_allclose(residual, [0, 0, 2.0, 0, -0.02, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_h4_jacobians_match_numerical(seed):
+    rng = np.random.default_rng(seed)
+    world_T_gripper = _random_pose(rng, 0.05)
+    wrench = rng.normal(0, 1, 6)
+    contact, force = rng.normal(0, 0.05, 3), rng.normal(0, 3, 3)
+
+    def error(point, vector):
+        return force_balance_error(point, vector, world_T_gripper, wrench)[0]
+
+    _, jac_contact, jac_force = force_balance_error(contact, force, world_T_gripper, wrench, True)
+    np.testing.assert_allclose(jac_contact, numericalDerivative21(error, contact, force), atol=1e-6)
+    np.testing.assert_allclose(jac_force, numericalDerivative22(error, contact, force), atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- GTSAM glue
+def test_custom_factors_report_the_same_jacobians_as_the_error_functions():
+    """The GTSAM wrappers pass keys, values and Jacobians through unchanged."""
+    rng = np.random.default_rng(7)
+    sphere, floor = SphereSdf(), PlaneSdf(-0.03)
+    rest, world_T_gripper = _random_pose(rng, 0.005), make_pose(translation_m=[0, 0, 0.001])
+    contact, force = np.array([0.0, 0.0, -0.02]), np.array([0.1, 0.2, 3.0])
+    rest_key, contact_key, force_key = gtsam.symbol("o", 0), gtsam.symbol("c", 1), gtsam.symbol("f", 1)
+    values = gtsam.Values()
+    values.insert(rest_key, gtsam.Pose3(rest))
+    values.insert(contact_key, contact)
+    values.insert(force_key, force)
+    points = rng.normal(0, 0.03, (8, 3))
+    samples = rng.normal(0, 0.03, (8, 3))
+    factors = [
+        geometric_consistency_factor(rest_key, points, sphere, 1e-3),
+        non_penetration_factor(rest_key, world_T_gripper, np.eye(4), samples, floor, 1e-3),
+        contact_kinematics_factor(rest_key, contact_key, world_T_gripper, np.eye(4), floor, sphere, 1e-3),
+        force_balance_factor(contact_key, force_key, world_T_gripper, np.zeros(6), 0.1, 0.01),
+    ]
+    for factor in factors:
+        linear = factor.linearize(values)
+        jacobian, rhs = linear.jacobian()
+        assert np.all(np.isfinite(jacobian)) and np.all(np.isfinite(rhs))
+        assert factor.error(values) >= 0
+    h1_residual, h1_jac = geometric_consistency_error(rest, points, sphere, jacobian=True)
+    jacobian, rhs = factors[0].linearize(values).jacobian()
+    np.testing.assert_allclose(jacobian, h1_jac / 1e-3, rtol=1e-9)
+    np.testing.assert_allclose(rhs, -h1_residual / 1e-3, rtol=1e-9)
+
+
+def test_factors_on_the_real_object_sdf_match_numerical():
+    """The same Jacobian check on a grid SDF of a real mesh (inside cells, not on faces)."""
+    from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
+
+    mesh = trimesh.creation.box((0.03, 0.02, 0.05))
+    sdf = signed_distance_field(mesh, SdfConfig(voxel_m=1e-3, padding_m=0.01))
+    rng = np.random.default_rng(3)
+    rest = _random_pose(rng, 0.002)
+    points = mesh.sample(30, seed=1) + rng.normal(0, 3e-4, (30, 3))
+    points = points @ rest[:3, :3].T + rest[:3, 3]
+
+    def error(pose: gtsam.Pose3) -> np.ndarray:
+        return geometric_consistency_error(pose.matrix(), points, sdf)[0]
+
+    _, analytic = geometric_consistency_error(rest, points, sdf, jacobian=True)
+    numeric = numericalDerivative11(error, gtsam.Pose3(rest), 1e-8)
+    close = np.all(np.abs(analytic - numeric) < 1e-4, axis=1)
+    assert close.mean() > 0.9  # rows on a cell face are kinks of the trilinear interpolant
+    env = ExactSignedDistance(trimesh.creation.box(bounds=[[-0.1, -0.1, -0.01], [0.1, 0.1, 0.0]]))
+    value, gradient = env.value_and_gradient(np.array([[0.0, 0.0, 0.004], [0.01, 0.0, -0.002]]))
+    np.testing.assert_allclose(value, [0.004, -0.002], atol=1e-9)
+    np.testing.assert_allclose(gradient[:, 2], [1.0, 1.0], atol=1e-6)
