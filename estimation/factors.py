@@ -40,7 +40,9 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- h1
-def geometric_consistency_error(rest_T: np.ndarray, gripper_p_points: np.ndarray, object_sdf, jacobian=False):
+def geometric_consistency_error(
+    rest_T: np.ndarray, gripper_p_points: np.ndarray, object_sdf, jacobian=False
+):
     """h1: the SDF of each observed point in the object frame, S_i = SDF(o_r⁻¹ P_i), m.
 
     Args:
@@ -159,7 +161,9 @@ def _pose(values, key) -> np.ndarray:
 
 
 def _h1(points, sdf, this, values, H):
-    residual, jac = geometric_consistency_error(_pose(values, this.keys()[0]), points, sdf, H is not None)
+    residual, jac = geometric_consistency_error(
+        _pose(values, this.keys()[0]), points, sdf, H is not None
+    )
     if H is not None:
         H[0] = jac
     return residual
@@ -205,7 +209,9 @@ def geometric_consistency_factor(rest_key, gripper_p_points, object_sdf, sigma_m
     return gtsam.CustomFactor(noise, [rest_key], partial(_h1, gripper_p_points, object_sdf))
 
 
-def non_penetration_factor(rest_key, world_T_gripper, in_hand_T, object_p_samples, environment_sdf, sigma_m: float):
+def non_penetration_factor(
+    rest_key, world_T_gripper, in_hand_T, object_p_samples, environment_sdf, sigma_m: float
+):
     noise = gtsam.noiseModel.Isotropic.Sigma(len(object_p_samples), sigma_m)
     error = partial(_h2, world_T_gripper, in_hand_T, object_p_samples, environment_sdf)
     return gtsam.CustomFactor(noise, [rest_key], error)
@@ -219,7 +225,9 @@ def contact_kinematics_factor(
     return gtsam.CustomFactor(noise, [rest_key, contact_key], error)
 
 
-def force_balance_factor(contact_key, force_key, world_T_gripper, grasp_wrench, sigma_n: float, sigma_nm: float):
+def force_balance_factor(
+    contact_key, force_key, world_T_gripper, grasp_wrench, sigma_n: float, sigma_nm: float
+):
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_n] * 3 + [sigma_nm] * 3))
     error = partial(_h4, world_T_gripper, np.asarray(grasp_wrench, float))
     return gtsam.CustomFactor(noise, [contact_key, force_key], error)

@@ -157,9 +157,9 @@ class Estimator(abc.ABC):
         return self._estimate
 
     @abc.abstractmethod
-    def _reset(self, scene: Scene, observation: Observation, rng: np.random.Generator) -> Estimate:
-        ...
+    def _reset(
+        self, scene: Scene, observation: Observation, rng: np.random.Generator
+    ) -> Estimate: ...
 
     @abc.abstractmethod
-    def _update(self, observation: Observation) -> Estimate:
-        ...
+    def _update(self, observation: Observation) -> Estimate: ...

@@ -34,7 +34,7 @@ class ParticleConfig:
         width_tolerance_m: Face pairs whose width differs more from the observed one are skipped.
         icp_iterations: Damped Gauss-Newton steps per candidate.
         icp_damping: Levenberg damping, relative to the Gauss-Newton matrix's trace.
-        distinct_m, distinct_rad: Particles closer than both are duplicates.
+        distinct_m: Particles closer than this (m, rotation counted at 20 mm) are duplicates.
     """
 
     directions: int = 8
@@ -45,7 +45,6 @@ class ParticleConfig:
     icp_iterations: int = 12
     icp_damping: float = 1e-3
     distinct_m: float = 0.002
-    distinct_rad: float = 0.05
 
 
 def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float):
@@ -138,7 +137,11 @@ def initial_rest_poses(
         refined.append((pose, cost, False))
     for pose in extra or []:
         pose, cost = icp_refine(
-            np.asarray(pose, float), points_gripper, object_sdf, config.icp_iterations, config.icp_damping
+            np.asarray(pose, float),
+            points_gripper,
+            object_sdf,
+            config.icp_iterations,
+            config.icp_damping,
         )
         refined.append((pose, cost, True))
 
@@ -147,10 +150,17 @@ def initial_rest_poses(
     for pose, cost, _ in refined:
         if len(chosen) == count:
             break
-        if all(not _close(pose, other, config) for other, _ in chosen):
+        if all(_pose_distance(pose, other) >= config.distinct_m for other, _ in chosen):
             chosen.append((pose, cost))
     chosen.sort(key=lambda item: item[1])
     return chosen
+
+
+def _pose_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance between poses, m: translation plus rotation angle times 20 mm."""
+    delta = np.linalg.inv(a) @ b
+    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3]) + 0.02 * angle)
 
 
 def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:
@@ -179,9 +189,3 @@ def _closing_frame(direction: np.ndarray) -> np.ndarray:
     z_axis /= np.linalg.norm(z_axis)
     x_axis = np.cross(direction, z_axis)
     return np.column_stack([x_axis, direction, z_axis])
-
-
-def _close(a: np.ndarray, b: np.ndarray, config: ParticleConfig) -> bool:
-    delta = np.linalg.inv(a) @ b
-    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
-    return np.linalg.norm(a[:3, 3] - b[:3, 3]) < config.distinct_m and angle < config.distinct_rad

@@ -168,7 +168,9 @@ class TacGraph(Estimator):
     # ------------------------------------------------------------------------- reset
     def reset(self, scene, observation, rng, initial_rest_poses: list | None = None) -> Estimate:
         """Starts an episode; ``initial_rest_poses`` adds known candidates to the particles."""
-        self._extra = [check_rigid_transform("initial rest pose", p) for p in initial_rest_poses or []]
+        self._extra = [
+            check_rigid_transform("initial rest pose", p) for p in initial_rest_poses or []
+        ]
         return super().reset(scene, observation, rng)
 
     def _reset(self, scene: Scene, observation: Observation, rng: np.random.Generator) -> Estimate:
@@ -183,7 +185,9 @@ class TacGraph(Estimator):
         points = observation.points_gripper
         if observation.vision_points_world is not None:
             gripper_T_world = invert_pose(observation.world_T_gripper)
-            points = np.vstack([points, transform_points(gripper_T_world, observation.vision_points_world)])
+            points = np.vstack(
+                [points, transform_points(gripper_T_world, observation.vision_points_world)]
+            )
         if len(points) > cfg.max_points:
             points = points[np.sort(rng.choice(len(points), cfg.max_points, replace=False))]
         self._points = points
@@ -207,7 +211,9 @@ class TacGraph(Estimator):
                 np.array([rotation_sigma] * 3 + [translation_sigma] * 3)
             )
             factors.add(gtsam.PriorFactorPose3(REST, gtsam.Pose3(rest_T), prior_noise))
-            factors.add(geometric_consistency_factor(REST, points, self._object_sdf, cfg.point_sigma_m))
+            factors.add(
+                geometric_consistency_factor(REST, points, self._object_sdf, cfg.point_sigma_m)
+            )
             self._add_penetration(factors, particle, observation)
             values = gtsam.Values()
             values.insert(REST, gtsam.Pose3(rest_T))

@@ -21,8 +21,11 @@ from estimation.se3 import invert_pose
 from tacgraph_gym.objects import OBJECT_NAMES
 from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
 
-#: The issue's targets, ms.
-TARGETS_MS = {"reset_ms": 200.0, "poke_ms": 100.0, "pads_ms": 20.0}
+#: The issues' targets, ms.
+TARGETS_MS = {"reset_ms": 200.0, "poke_ms": 100.0, "pads_ms": 20.0, "update_ms_k16": 20.0}
+#: Particle counts and step windows (updates T-2..T+2) of the estimator rows.
+ESTIMATOR_PARTICLES = (1, 4, 16, 64)
+ESTIMATOR_STEPS = (3, 10, 30)
 
 
 def machine_description() -> str:
@@ -72,8 +75,71 @@ def bench_object(name: str, repeats: int) -> dict:
     }
 
 
+def _observations(name: str, steps: int, seed: int):
+    """The scene and ``steps + 1`` oracle observations of one grasp poked again and again
+    (the paper's three pokes in turn), so every K sees the same inputs."""
+    from estimation.interface import Scene
+    from tacgraph_gym.tactile_source import OracleTactileSource
+
+    source = OracleTactileSource()
+    rng = np.random.default_rng(seed)
+    with TactileWorld(WorldConfig(object=name)) as world:
+        scene = Scene(world.object.mesh, world.environment.mesh)
+        observations = [source.observe(world.reset(seed=seed), rng)]
+        for step in range(steps):
+            observations.append(source.observe(world.poke(PAPER_POKES[step % 3]), rng))
+    return scene, observations
+
+
+def bench_estimator(
+    name: str = "tacgraph",
+    object_name: str = "rectangle",
+    particles=ESTIMATOR_PARTICLES,
+    steps=ESTIMATOR_STEPS,
+    episodes: int = 2,
+) -> list[dict]:
+    """Update time by particle count K and step T: rows of the issue's format."""
+    from estimation.registry import make_estimator
+    from estimation.tacgraph import TacGraphConfig
+
+    horizon = max(steps) + 2
+    inputs = [_observations(object_name, horizon, seed) for seed in range(episodes)]
+    rows = []
+    for count in particles:
+        per_step: dict[int, list[float]] = {t: [] for t in range(1, horizon + 1)}
+        init_ms = []
+        for scene, observations in inputs:
+            kwargs = {"config": TacGraphConfig(particles=count)} if name == "tacgraph" else {}
+            estimator = make_estimator(name, **kwargs)
+            start = time.perf_counter()
+            estimator.reset(scene, observations[0], np.random.default_rng(0))
+            init_ms.append(1e3 * (time.perf_counter() - start))
+            for t, observation in enumerate(observations[1:], start=1):
+                start = time.perf_counter()
+                estimator.update(observation)
+                per_step[t].append(1e3 * (time.perf_counter() - start))
+        for t in steps:
+            window = [ms for step in range(t - 2, t + 3) for ms in per_step.get(step, [])]
+            rows.append(
+                {
+                    "estimator": name,
+                    "particles": count,
+                    "steps": t,
+                    "update_ms_median": float(np.median(window)),
+                    "update_ms_p95": float(np.percentile(window, 95)),
+                    "init_ms_median": float(np.median(init_ms)),
+                }
+            )
+    return rows
+
+
 def run_benchmark(
-    objects: list[str], repeats: int = 10, json_path: str | None = None, one_core: bool = True
+    objects: list[str],
+    repeats: int = 10,
+    json_path: str | None = None,
+    one_core: bool = True,
+    estimators: list[str] | None = ("tacgraph",),
+    particles=ESTIMATOR_PARTICLES,
 ) -> dict:
     """Times every object, prints a table, optionally writes JSON; returns the result."""
     if repeats < 1:
@@ -86,6 +152,9 @@ def run_benchmark(
         key: float(np.median([row[key] for row in rows]))
         for key in ("reset_ms", "poke_ms", "pads_ms")
     }
+    estimator_rows = []
+    for name in estimators or []:
+        estimator_rows += bench_estimator(name, particles=particles)
     result = {
         "machine": machine_description(),
         "date": datetime.date.today().isoformat(),
@@ -94,6 +163,7 @@ def run_benchmark(
         "targets_ms": TARGETS_MS,
         "rows": rows,
         "median_over_objects": overall,
+        "estimator": estimator_rows,
     }
     print(f"{'object':<20}{'grasp ms':>10}{'poke ms':>10}{'poke p90':>10}{'pads ms':>10}")
     for row in rows:
@@ -105,10 +175,19 @@ def run_benchmark(
         f"{'median':<20}{overall['reset_ms']:>10.1f}{overall['poke_ms']:>10.1f}{'':>10}"
         f"{overall['pads_ms']:>10.1f}"
     )
+    if estimator_rows:
+        print(f"\n{'estimator':<12}{'K':>4}{'T':>5}{'update ms':>11}{'p95 ms':>9}{'init ms':>9}")
+        for row in estimator_rows:
+            print(
+                f"{row['estimator']:<12}{row['particles']:>4}{row['steps']:>5}"
+                f"{row['update_ms_median']:>11.1f}{row['update_ms_p95']:>9.1f}"
+                f"{row['init_ms_median']:>9.0f}"
+            )
     targets = TARGETS_MS
     print(
         f"targets: grasp <= {targets['reset_ms']:.0f} ms, poke <= {targets['poke_ms']:.0f} ms, "
-        f"pads <= {targets['pads_ms']:.0f} ms"
+        f"pads <= {targets['pads_ms']:.0f} ms, TacGraph update at K = 16 <= "
+        f"{targets['update_ms_k16']:.0f} ms"
     )
     print(f"machine: {result['machine']}; one core: {one_core}; {result['date']}")
     if json_path:

@@ -6,7 +6,9 @@ Each subcommand is a plain function taking parsed arguments, so tests call them 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -28,6 +30,34 @@ def _bench(args: argparse.Namespace) -> int:
         json_path=args.json,
         one_core=not args.all_cores,
     )
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from policies.evaluate import EvaluationConfig, run_evaluation
+
+    config = EvaluationConfig(
+        objects=tuple(_split(args.objects)),
+        estimators=tuple(_split(args.estimators)),
+        regimes=tuple(_split(args.regimes)),
+        tactile=args.tactile,
+        policies=tuple(_split(args.policies)),
+        episodes=args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+    )
+    outputs = [Path(path) for path in (args.json, args.markdown) if path]
+    for path in outputs:  # fail before the run, not after it
+        path.parent.mkdir(parents=True, exist_ok=True)
+    result = run_evaluation(config)
+    report = result.markdown()
+    print(report)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")
+    if args.markdown:
+        Path(args.markdown).write_text(report)
+    for path in outputs:
+        print(f"wrote {path}")
     return 0
 
 
@@ -65,11 +95,47 @@ def build_parser() -> argparse.ArgumentParser:
         "--all-cores", action="store_true", help="do not pin the process to one core"
     )
     bench.set_defaults(func=_bench)
+
+    evaluate = commands.add_parser(
+        "evaluate",
+        help="the paper's protocol (grasp, three pokes, insertion): Tables I-IV per estimator",
+        description="Runs the paper's estimation and insertion protocol (section VI) and prints "
+        "its Tables I-IV beside the paper's real-robot figures. Lists are comma-separated.",
+    )
+    evaluate.add_argument(
+        "--objects",
+        default="insertion",
+        help='object names, mesh paths (metres), "all" (the six) or "insertion" (the four; '
+        "default)",
+    )
+    evaluate.add_argument(
+        "--estimators", default="tacgraph", help="estimator names (default tacgraph)"
+    )
+    evaluate.add_argument(
+        "--regimes",
+        default="tactile",
+        help="tactile and/or vision+tactile (default tactile)",
+    )
+    evaluate.add_argument("--tactile", default="oracle", help="tactile source: oracle (default)")
+    evaluate.add_argument("--policies", default="scripted", help="policies (default scripted)")
+    evaluate.add_argument(
+        "--episodes", type=int, default=10, help="grasps per object and regime (default 10)"
+    )
+    evaluate.add_argument(
+        "--seed", type=int, default=0, help="episode i grasps with seed S + i (default 0)"
+    )
+    evaluate.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    evaluate.add_argument("--json", default=None, help="write every episode and step here")
+    evaluate.add_argument("--markdown", default=None, help="write the tables here")
+    evaluate.set_defaults(func=_evaluate)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:  # argparse has printed the usage and the message
+        return exit_.code if isinstance(exit_.code, int) else 2
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError, RuntimeError) as error:

@@ -88,7 +88,7 @@ class BulletSim:
         self,
         time_step_s: float = 1e-3,
         solver_iterations: int = 50,
-        collision_margin_m: float = 1e-4,
+        collision_margin_m: float = 5e-5,
     ):
         self.collision_margin_m = collision_margin_m
         self._client = pb.connect(pb.DIRECT)
@@ -251,6 +251,10 @@ class BulletSim:
 
     def step(self) -> None:
         pb.stepSimulation(physicsClientId=self._client)
+
+    def detect_collisions(self) -> None:
+        """Recomputes contact points without stepping (after bodies were moved by hand)."""
+        pb.performCollisionDetection(physicsClientId=self._client)
 
     def contacts(self, name_a: str, name_b: str) -> ContactSummary:
         """Summarises the contact points of body A with body B (forces on A)."""

@@ -552,6 +552,9 @@ class TactileWorld:
         episode.max_penetration_m = max(episode.max_penetration_m, float(depth_m))
 
     def _truth(self) -> Truth:
+        # Contact points are only refreshed by a simulation step; after a teleport (reset,
+        # or the move home) detect them anew, or a previous episode's contact would show.
+        self._sim.detect_collisions()
         state, _ = self._spring_state()
         contact = self._sim.contacts("object", "environment")
         fixture = self._sim.contacts("object", "fixture")

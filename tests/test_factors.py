@@ -106,7 +106,9 @@ def test_h2_jacobian_matches_numerical(seed):
     def error(pose: gtsam.Pose3) -> np.ndarray:
         return non_penetration_error(pose.matrix(), world_T_gripper, in_hand_T, samples, sdf)[0]
 
-    _, analytic = non_penetration_error(rest, world_T_gripper, in_hand_T, samples, sdf, jacobian=True)
+    _, analytic = non_penetration_error(
+        rest, world_T_gripper, in_hand_T, samples, sdf, jacobian=True
+    )
     numeric = numericalDerivative11(error, gtsam.Pose3(rest), 1e-7)
     np.testing.assert_allclose(analytic, numeric, atol=1e-6)
     assert np.any(value < 0) and np.any(value == 0)
@@ -132,13 +134,17 @@ def test_h3_jacobians_match_numerical(seed):
     contact = rng.normal(0, 0.02, 3)
 
     def error(pose: gtsam.Pose3, point: np.ndarray) -> np.ndarray:
-        return contact_kinematics_error(pose.matrix(), point, world_T_gripper, in_hand_T, env, obj)[0]
+        return contact_kinematics_error(pose.matrix(), point, world_T_gripper, in_hand_T, env, obj)[
+            0
+        ]
 
     _, jac_rest, jac_contact = contact_kinematics_error(
         rest, contact, world_T_gripper, in_hand_T, env, obj, jacobian=True
     )
     pose = gtsam.Pose3(rest)
-    np.testing.assert_allclose(jac_rest, numericalDerivative21(error, pose, contact, 1e-7), atol=1e-6)
+    np.testing.assert_allclose(
+        jac_rest, numericalDerivative21(error, pose, contact, 1e-7), atol=1e-6
+    )
     np.testing.assert_allclose(
         jac_contact, numericalDerivative22(error, pose, contact, 1e-7), atol=1e-6
     )
@@ -176,7 +182,11 @@ def test_custom_factors_report_the_same_jacobians_as_the_error_functions():
     sphere, floor = SphereSdf(), PlaneSdf(-0.03)
     rest, world_T_gripper = _random_pose(rng, 0.005), make_pose(translation_m=[0, 0, 0.001])
     contact, force = np.array([0.0, 0.0, -0.02]), np.array([0.1, 0.2, 3.0])
-    rest_key, contact_key, force_key = gtsam.symbol("o", 0), gtsam.symbol("c", 1), gtsam.symbol("f", 1)
+    rest_key, contact_key, force_key = (
+        gtsam.symbol("o", 0),
+        gtsam.symbol("c", 1),
+        gtsam.symbol("f", 1),
+    )
     values = gtsam.Values()
     values.insert(rest_key, gtsam.Pose3(rest))
     values.insert(contact_key, contact)
@@ -186,7 +196,9 @@ def test_custom_factors_report_the_same_jacobians_as_the_error_functions():
     factors = [
         geometric_consistency_factor(rest_key, points, sphere, 1e-3),
         non_penetration_factor(rest_key, world_T_gripper, np.eye(4), samples, floor, 1e-3),
-        contact_kinematics_factor(rest_key, contact_key, world_T_gripper, np.eye(4), floor, sphere, 1e-3),
+        contact_kinematics_factor(
+            rest_key, contact_key, world_T_gripper, np.eye(4), floor, sphere, 1e-3
+        ),
         force_balance_factor(contact_key, force_key, world_T_gripper, np.zeros(6), 0.1, 0.01),
     ]
     for factor in factors:

@@ -321,6 +321,17 @@ def test_insertion_result_reports_force_and_depth():
         assert not bad.success and bad.max_force_n > 5.0 and bad.depth_m < 0.005
 
 
+def test_a_jammed_insertion_leaves_no_contact_for_the_next_grasp():
+    with TactileWorld(WorldConfig(object="rectangle")) as world:
+        rest = world.reset(seed=1).truth.gripper_T_object_rest
+        shifted = rest.copy()
+        shifted[:3, 3] += rest[:3, :3] @ np.array([0.004, 0.0, 0.0])
+        assert not world.insert(shifted).success
+        frame = world.reset(seed=2)
+        assert not frame.in_contact
+        np.testing.assert_array_equal(frame.truth.grasp_wrench, np.zeros(6))
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.fixture(scope="module")
 def world():

@@ -1,0 +1,166 @@
+"""The TacGraph estimator on simulated episodes: accuracy, the paper's core claim, robustness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from estimation.interface import Observation, Scene
+from estimation.metrics import add_m, surface_points, symmetry_group
+from estimation.registry import make_estimator
+from estimation.tacgraph import TacGraph, TacGraphConfig
+from tacgraph_gym.tactile_source import OracleNoiseConfig, OracleTactileSource
+from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
+
+EXACT = OracleNoiseConfig(
+    points_sigma_m=0.0,
+    max_points_per_pad=400,
+    displacement_sigma_m=0.0,
+    displacement_sigma_rad=0.0,
+    force_sigma_n=0.0,
+    torque_sigma_nm=0.0,
+)
+
+
+def _episode(name: str, seed: int, noise: OracleNoiseConfig, vision: bool = False):
+    """Frames and observations of one paper-protocol episode."""
+    with TactileWorld(WorldConfig(object=name, vision=vision)) as world:
+        rng = np.random.default_rng(seed)
+        source = OracleTactileSource(noise)
+        frames = [world.reset(seed=seed)] + [world.poke(poke) for poke in PAPER_POKES]
+        observations = [source.observe(frame, rng) for frame in frames]
+        scene = Scene(world.object.mesh, world.environment.mesh)
+    return scene, frames, observations
+
+
+def _run(estimator, scene, frames, observations, **reset_kwargs):
+    points = surface_points(scene.object_mesh)
+    symmetries = symmetry_group(scene.object_mesh)
+    rng = np.random.default_rng(0)
+    estimates = [estimator.reset(scene, observations[0], rng, **reset_kwargs)]
+    estimates += [estimator.update(observation) for observation in observations[1:]]
+    adds = [
+        add_m(points, e.world_T_object, f.truth.world_T_object, symmetries)
+        for e, f in zip(estimates, frames, strict=True)
+    ]
+    return estimates, adds
+
+
+@pytest.fixture(scope="module")
+def wrench_exact():
+    return _episode("wrench", seed=4, noise=EXACT)
+
+
+def test_noise_free_inputs_with_the_true_rest_pose_among_particles_give_the_truth(wrench_exact):
+    scene, frames, observations = wrench_exact
+    truth = frames[0].truth.gripper_T_object_rest
+    estimator = TacGraph(TacGraphConfig(particles=4))
+    estimates, adds = _run(estimator, scene, frames, observations, initial_rest_poses=[truth])
+    assert adds[-1] < 0.1e-3, [a * 1e3 for a in adds]
+    final = estimates[-1]
+    assert final.trusted
+    np.testing.assert_allclose(sum(p.weight for p in final.particles), 1.0, atol=1e-9)
+    costs = [p.cost for p in final.particles]
+    assert costs == sorted(costs)
+    covariance = final.rest_covariance
+    assert covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(covariance) > 0)
+    contact_error = np.linalg.norm(final.contact_point_world - frames[-1].truth.contact_point_world)
+    force_error = np.linalg.norm(final.contact_force_world - frames[-1].truth.contact_force_world)
+    assert contact_error < 1e-3 and force_error < 0.05
+
+
+@pytest.mark.parametrize("name, seed", [("rectangle", 0), ("wrench", 1), ("quarter_cylinder", 2)])
+def test_contact_resolves_what_local_geometry_cannot(name, seed):
+    """The paper's core claim, tactile-only: after the pokes the error is far below t = 0."""
+    scene, frames, observations = _episode(name, seed, OracleNoiseConfig())
+    estimates, adds = _run(TacGraph(), scene, frames, observations)
+    assert adds[0] > 5e-3  # the touch alone leaves the pose along the fingers open
+    assert adds[-1] < 0.25 * adds[0] and adds[-1] < 3e-3, [a * 1e3 for a in adds]
+    assert all(np.all(np.isfinite(e.world_T_object)) for e in estimates)
+
+
+def test_registry_builds_tacgraph_and_rejects_unknown_names():
+    assert isinstance(make_estimator("tacgraph"), TacGraph)
+    with pytest.raises(ValueError, match="tacgraph"):
+        make_estimator("kalman")
+
+
+def test_update_before_reset_is_refused(wrench_exact):
+    _, _, observations = wrench_exact
+    with pytest.raises(RuntimeError, match="reset"):
+        TacGraph().update(observations[1])
+    with pytest.raises(RuntimeError, match="reset"):
+        _ = TacGraph().estimate
+
+
+def test_bad_observations_are_refused(wrench_exact):
+    _, _, observations = wrench_exact
+    good = observations[0]
+    fields = dict(
+        world_T_gripper=good.world_T_gripper,
+        points_gripper=good.points_gripper,
+        in_hand_T=good.in_hand_T,
+        grasp_wrench=good.grasp_wrench,
+        in_contact=False,
+        gripper_gap_m=good.gripper_gap_m,
+    )
+    for name, value, message in [
+        ("points_gripper", np.full((5, 3), np.nan), "NaN or inf"),
+        ("points_gripper", np.zeros((5, 2)), "shape"),
+        ("grasp_wrench", np.zeros(5), "shape"),
+        ("world_T_gripper", np.diag([1.0, 1.0, 2.0, 1.0]), "rigid"),
+        ("gripper_gap_m", 0.0, "positive"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            Observation(**{**fields, name: value})
+
+
+def test_empty_cloud_and_open_mesh_are_refused(wrench_exact):
+    scene, _, observations = wrench_exact
+    good = observations[0]
+    empty = Observation(
+        good.world_T_gripper,
+        np.zeros((0, 3)),
+        good.in_hand_T,
+        good.grasp_wrench,
+        False,
+        good.gripper_gap_m,
+    )
+    with pytest.raises(ValueError, match="no points"):
+        TacGraph().reset(scene, empty, np.random.default_rng(0))
+    open_mesh = trimesh.creation.box((0.02, 0.02, 0.05))
+    open_mesh.update_faces(np.arange(len(open_mesh.faces) - 1))
+    with pytest.raises(ValueError, match="watertight"):
+        Scene(open_mesh, scene.environment_mesh)
+
+
+def test_degenerate_inputs_never_give_nan(wrench_exact):
+    """Three identical points and a wild wrench: the estimate stays finite and says so."""
+    scene, frames, observations = wrench_exact
+    base = observations[0]
+    degenerate = Observation(
+        base.world_T_gripper,
+        np.repeat(base.points_gripper[:1], 3, axis=0),
+        base.in_hand_T,
+        base.grasp_wrench,
+        False,
+        base.gripper_gap_m,
+    )
+    estimator = TacGraph(TacGraphConfig(particles=4))
+    estimate = estimator.reset(scene, degenerate, np.random.default_rng(0))
+    assert np.all(np.isfinite(estimate.gripper_T_object_rest))
+    poke = observations[1]
+    wild = Observation(
+        poke.world_T_gripper,
+        poke.points_gripper,
+        poke.in_hand_T,
+        poke.grasp_wrench * 1e4,
+        True,
+        poke.gripper_gap_m,
+    )
+    estimate = estimator.update(wild)
+    assert np.all(np.isfinite(estimate.world_T_object))
+    assert isinstance(estimate.trusted, bool)
+    for particle in estimate.particles:
+        assert np.isfinite(particle.weight)
