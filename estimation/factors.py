@@ -160,10 +160,29 @@ def _pose(values, key) -> np.ndarray:
     return values.atPose3(key).matrix()
 
 
-def _h1(points, sdf, this, values, H):
+def huber_residual(residual: np.ndarray, jacobian: np.ndarray | None, threshold: float):
+    """Per-element Huber loss as a least-squares residual: r' = sign(r) sqrt(2 ρ(r)), where
+    ρ(r) = r²/2 inside the threshold and threshold (|r| - threshold/2) outside, so that
+    Σ r'²/2 is the Huber cost; the Jacobian is scaled by dr'/dr = threshold / |r'| outside."""
+    if threshold <= 0:
+        return residual, jacobian
+    outside = np.abs(residual) > threshold
+    if not outside.any():
+        return residual, jacobian
+    robust = residual.copy()
+    magnitude = np.sqrt(2 * threshold * np.abs(residual[outside]) - threshold**2)
+    robust[outside] = np.sign(residual[outside]) * magnitude
+    if jacobian is not None:
+        jacobian = jacobian.copy()
+        jacobian[outside] *= (threshold / magnitude)[:, None]
+    return robust, jacobian
+
+
+def _h1(points, sdf, huber_m, this, values, H):
     residual, jac = geometric_consistency_error(
         _pose(values, this.keys()[0]), points, sdf, H is not None
     )
+    residual, jac = huber_residual(residual, jac, huber_m)
     if H is not None:
         H[0] = jac
     return residual
@@ -204,9 +223,15 @@ def _h4(world_T_gripper, wrench, this, values, H):
     return residual
 
 
-def geometric_consistency_factor(rest_key, gripper_p_points, object_sdf, sigma_m: float):
+def geometric_consistency_factor(
+    rest_key, gripper_p_points, object_sdf, sigma_m: float, huber_k: float = 0.0
+):
+    """h1 as a CustomFactor; ``huber_k`` > 0 makes each point's loss Huber (threshold in
+    sigmas). GTSAM's robust noise models reweight a factor's whole stacked error, so the
+    per-point kernel is applied in the residual instead (see :func:`huber_residual`)."""
     noise = gtsam.noiseModel.Isotropic.Sigma(len(gripper_p_points), sigma_m)
-    return gtsam.CustomFactor(noise, [rest_key], partial(_h1, gripper_p_points, object_sdf))
+    error = partial(_h1, gripper_p_points, object_sdf, huber_k * sigma_m)
+    return gtsam.CustomFactor(noise, [rest_key], error)
 
 
 def non_penetration_factor(

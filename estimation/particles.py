@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimation.factors import geometric_consistency_error
+from estimation.factors import geometric_consistency_error, huber_residual
 from estimation.se3 import make_pose
 
 
@@ -34,6 +34,7 @@ class ParticleConfig:
         width_tolerance_m: Face pairs whose width differs more from the observed one are skipped.
         icp_iterations: Damped Gauss-Newton steps per candidate.
         icp_damping: Levenberg damping, relative to the Gauss-Newton matrix's trace.
+        icp_huber_m: Huber threshold of the ICP residuals (camera clouds have outliers).
         distinct_m: Particles closer than this (m, rotation counted at 20 mm) are duplicates.
     """
 
@@ -44,25 +45,32 @@ class ParticleConfig:
     width_tolerance_m: float = 0.003
     icp_iterations: int = 12
     icp_damping: float = 1e-3
+    icp_huber_m: float = 1.5e-3
     distinct_m: float = 0.002
 
 
-def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float):
-    """Point-to-surface ICP: damped Gauss-Newton on sum_i SDF(o_r⁻¹ P_i)².
+def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float, huber_m=0.0):
+    """Point-to-surface ICP: damped Gauss-Newton on sum_i SDF(o_r⁻¹ P_i)² (Huber beyond
+    ``huber_m``, so stray points do not drag the fit).
 
     Returns:
-        The refined (4, 4) rest pose and its mean squared residual (m²).
+        The refined (4, 4) rest pose and its mean (robust) squared residual (m²).
     """
+
+    def evaluate(pose, jacobian=False):
+        residual, jac = geometric_consistency_error(pose, points_gripper, object_sdf, jacobian)
+        return huber_residual(residual, jac, huber_m)
+
     pose = rest_T.copy()
-    residual, _ = geometric_consistency_error(pose, points_gripper, object_sdf)
+    residual, _ = evaluate(pose)
     cost = float(np.mean(residual**2))
     for _ in range(iterations):
-        residual, jac = geometric_consistency_error(pose, points_gripper, object_sdf, jacobian=True)
+        residual, jac = evaluate(pose, jacobian=True)
         hessian = jac.T @ jac
         lam = damping * np.trace(hessian) / 6 + 1e-12
         step = np.linalg.solve(hessian + lam * np.eye(6), -jac.T @ residual)
         candidate = pose @ _exp(step)
-        new_residual, _ = geometric_consistency_error(candidate, points_gripper, object_sdf)
+        new_residual, _ = evaluate(candidate)
         new_cost = float(np.mean(new_residual**2))
         if new_cost >= cost:
             break
@@ -132,7 +140,12 @@ def initial_rest_poses(
     refined = []
     for pose in candidates:
         pose, cost = icp_refine(
-            pose, points_gripper, object_sdf, config.icp_iterations, config.icp_damping
+            pose,
+            points_gripper,
+            object_sdf,
+            config.icp_iterations,
+            config.icp_damping,
+            config.icp_huber_m,
         )
         refined.append((pose, cost, False))
     for pose in extra or []:
@@ -142,6 +155,7 @@ def initial_rest_poses(
             object_sdf,
             config.icp_iterations,
             config.icp_damping,
+            config.icp_huber_m,
         )
         refined.append((pose, cost, True))
 

@@ -66,6 +66,8 @@ class TacGraphConfig:
     Attributes:
         particles: K, the number of rest-pose particles.
         point_sigma_m: h1, per observed point (sensor noise plus model error).
+        point_huber_k: h1's Huber threshold in sigmas (0 for plain least squares): camera
+            clouds carry flying pixels at silhouettes, which a quadratic loss lets pull.
         penetration_sigma_m: h2, per penetrating object sample.
         contact_sigma_m: h3, both rows.
         force_sigma_n, torque_sigma_nm: h4 rows.
@@ -85,6 +87,7 @@ class TacGraphConfig:
 
     particles: int = 16
     point_sigma_m: float = 1e-3
+    point_huber_k: float = 1.345
     penetration_sigma_m: float = 5e-4
     contact_sigma_m: float = 5e-4
     force_sigma_n: float = 0.2
@@ -212,7 +215,9 @@ class TacGraph(Estimator):
             )
             factors.add(gtsam.PriorFactorPose3(REST, gtsam.Pose3(rest_T), prior_noise))
             factors.add(
-                geometric_consistency_factor(REST, points, self._object_sdf, cfg.point_sigma_m)
+                geometric_consistency_factor(
+                    REST, points, self._object_sdf, cfg.point_sigma_m, cfg.point_huber_k
+                )
             )
             self._add_penetration(factors, particle, observation)
             values = gtsam.Values()

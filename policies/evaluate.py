@@ -43,7 +43,13 @@ import numpy as np
 from tqdm import tqdm
 
 from estimation.interface import Estimate, Estimator, Scene
-from estimation.metrics import add_m, contact_error_m, force_error_n, surface_points
+from estimation.metrics import (
+    add_m,
+    contact_error_m,
+    force_error_n,
+    surface_points,
+    symmetry_group,
+)
 from estimation.registry import ESTIMATORS
 from tacgraph_gym.objects import INSERTION_OBJECTS, OBJECT_NAMES
 from tacgraph_gym.tactile_source import (
@@ -389,18 +395,21 @@ def _run_episode(
         mesh = world.object.mesh
         scene = Scene(object_mesh=mesh, environment_mesh=world.environment.mesh)
         object_points = surface_points(mesh, ADD_POINTS)
+        symmetries = symmetry_group(mesh)
 
         frame = world.reset(seed=task.seed)
         observation = source.observe(frame, sensor_rng)
         estimate, update_ms = _timed(estimator.reset, scene, observation, estimator_rng)
-        steps = [_score(object_points, frame, observation.in_contact, estimate, update_ms)]
+        steps = [_score(object_points, symmetries, frame, observation.in_contact, estimate, update_ms)]
         pokes: list[Poke] = []
         while (poke := policy.next_poke(estimate, len(pokes))) is not None:
             frame = world.poke(poke)
             pokes.append(poke)
             observation = source.observe(frame, sensor_rng)
             estimate, update_ms = _timed(estimator.update, observation)
-            steps.append(_score(object_points, frame, observation.in_contact, estimate, update_ms))
+            steps.append(
+                _score(object_points, symmetries, frame, observation.in_contact, estimate, update_ms)
+            )
         insertion = world.insert(estimate.gripper_T_object_rest)
     return EpisodeResult(
         object=label,
@@ -428,6 +437,7 @@ def _timed(function, *args):
 
 def _score(
     object_points: np.ndarray,
+    symmetries: tuple[np.ndarray, ...],
     frame: Frame,
     detected: bool,
     estimate: Estimate,
@@ -437,13 +447,15 @@ def _score(
 
     Args:
         object_points: (N, 3) m, object frame, the ADD points.
+        symmetries: The object's rotational symmetries: ADD is taken over the closest
+            equivalent pose (a symmetric object's pose is only defined up to them).
         frame: The frame the estimate is for.
         detected: The tactile source's contact flag b_t.
         estimate: The estimator's output.
         update_ms: How long the estimator took.
     """
     truth = frame.truth
-    add = add_m(object_points, estimate.world_T_object, truth.world_T_object)
+    add = add_m(object_points, estimate.world_T_object, truth.world_T_object, symmetries)
     contact_m = contact_error_m(estimate.contact_point_world, truth.contact_point_world)
     force_n = force_error_n(estimate.contact_force_world, truth.contact_force_world)
     return StepResult(

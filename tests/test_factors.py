@@ -212,6 +212,20 @@ def test_custom_factors_report_the_same_jacobians_as_the_error_functions():
     np.testing.assert_allclose(rhs, -h1_residual / 1e-3, rtol=1e-9)
 
 
+def test_huber_residual_gives_the_huber_cost_and_its_derivative():
+    from estimation.factors import huber_residual
+
+    residual = np.array([0.5, -2.0, 3.0])
+    jacobian = np.ones((3, 2))
+    robust, robust_jac = huber_residual(residual, jacobian, threshold=1.0)
+    huber = np.where(np.abs(residual) <= 1.0, residual**2 / 2, np.abs(residual) - 0.5)
+    np.testing.assert_allclose(robust**2 / 2, huber)
+    # d(r'^2/2)/dr = ρ'(r): r inside, ±threshold outside.
+    np.testing.assert_allclose(robust * robust_jac[:, 0], [0.5, -1.0, 1.0])
+    same, _ = huber_residual(residual, None, threshold=0.0)
+    np.testing.assert_array_equal(same, residual)
+
+
 def test_factors_on_the_real_object_sdf_match_numerical():
     """The same Jacobian check on a grid SDF of a real mesh (inside cells, not on faces)."""
     from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
