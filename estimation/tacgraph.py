@@ -82,6 +82,9 @@ class TacGraphConfig:
         relinearize: iSAM2's relinearisation thresholds per variable type.
         retire_weight: Particles whose weight falls below this stop being updated (0 keeps
             all; costs only grow with new factors, so a retired particle cannot come back).
+        marginalize_lag: Keep this many steps nonlinear and fold older ones into a Gaussian
+            factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
+            0 keeps every step nonlinear.
         object_sdf: Grid settings of the object's SDF.
     """
 
@@ -101,6 +104,7 @@ class TacGraphConfig:
     isam_iterations: int = 1
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
     retire_weight: float = 0.0
+    marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
@@ -127,21 +131,90 @@ class _ParticleGraph:
         self.retired = False
         self.rest_threshold = np.repeat(threshold.rest, 3)
         self.scored_rest = None
+        self.steps: list = []  # per kept step: (iSAM2 index, factor, position in scored)
+        self.folded: list = []
+        self.scored: list = []
 
-    def add(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int):
+    def add(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        iterations: int,
+        marginalize_lag: int = 0,
+        foldable: bool = True,
+    ):
+        """Adds one step's factors; with ``marginalize_lag`` > 0, first folds the oldest
+        step's nonlinear factors into a Gaussian factor on o_r once that many steps are kept
+        (see :meth:`_fold_oldest`). ``foldable=False`` (the t = 0 factors: h1 and the rest
+        prior) keeps these factors nonlinear for good."""
         try:
-            self.isam.update(factors, values)
+            removed = []
+            if marginalize_lag and len(self.steps) >= marginalize_lag:
+                factors, removed = self._fold_oldest(factors)
+            result = self.isam.update(factors, values, removed)
+            indices = list(result.getNewFactorsIndices())
             for _ in range(iterations):
                 self.isam.update()
             self.values = self.isam.calculateEstimate()
         except RuntimeError:  # indeterminant system, or a solver failure: this particle is out
             self.alive, self.cost = False, np.inf
             return
-        for index in range(factors.size()):
-            self.graph.add(factors.at(index))
+        # Bookkeeping: this step's nonlinear factors (iSAM2 index, position in ``scored``)
+        # for the next fold, and the list of factors that scores the particle.
+        if removed:
+            gone = {position for _, _, position in self.folded}
+            keep = [i for i in range(len(self.scored)) if i not in gone]
+            remap = {old: new for new, old in enumerate(keep)}
+            self.scored = [self.scored[i] for i in keep]
+            self.steps = [[(j, f, remap[p]) for j, f, p in step] for step in self.steps]
+        step = []
+        for i, index in enumerate(indices):
+            factor = factors.at(i)
+            self.scored.append(factor)
+            if not isinstance(factor, gtsam.LinearContainerFactor):
+                step.append((index, factor, len(self.scored) - 1))
+        if foldable:
+            self.steps.append(step)
+        self.graph = gtsam.NonlinearFactorGraph()
+        for factor in self.scored:
+            self.graph.add(factor)
         self.rest_T = self.values.atPose3(REST).matrix()
         self.cost = self._cost(factors)
         self.alive = bool(np.isfinite(self.cost) and np.all(np.isfinite(self.rest_T)))
+
+    def _fold_oldest(self, factors: gtsam.NonlinearFactorGraph):
+        """Marginalises the oldest kept step's contact point and force out of its factors at
+        the current estimate, leaving a Gaussian factor on o_r alone (a fixed-lag smoother).
+        Every factor touches o_r, so without this each relinearisation of o_r would
+        relinearise every past step: O(T) per update instead of O(1). That step's weak priors
+        on c and f stay, so those variables remain determined. The first steps (and the t = 0
+        geometry, h1) stay nonlinear: folding while the estimate still moves would freeze a
+        poor linearisation.
+
+        Returns:
+            The new factors with the folded ones appended, and the iSAM2 indices to remove.
+        """
+        estimate = self.isam.calculateEstimate()
+        old = gtsam.NonlinearFactorGraph()
+        removed, eliminate = [], []
+        oldest = self.steps.pop(0)
+        for index, factor, _ in oldest:
+            if isinstance(factor, gtsam.PriorFactorPoint3):
+                continue  # kept: see the docstring
+            old.add(factor)
+            removed.append(index)
+            eliminate += [key for key in factor.keys() if key != REST and key not in eliminate]
+        self.folded = [item for item in oldest if item[0] in removed]
+        if old.size() == 0:
+            return factors, []
+        linear = old.linearize(estimate)
+        if eliminate:
+            _, linear = linear.eliminatePartialMultifrontal(gtsam.Ordering(eliminate))
+        folded = gtsam.NonlinearFactorGraph(factors)
+        for i in range(linear.size()):
+            folded.add(gtsam.LinearContainerFactor(linear.at(i), estimate))
+        self.scored_rest = None  # the graph changed: score it afresh
+        return folded, removed
 
     def _cost(self, new_factors) -> float:
         """H at the current estimate. Re-evaluating every factor is O(T); like iSAM2's own
@@ -222,7 +295,7 @@ class TacGraph(Estimator):
             self._add_penetration(factors, particle, observation)
             values = gtsam.Values()
             values.insert(REST, gtsam.Pose3(rest_T))
-            particle.add(factors, values, cfg.isam_iterations)
+            particle.add(factors, values, cfg.isam_iterations, foldable=False)
             self._particles.append(particle)
         self.init_ms = 1e3 * (time.perf_counter() - start)
         return self._estimate_from(observation)
@@ -279,7 +352,7 @@ class TacGraph(Estimator):
                 )
             if factors.size() == 0:
                 continue
-            particle.add(factors, values, cfg.isam_iterations)
+            particle.add(factors, values, cfg.isam_iterations, cfg.marginalize_lag)
         return self._estimate_from(observation)
 
     # ------------------------------------------------------------------------- helpers

@@ -24,11 +24,14 @@ def _render(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from policies.bench import run_benchmark
 
+    estimators = [] if args.estimators == "none" else _split(args.estimators)
     run_benchmark(
         objects=_split(args.objects),
         repeats=args.repeats,
         json_path=args.json,
         one_core=not args.all_cores,
+        estimators=estimators,
+        particles=tuple(int(k) for k in _split(args.particles)),
     )
     return 0
 
@@ -93,6 +96,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", default=None, help="also write the figures to this JSON file")
     bench.add_argument(
         "--all-cores", action="store_true", help="do not pin the process to one core"
+    )
+    bench.add_argument(
+        "--estimators",
+        default="tacgraph",
+        help='estimators whose update time to measure (comma-separated), or "none"',
+    )
+    bench.add_argument(
+        "--particles", default="1,4,16,64", help="particle counts K of the estimator rows"
     )
     bench.set_defaults(func=_bench)
 

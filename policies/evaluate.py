@@ -400,7 +400,9 @@ def _run_episode(
         frame = world.reset(seed=task.seed)
         observation = source.observe(frame, sensor_rng)
         estimate, update_ms = _timed(estimator.reset, scene, observation, estimator_rng)
-        steps = [_score(object_points, symmetries, frame, observation.in_contact, estimate, update_ms)]
+        steps = [
+            _score(object_points, symmetries, frame, observation.in_contact, estimate, update_ms)
+        ]
         pokes: list[Poke] = []
         while (poke := policy.next_poke(estimate, len(pokes))) is not None:
             frame = world.poke(poke)
@@ -408,7 +410,9 @@ def _run_episode(
             observation = source.observe(frame, sensor_rng)
             estimate, update_ms = _timed(estimator.update, observation)
             steps.append(
-                _score(object_points, symmetries, frame, observation.in_contact, estimate, update_ms)
+                _score(
+                    object_points, symmetries, frame, observation.in_contact, estimate, update_ms
+                )
             )
         insertion = world.insert(estimate.gripper_T_object_rest)
     return EpisodeResult(

@@ -25,13 +25,21 @@ def test_render_writes_the_scene_and_both_pads_for_rest_and_each_poke(tmp_path):
 
 def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     path = tmp_path / "bench.json"
-    assert main(["bench", "--objects", "cylinder", "--repeats", "1", "--json", str(path)]) == 0
+    argv = ["bench", "--objects", "cylinder", "--repeats", "1", "--json", str(path)]
+    assert main([*argv, "--particles", "1,2"]) == 0
     result = json.loads(path.read_text())
     row = result["rows"][0]
     assert row["object"] == "cylinder"
     for key in ("reset_ms", "poke_ms", "pads_ms"):
         assert 0.0 < row[key] < 60_000.0
     assert "machine" in result and "date" in result
+    rows = result["estimator"]
+    assert {(row["particles"], row["steps"]) for row in rows} == {
+        (k, t) for k in (1, 2) for t in (3, 10, 30)
+    }
+    for row in rows:
+        assert row["estimator"] == "tacgraph"
+        assert 0 < row["update_ms_median"] <= row["update_ms_p95"]
     assert "poke ms" in capsys.readouterr().out
 
 

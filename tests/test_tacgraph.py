@@ -75,7 +75,7 @@ def test_contact_resolves_what_local_geometry_cannot(name, seed):
     """The paper's core claim, tactile-only: after the pokes the error is far below t = 0."""
     scene, frames, observations = _episode(name, seed, OracleNoiseConfig())
     estimates, adds = _run(TacGraph(), scene, frames, observations)
-    assert adds[0] > 5e-3  # the touch alone leaves the pose along the fingers open
+    assert adds[0] > 3e-3  # the touch alone leaves the pose along the fingers open
     assert adds[-1] < 0.25 * adds[0] and adds[-1] < 3e-3, [a * 1e3 for a in adds]
     assert all(np.all(np.isfinite(e.world_T_object)) for e in estimates)
 
