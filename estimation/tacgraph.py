@@ -86,6 +86,10 @@ class TacGraphConfig:
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
         object_sdf: Grid settings of the object's SDF.
+        environment_sdf: Grid settings of the environment's SDF, or None (the default) for
+            the exact distance: a plate-and-step environment has few faces, so exact is as
+            fast as a grid here and does not round the SDF within a voxel of its edges
+            (measured: a 1 mm grid made the final ADD worse, 1.9 mm against 0.55 mm).
     """
 
     particles: int = 16
@@ -106,6 +110,7 @@ class TacGraphConfig:
     retire_weight: float = 0.0
     marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
+    environment_sdf: SdfConfig | None = None
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
 
@@ -253,7 +258,11 @@ class TacGraph(Estimator):
         cfg = self.config
         start = time.perf_counter()
         self._object_sdf = signed_distance_field(scene.object_mesh, cfg.object_sdf)
-        self._environment_sdf = ExactSignedDistance(scene.environment_mesh)
+        self._environment_sdf = (
+            signed_distance_field(scene.environment_mesh, cfg.environment_sdf)
+            if cfg.environment_sdf is not None
+            else ExactSignedDistance(scene.environment_mesh)
+        )
         samples, _ = scene.object_mesh.sample(cfg.object_samples, return_index=True, seed=0)
         self._object_samples = np.asarray(samples)
         self._t = 0
