@@ -96,9 +96,9 @@ class TacGraphConfig:
     point_sigma_m: float = 1e-3
     point_huber_k: float = 1.345
     penetration_sigma_m: float = 5e-4
-    contact_sigma_m: float = 5e-4
-    force_sigma_n: float = 0.2
-    torque_sigma_nm: float = 0.004
+    contact_sigma_m: float = 1e-3
+    force_sigma_n: float = 0.3
+    torque_sigma_nm: float = 0.006
     rest_prior_sigma: tuple[float, float] = (1.0, 0.05)
     contact_prior_sigma_m: float = 0.02
     force_prior_sigma_n: float = 2.0
