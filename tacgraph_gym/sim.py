@@ -204,6 +204,31 @@ class BulletSim:
         body = pb.createMultiBody(0.0, -1, visual, physicsClientId=self._client)
         self._register(name, body, np.eye(4))
 
+    def add_visual_mesh(self, name: str, mesh, rgba) -> None:
+        """Adds a mesh that is drawn but never collides (e.g. an estimated pose)."""
+        body = pb.createMultiBody(
+            0.0, -1, self._visual_shape(mesh, rgba), physicsClientId=self._client
+        )
+        self._register(name, body, np.eye(4))
+
+    def color(self, name: str) -> tuple[float, ...]:
+        """The body's RGBA colour, 0-1."""
+        return pb.getVisualShapeData(self._ids[name], physicsClientId=self._client)[0][7]
+
+    def set_color(self, name: str, rgba) -> None:
+        pb.changeVisualShape(
+            self._ids[name], -1, rgbaColor=list(rgba), physicsClientId=self._client
+        )
+
+    def save_state(self) -> int:
+        """A snapshot of the whole simulation (bit for bit), for :meth:`restore_state`."""
+        return pb.saveState(physicsClientId=self._client)
+
+    def restore_state(self, state: int) -> None:
+        """Restores and frees a snapshot from :meth:`save_state`."""
+        pb.restoreState(state, physicsClientId=self._client)
+        pb.removeState(state, physicsClientId=self._client)
+
     def body_id(self, name: str) -> int:
         return self._ids[name]
 

@@ -21,9 +21,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
+from scipy.ndimage import binary_dilation, binary_erosion
 from scipy.spatial.transform import Rotation
 
 from estimation.se3 import (
+    check_finite,
     check_rigid_transform,
     invert_pose,
     make_pose,
@@ -44,7 +46,11 @@ from tacgraph_gym.sim import BulletSim
 from tacgraph_gym.tactile import GelPadConfig, PadReading, PadRenderer
 
 __all__ = [
+    "ESTIMATE_CONTACT_RGB",
+    "ESTIMATE_RGB",
     "PAPER_POKES",
+    "TRUTH_CONTACT_RGB",
+    "TRUTH_RGB",
     "Frame",
     "InsertionConfig",
     "InsertionResult",
@@ -57,6 +63,21 @@ __all__ = [
 
 #: World rotation of the gripper at home: approach axis (gripper +z) down, closing axis +y.
 WORLD_R_GRIPPER_HOME = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+
+#: The paper's figure colours (RGB, 0-255) for :meth:`TactileWorld.render_scene` with an
+#: estimate: predicted pose yellow-olive, true pose green, predicted contact purple, true
+#: contact red.
+ESTIMATE_RGB = (184, 183, 89)
+TRUTH_RGB = (83, 123, 42)
+ESTIMATE_CONTACT_RGB = (122, 5, 114)
+TRUTH_CONTACT_RGB = (250, 76, 80)
+#: Where the estimate's visual-only copy of the object waits between renders: far below the
+#: plate, out of every camera's view (the external camera's far plane is 2 m).
+_PARKED_T = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -10.0], [0, 0, 0, 1.0]])
+#: Opacity of the estimated object beside the true one and over it; outline width in pixels.
+_GHOST_ALPHA = 0.85
+_GHOST_ALPHA_OVER_TRUTH = 0.3
+_OUTLINE_PX = 2
 
 
 @dataclass(frozen=True)
@@ -227,6 +248,7 @@ class TactileWorld:
             raise
         self._closed = False
         self._episode = None
+        self._object_rgba = None  # set when render_scene first draws an estimate
 
     def _build_scene(self) -> None:
         config = self.config
@@ -391,26 +413,111 @@ class TactileWorld:
         height_px: int = 480,
         camera: CameraConfig | None = None,
         target_world_m=(-0.04, 0.0, 0.04),
+        estimate_world_T_object=None,
+        estimate_contact_world=None,
     ) -> np.ndarray:
         """An RGB image (H, W, 3) uint8 of the cell, with the object and gripper as in ``frame``.
 
         Rendered on the CPU (TinyRenderer); the simulation state is left untouched.
+
+        With an estimate (either keyword), it is drawn beside the truth in the paper's figure
+        colours: the true object green (:data:`TRUTH_RGB`, outlined), the estimated object a
+        yellow-olive copy (:data:`ESTIMATE_RGB`, outlined) drawn over the truth (nearly opaque
+        beside it, a tint over it, so both show where they overlap), the true contact
+        (``frame.truth``; none without ``frame``) a red disc and the estimated contact a
+        purple one, both on top. The estimate's copy of the object is visual only (no
+        collision) and waits far off-camera between renders; it is created by the first such
+        call, so a world that never draws an estimate is unchanged.
+
+        Args:
+            frame: The frame to show (default: the current state).
+            width_px, height_px: Image size.
+            camera: Viewpoint (distance, yaw, pitch); its resolution and field of view are
+                replaced.
+            target_world_m: (3,) m, world frame, where the camera looks.
+            estimate_world_T_object: (4, 4) estimated object pose o_t, or None.
+            estimate_contact_world: (3,) m estimated contact point c_t, world frame, or None.
         """
         self._check_episode()
+        overlay = estimate_world_T_object is not None or estimate_contact_world is not None
+        if estimate_world_T_object is not None:
+            estimate_world_T_object = check_rigid_transform(
+                "estimate_world_T_object", estimate_world_T_object
+            )
+        if estimate_contact_world is not None:
+            estimate_contact_world = check_finite(
+                "estimate_contact_world", estimate_contact_world, (3,)
+            )
         camera = camera or CameraConfig(distance_m=0.3, yaw_deg=70.0, pitch_deg=-20.0)
         camera = replace(camera, resolution_px=(height_px, width_px), fov_deg=40.0)
-        saved_gripper, saved_object = self._world_T_gripper, self._sim.pose("object")
+        if overlay:
+            self._add_estimate_visuals()  # before the state is saved: restoring needs the bodies
+        # PyBullet's own snapshot, restored bit for bit: putting the object back through a 4x4
+        # pose rounds its quaternion's last bits, and the physics after a render would then
+        # differ from the physics without one.
+        saved_gripper, saved_state = self._world_T_gripper, self._sim.save_state()
         if frame is not None:
             self._world_T_gripper = frame.world_T_gripper
             self._sim.set_pose("object", frame.truth.world_T_object)
         try:
             self._place_gripper_visuals()
             view, projection = view_projection(camera, target_world_m)
-            rgb, _, _ = self._sim.camera_image(view, projection, width_px, height_px)
+            if overlay:
+                truth_contact = None if frame is None else frame.truth.contact_point_world
+                rgb = self._render_with_estimate(
+                    view,
+                    projection,
+                    (width_px, height_px),
+                    estimate_world_T_object,
+                    estimate_contact_world,
+                    truth_contact,
+                )
+            else:
+                rgb, _, _ = self._sim.camera_image(view, projection, width_px, height_px)
         finally:
             self._world_T_gripper = saved_gripper
-            self._sim.set_pose("object", saved_object)
+            self._sim.restore_state(saved_state)
         return rgb
+
+    def _render_with_estimate(
+        self, view, projection, size_px, world_T_estimate, estimate_contact, truth_contact
+    ) -> np.ndarray:
+        """Two renders composed: the truth, then the estimate with the true object moved away
+        (TinyRenderer has no transparency, and coincident surfaces would z-fight)."""
+        sim, (width_px, height_px) = self._sim, size_px
+        object_id = sim.body_id("object")
+        sim.set_color("object", _rgba(TRUTH_RGB))
+        try:
+            truth_rgb, _, truth_seg = sim.camera_image(view, projection, width_px, height_px)
+            estimate_rgb, ghost = truth_rgb, np.zeros(truth_seg.shape, bool)
+            if world_T_estimate is not None:
+                sim.set_pose("object", _PARKED_T)  # render_scene puts it back
+                sim.set_pose("estimate_object", world_T_estimate)
+                estimate_rgb, _, estimate_seg = sim.camera_image(
+                    view, projection, width_px, height_px
+                )
+                ghost = estimate_seg == sim.body_id("estimate_object")
+        finally:
+            sim.set_color("object", self._object_rgba)
+
+        truth = truth_seg == object_id
+        rgb = truth_rgb.astype(float)
+        # Where the estimate lies beside the truth it is nearly opaque; over the truth it is
+        # a tint, so the green shows through; both outlines are drawn solid on top.
+        alpha = np.where(truth, _GHOST_ALPHA_OVER_TRUTH, _GHOST_ALPHA)[ghost, None]
+        rgb[ghost] = (1 - alpha) * rgb[ghost] + alpha * estimate_rgb[ghost]
+        rgb[binary_dilation(truth, iterations=_OUTLINE_PX) & ~truth] = TRUTH_RGB
+        rgb[ghost & ~binary_erosion(ghost, iterations=_OUTLINE_PX)] = ESTIMATE_RGB
+        # The true contact's disc is larger, so it still shows under a close estimate.
+        radius_px = max(3.0, 0.01 * height_px)
+        for point, colour, scale in (
+            (truth_contact, TRUTH_CONTACT_RGB, 1.6),
+            (estimate_contact, ESTIMATE_CONTACT_RGB, 1.0),
+        ):
+            if point is not None:
+                center = _project(view, projection, point, size_px)
+                _draw_disc(rgb, center, scale * radius_px, colour)
+        return np.round(rgb).astype(np.uint8)
 
     def current_truth(self) -> Truth:
         """Ground truth now, without rendering the pads (for tests and debugging)."""
@@ -624,6 +731,15 @@ class TactileWorld:
             "palm", (cfg.finger_width_m / 2, 0.045, cfg.palm_thickness_m / 2), (0.2, 0.2, 0.22, 1.0)
         )
 
+    def _add_estimate_visuals(self) -> None:
+        """Creates, once, the visual-only copy of the object that draws an estimate (a body
+        without a collision shape never enters the physics)."""
+        if self._object_rgba is not None:
+            return
+        self._object_rgba = self._sim.color("object")  # put back after each such render
+        self._sim.add_visual_mesh("estimate_object", self.object.mesh, _rgba(ESTIMATE_RGB))
+        self._sim.set_pose("estimate_object", _PARKED_T)
+
     def _place_gripper_visuals(self) -> None:
         """Puts fingers and palm where the gripper is (only needed for images)."""
         cfg = self.config.gripper
@@ -655,6 +771,33 @@ class _Episode:
     grasp: Grasp
     t: int = 0
     max_penetration_m: float = 0.0
+
+
+def _rgba(rgb: tuple[int, int, int]) -> list[float]:
+    """An opaque PyBullet colour from 0-255 RGB."""
+    return [channel / 255.0 for channel in rgb] + [1.0]
+
+
+def _project(view, projection, world_p, size_px) -> np.ndarray | None:
+    """Pixel (column, row) of a (3,) world point in a PyBullet camera, None behind it."""
+    view_m = np.asarray(view, float).reshape(4, 4).T  # PyBullet matrices are column-major
+    projection_m = np.asarray(projection, float).reshape(4, 4).T
+    clip = projection_m @ view_m @ np.append(np.asarray(world_p, float), 1.0)
+    if clip[3] <= 0:
+        return None
+    ndc = clip[:3] / clip[3]
+    width_px, height_px = size_px
+    return np.array([(ndc[0] + 1) / 2 * width_px, (1 - ndc[1]) / 2 * height_px])
+
+
+def _draw_disc(rgb: np.ndarray, center_px, radius_px: float, colour) -> None:
+    """Paints a filled disc with a dark rim into an (H, W, 3) image, in place."""
+    if center_px is None:
+        return
+    rows, cols = np.ogrid[: rgb.shape[0], : rgb.shape[1]]
+    distance = np.hypot(cols + 0.5 - center_px[0], rows + 0.5 - center_px[1])
+    rgb[distance <= radius_px + 1.0] = (20, 20, 20)
+    rgb[distance <= radius_px] = colour
 
 
 def _rotation_axis(direction: np.ndarray) -> np.ndarray:
