@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from estimation.se3 import check_finite
 from tacgraph_gym.environment import EnvironmentConfig
@@ -22,11 +23,24 @@ MAX_TILT_RAD = np.deg2rad(35.0)
 DEFAULT_POKE_REGION_M = EnvironmentConfig().poke_region_m()
 #: Length of the action vector that :meth:`Poke.from_action` takes.
 POKE_ACTION_DIM = 4
+#: World rotation of the gripper at home: approach axis (gripper +z) down, closing axis +y.
+WORLD_R_GRIPPER_HOME = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+#: Every poke starts this far back from its target along its approach axis, m: well clear of
+#: the environment whatever the object and the grasp.
+POKE_START_DISTANCE_M = 0.2
 
 
 @dataclass(frozen=True)
 class Poke:
-    """One poke. Angles in rad, lengths in m, world frame."""
+    """One poke: a guarded move of the gripper, defined in gripper terms only.
+
+    The gripper tilts by ``tilt_rad`` from vertical toward ``azimuth_rad`` and moves along its
+    own approach axis (gripper +z), which is aimed at the point of the environment under
+    ``target_xy_m``; it starts ``POKE_START_DISTANCE_M`` back from that point and stops when
+    the grasp force reaches ``force_threshold_n`` or after ``travel_limit_m`` past it. Where
+    the held object touches, and after how much travel, depends on the object's true pose in
+    hand: that is what a poke measures. Angles in rad, lengths in m, world frame.
+    """
 
     tilt_rad: float
     azimuth_rad: float
@@ -54,6 +68,24 @@ class Poke:
         return np.array(
             [s * np.cos(self.azimuth_rad), s * np.sin(self.azimuth_rad), -np.cos(self.tilt_rad)]
         )
+
+    def world_R_gripper(self) -> np.ndarray:
+        """(3, 3) the gripper's orientation during the poke: home, tilted toward the azimuth."""
+        axis = np.cross([0.0, 0.0, -1.0], self.direction_world)
+        norm = np.linalg.norm(axis)
+        axis = axis / norm if norm > 1e-12 else np.array([1.0, 0.0, 0.0])
+        return Rotation.from_rotvec(axis * self.tilt_rad).as_matrix() @ WORLD_R_GRIPPER_HOME
+
+    def start_pose(self, target_world_m) -> np.ndarray:
+        """(4, 4) world_T_gripper where the poke starts, given the (3,) target point on the
+        environment surface: the approach axis through the target, ``POKE_START_DISTANCE_M``
+        back from it. A pure function of the poke, so a policy can predict it."""
+        start = np.eye(4)
+        start[:3, :3] = self.world_R_gripper()
+        start[:3, 3] = (
+            np.asarray(target_world_m, float) - self.direction_world * POKE_START_DISTANCE_M
+        )
+        return start
 
     @classmethod
     def from_action(
@@ -92,6 +124,6 @@ class Poke:
 #: and onto the step's top from the side, leaning toward +y.
 PAPER_POKES: tuple[Poke, ...] = (
     Poke(tilt_rad=float(np.deg2rad(20.0)), azimuth_rad=float(np.pi), target_xy_m=(-0.015, 0.0)),
-    Poke(tilt_rad=float(np.deg2rad(25.0)), azimuth_rad=0.0, target_xy_m=(0.008, -0.012)),
+    Poke(tilt_rad=float(np.deg2rad(25.0)), azimuth_rad=0.0, target_xy_m=(0.025, -0.012)),
     Poke(tilt_rad=float(np.deg2rad(20.0)), azimuth_rad=float(np.pi / 2), target_xy_m=(0.02, 0.01)),
 )

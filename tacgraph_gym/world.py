@@ -22,7 +22,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import shapely
 from scipy.ndimage import binary_dilation, binary_erosion
-from scipy.spatial.transform import Rotation
 
 from estimation.se3 import (
     check_finite,
@@ -41,7 +40,12 @@ from tacgraph_gym.environment import (
 )
 from tacgraph_gym.grasp import Grasp, GraspSampler, GripperConfig
 from tacgraph_gym.objects import load_object
-from tacgraph_gym.pokes import PAPER_POKES, Poke
+from tacgraph_gym.pokes import (
+    PAPER_POKES,
+    POKE_START_DISTANCE_M,
+    WORLD_R_GRIPPER_HOME,
+    Poke,
+)
 from tacgraph_gym.sim import BulletSim
 from tacgraph_gym.tactile import GelPadConfig, PadReading, PadRenderer
 
@@ -61,8 +65,6 @@ __all__ = [
     "WorldConfig",
 ]
 
-#: World rotation of the gripper at home: approach axis (gripper +z) down, closing axis +y.
-WORLD_R_GRIPPER_HOME = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 
 #: The paper's figure colours (RGB, 0-255) for :meth:`TactileWorld.render_scene` with an
 #: estimate: predicted pose yellow-olive, true pose green, predicted contact purple, true
@@ -311,10 +313,13 @@ class TactileWorld:
     def poke(self, poke: Poke) -> Frame:
         """Performs one guarded poke and returns the frame at its deepest point.
 
-        The gripper tilts, moves its object's leading point toward ``poke.target_xy_m`` on
-        the environment, stops when the grasp force reaches the threshold (or after the
-        travel limit), waits for the object to settle, observes, retracts, and lets the
-        object return to rest.
+        The gripper starts at ``poke.start_pose`` (its approach axis through the target,
+        well back from it), moves along its approach axis until the grasp force reaches the
+        threshold (or the travel limit), waits for the object to settle, observes, backs off
+        out of contact and lets the object return to rest. The free-space part of the
+        approach is done in one move to just short of the first contact (found by casting
+        the object's and the environment's vertices at each other along the approach); that
+        is what a slow approach through free space would reach, in a fraction of the steps.
         """
         self._check_episode()
         if not isinstance(poke, Poke):
@@ -322,40 +327,57 @@ class TactileWorld:
                 f"poke must be a Poke (see Poke.from_action), got {type(poke).__name__}"
             )
         motion = self.config.motion
-        rest = self._episode.grasp.gripper_T_object_rest
         direction = poke.direction_world
-        tilt = Rotation.from_rotvec(_rotation_axis(direction) * poke.tilt_rad).as_matrix()
-        world_T_gripper = make_pose(tilt @ WORLD_R_GRIPPER_HOME)
-        points = self._object_points_world(world_T_gripper, rest)
-        lead = points[np.argmax(points @ direction)]
-        target = self._surface_point(poke.target_xy_m)
-        start = target - lead - direction * motion.poke_standoff_m
-        world_T_gripper[:3, 3] = start
+        world_T_gripper = poke.start_pose(self._surface_point(poke.target_xy_m))
         self._teleport(world_T_gripper)
-        # Back off along the approach if the start already touches (aim behind a wall).
-        for _ in range(20):
-            if self._sim.closest_distance("object", "environment", 0.01) > 0.002:
-                break
-            world_T_gripper[:3, 3] -= direction * 0.005
+        if self._sim.closest_distance("object", "environment", 0.01) < 0.002:
+            raise RuntimeError("the poke's start pose touches the environment")
+        travel_max = POKE_START_DISTANCE_M + poke.travel_limit_m
+        free = self._free_travel_m(direction)
+        skip = max(0.0, min(free, travel_max) - motion.poke_standoff_m)
+        start_m = world_T_gripper[:3, 3].copy()
+        while True:
+            # Vertex rays can miss an edge-on-edge first contact: check the skip, and back off
+            # until the object is clear by a millimetre.
+            world_T_gripper[:3, 3] = start_m + direction * skip
             self._teleport(world_T_gripper)
-        else:
-            raise RuntimeError("could not find a collision-free start for the poke")
-        start = world_T_gripper[:3, 3].copy()
-
-        travel_max = motion.poke_standoff_m + poke.travel_limit_m
-        travel = self._guarded_move(
+            clear = self._sim.closest_distance("object", "environment", 0.002) > 0.001
+            if clear or skip == 0.0:
+                break
+            skip = max(0.0, skip - 0.002)
+        guarded = self._guarded_move(
             direction,
-            travel_max,
+            travel_max - skip,
             stop=lambda s: np.linalg.norm(s.grasp_wrench[:3]) >= poke.force_threshold_n,
             obstacle="environment",
             force_scale_n=poke.force_threshold_n,
         )
         self._settle()
-        frame = self._observe(poke=poke, travel_m=travel, vision=None)
-        self._move_to(start, motion.fast_speed_m_s)
+        frame = self._observe(poke=poke, travel_m=skip + guarded, vision=None)
+        self._move_to(world_T_gripper[:3, 3], motion.fast_speed_m_s)
         self._settle(until_rest=True)
         self._teleport(self._home_T)
         return frame
+
+    def _free_travel_m(self, direction: np.ndarray) -> float:
+        """How far the object can move along ``direction`` before it meets the environment
+        (m, inf if never): vertex rays both ways between the two meshes."""
+        env = self.environment.mesh
+        world_T_object = self._sim.pose("object")
+        object_points = transform_points(world_T_object, self._vertices)
+        hits, rays, _ = env.ray.intersects_location(
+            object_points, np.broadcast_to(direction, object_points.shape), multiple_hits=False
+        )
+        distances = [((hits - object_points[rays]) @ direction).min()] if len(hits) else []
+        object_T_world = invert_pose(world_T_object)
+        env_points = transform_points(object_T_world, np.asarray(env.vertices))
+        back = np.broadcast_to(-object_T_world[:3, :3] @ direction, env_points.shape)
+        hits, rays, _ = self.object.mesh.ray.intersects_location(
+            env_points, back, multiple_hits=False
+        )
+        if len(hits):
+            distances.append(((env_points[rays] - hits) @ (-back[0])).min())
+        return float(min(distances)) if distances else float("inf")
 
     def insert(self, gripper_T_object_rest) -> InsertionResult:
         """Open-loop insertion from a rest-pose estimate (the paper's protocol); ends the episode.
@@ -798,13 +820,6 @@ def _draw_disc(rgb: np.ndarray, center_px, radius_px: float, colour) -> None:
     distance = np.hypot(cols + 0.5 - center_px[0], rows + 0.5 - center_px[1])
     rgb[distance <= radius_px + 1.0] = (20, 20, 20)
     rgb[distance <= radius_px] = colour
-
-
-def _rotation_axis(direction: np.ndarray) -> np.ndarray:
-    """Unit axis that rotates world -z toward ``direction`` (x for a vertical direction)."""
-    axis = np.cross([0.0, 0.0, -1.0], direction)
-    norm = np.linalg.norm(axis)
-    return axis / norm if norm > 1e-12 else np.array([1.0, 0.0, 0.0])
 
 
 def _inside_hole(points_world: np.ndarray, hole) -> bool:
