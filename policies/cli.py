@@ -64,6 +64,27 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from policies.train import TrainConfig, train
+
+    config = TrainConfig(
+        algo=args.algo,
+        timesteps=args.timesteps,
+        n_envs=args.n_envs,
+        out=args.out,
+        seed=args.seed,
+        objects=args.object,
+        particles=args.particles,
+        checkpoint_every=args.checkpoint_every,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        n_steps=args.n_steps,
+    )
+    train(config, resume=args.resume)
+    print(f"wrote {args.out}/model.zip, checkpoints/, tb/ (tensorboard --logdir {args.out}/tb)")
+    return 0
+
+
 def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
@@ -139,6 +160,24 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", default=None, help="write every episode and step here")
     evaluate.add_argument("--markdown", default=None, help="write the tables here")
     evaluate.set_defaults(func=_evaluate)
+    train = commands.add_parser(
+        "train", help="train a Stable-Baselines3 policy on TacGraph/PegInsertion (resumable)"
+    )
+    train.add_argument("--algo", default="ppo", help="ppo, a2c, sac, td3, ddpg or dqn")
+    train.add_argument("--timesteps", type=int, default=20_000, help="total env steps")
+    train.add_argument("--n-envs", type=int, default=2, help="parallel envs (processes)")
+    train.add_argument("--out", default="runs/ppo", help="output folder")
+    train.add_argument("--seed", type=int, default=0, help="seed of envs and algorithm")
+    train.add_argument("--object", default="wrench", help="object name or mesh path")
+    train.add_argument("--particles", type=int, default=4, help="TacGraph particles in the env")
+    train.add_argument("--checkpoint-every", type=int, default=1_000, help="steps per checkpoint")
+    train.add_argument("--eval-every", type=int, default=1_000, help="steps per evaluation")
+    train.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    train.add_argument("--n-steps", type=int, default=None, help="on-policy rollout length")
+    train.add_argument(
+        "--resume", action="store_true", help="continue from the newest checkpoint in --out"
+    )
+    train.set_defaults(func=_train)
     return parser
 
 
