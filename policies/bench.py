@@ -2,7 +2,9 @@
 
 Rows (this grows with later issues): a grasp (``TactileWorld.reset``, which includes
 rendering the t = 0 pads), a poke (``TactileWorld.poke``: approach, settle, observe,
-retract), and rendering both pads alone.
+retract), and rendering both pads alone; the estimator's update by K and T; the time the
+``info-gain`` policy takes to choose a poke (TacGraph, K = 16); and a whole episode
+(grasp, pokes, estimation, insertion: ``scripted``, TacGraph, K = 16).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import json
 import os
 import platform
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +25,16 @@ from tacgraph_gym.objects import OBJECT_NAMES
 from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
 
 #: The issues' targets, ms.
-TARGETS_MS = {"reset_ms": 200.0, "poke_ms": 100.0, "pads_ms": 20.0, "update_ms_k16": 20.0}
+TARGETS_MS = {
+    "reset_ms": 200.0,
+    "poke_ms": 100.0,
+    "pads_ms": 20.0,
+    "update_ms_k16": 20.0,
+    "choose_ms_k16": 30.0,
+}
+#: Particles of the policy and episode rows, and at most this many episodes per object.
+POLICY_PARTICLES = 16
+POLICY_EPISODES = 3
 #: Particle counts and step windows (updates T-2..T+2) of the estimator rows.
 ESTIMATOR_PARTICLES = (1, 4, 16, 64)
 ESTIMATOR_STEPS = (3, 10, 30)
@@ -133,6 +145,98 @@ def bench_estimator(
     return rows
 
 
+def _episode_inputs(name: str, seed: int):
+    """A fresh world, TacGraph with K = 16, the oracle source and its generator."""
+    from estimation.interface import Scene
+    from estimation.registry import make_estimator
+    from estimation.tacgraph import TacGraphConfig
+    from tacgraph_gym.tactile_source import OracleTactileSource
+
+    world = TactileWorld(WorldConfig(object=name))
+    scene = Scene(world.object.mesh, world.environment.mesh)
+    estimator = make_estimator("tacgraph", config=TacGraphConfig(particles=POLICY_PARTICLES))
+    return world, scene, estimator, OracleTactileSource(), np.random.default_rng(seed)
+
+
+def bench_policy(name: str, episodes: int) -> dict:
+    """The ``info-gain`` policy's time to choose a poke (``next_poke``, the last decision,
+    to insert, included), median over every decision of ``episodes`` episodes."""
+    from policies.info_gain import InfoGainPolicy
+
+    choose_s, particles, pokes = [], [], []
+    for seed in range(episodes):
+        world, scene, estimator, source, rng = _episode_inputs(name, seed)
+        with world:
+            policy = InfoGainPolicy()
+            policy.reset(scene, rng)
+            estimate = estimator.reset(scene, source.observe(world.reset(seed=seed), rng), rng)
+            done = 0
+            while True:
+                particles.append(len(policy.scored_particles(estimate)[1]))
+                start = time.perf_counter()
+                poke = policy.next_poke(estimate, done)
+                choose_s.append(time.perf_counter() - start)
+                if poke is None:
+                    break
+                estimate = estimator.update(source.observe(world.poke(poke), rng))
+                done += 1
+            pokes.append(done)
+    return {
+        "object": name,
+        "policy": InfoGainPolicy.name,
+        "particles": POLICY_PARTICLES,
+        "candidates": len(policy.config.candidates),
+        "decisions": len(choose_s),
+        "scored_particles_mean": float(np.mean(particles)),
+        "choose_ms_median": 1e3 * float(np.median(choose_s)),
+        "choose_ms_max": 1e3 * float(np.max(choose_s)),
+        "pokes_mean": float(np.mean(pokes)),
+    }
+
+
+class _Stopwatch:
+    """Wall time per named part of a run, summed over each part's calls, s."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def part(self, name: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+
+def bench_episode(name: str, episodes: int) -> dict:
+    """One whole ``scripted`` episode, TacGraph with K = 16, by part (grasp; pokes;
+    estimation, with the tactile source; insertion), median over ``episodes`` grasps (the
+    world's construction left out)."""
+    runs = []
+    for seed in range(episodes):
+        world, scene, estimator, source, rng = _episode_inputs(name, seed)
+        watch = _Stopwatch()
+        with world:
+            with watch.part("grasp"):
+                frame = world.reset(seed=seed)
+            with watch.part("estimation"):
+                estimate = estimator.reset(scene, source.observe(frame, rng), rng)
+            for poke in PAPER_POKES:
+                with watch.part("pokes"):
+                    frame = world.poke(poke)
+                with watch.part("estimation"):
+                    estimate = estimator.update(source.observe(frame, rng))
+            with watch.part("insertion"):
+                world.insert(estimate.gripper_T_object_rest)
+        runs.append(watch.seconds)
+    row = {"object": name, "policy": "scripted", "particles": POLICY_PARTICLES}
+    for part in ("grasp", "pokes", "estimation", "insertion"):
+        row[f"{part}_ms"] = 1e3 * float(np.median([run[part] for run in runs]))
+    row["episode_ms"] = 1e3 * float(np.median([sum(run.values()) for run in runs]))
+    return row
+
+
 def run_benchmark(
     objects: list[str],
     repeats: int = 10,
@@ -155,6 +259,11 @@ def run_benchmark(
     estimator_rows = []
     for name in estimators or []:
         estimator_rows += bench_estimator(name, particles=particles)
+    policy_rows, episode_rows = [], []
+    if "tacgraph" in (estimators or []):
+        episodes = min(repeats, POLICY_EPISODES)
+        policy_rows = [bench_policy(name, episodes) for name in names]
+        episode_rows = [bench_episode(name, episodes) for name in names]
     result = {
         "machine": machine_description(),
         "date": datetime.date.today().isoformat(),
@@ -164,6 +273,8 @@ def run_benchmark(
         "rows": rows,
         "median_over_objects": overall,
         "estimator": estimator_rows,
+        "policy": policy_rows,
+        "episode": episode_rows,
     }
     print(f"{'object':<20}{'grasp ms':>10}{'poke ms':>10}{'poke p90':>10}{'pads ms':>10}")
     for row in rows:
@@ -183,11 +294,35 @@ def run_benchmark(
                 f"{row['update_ms_median']:>11.1f}{row['update_ms_p95']:>9.1f}"
                 f"{row['init_ms_median']:>9.0f}"
             )
+    if policy_rows:
+        print(
+            f"\n{'info-gain choose':<20}{'K':>4}{'cands':>7}{'scored K':>10}{'decisions':>11}"
+            f"{'median ms':>11}{'max ms':>9}{'pokes':>7}"
+        )
+        for row in policy_rows:
+            print(
+                f"{row['object']:<20}{row['particles']:>4}{row['candidates']:>7}"
+                f"{row['scored_particles_mean']:>10.1f}{row['decisions']:>11}"
+                f"{row['choose_ms_median']:>11.1f}{row['choose_ms_max']:>9.1f}"
+                f"{row['pokes_mean']:>7.1f}"
+            )
+    if episode_rows:
+        print(
+            f"\n{'scripted episode':<20}{'K':>4}{'grasp ms':>10}{'pokes ms':>10}"
+            f"{'estim. ms':>11}{'insert ms':>11}{'total ms':>10}"
+        )
+        for row in episode_rows:
+            print(
+                f"{row['object']:<20}{row['particles']:>4}{row['grasp_ms']:>10.1f}"
+                f"{row['pokes_ms']:>10.1f}{row['estimation_ms']:>11.1f}"
+                f"{row['insertion_ms']:>11.1f}{row['episode_ms']:>10.1f}"
+            )
     targets = TARGETS_MS
     print(
         f"targets: grasp <= {targets['reset_ms']:.0f} ms, poke <= {targets['poke_ms']:.0f} ms, "
         f"pads <= {targets['pads_ms']:.0f} ms, TacGraph update at K = 16 <= "
-        f"{targets['update_ms_k16']:.0f} ms"
+        f"{targets['update_ms_k16']:.0f} ms, info-gain choice at K = 16 <= "
+        f"{targets['choose_ms_k16']:.0f} ms"
     )
     print(f"machine: {result['machine']}; one core: {one_core}; {result['date']}")
     if json_path:

@@ -2,10 +2,12 @@
 
 One episode (paper, section VI, "Pose and Contact Estimation" and "Peg Insertion"): a random
 grasp; the estimator reset with the t = 0 observation (before poking); the policy's pokes (the
-paper's three fixed angled pokes for ``scripted``), the estimator updated once during each; then
-the open-loop insertion ``world.insert(estimate.gripper_T_object_rest)`` from the final
-rest-pose estimate. Each step is scored against the simulator's ground truth: ADD over 1000
-object surface points, the contact point's and the contact force's euclidean errors.
+paper's three fixed angled pokes for ``scripted``, three uniformly random ones for ``random``,
+the most disputed candidates until the particles agree for ``info-gain``, see
+``policies/info_gain.py``), the estimator updated once during each; then the open-loop
+insertion ``world.insert(estimate.gripper_T_object_rest)`` from the final rest-pose estimate.
+Each step is scored against the simulator's ground truth: ADD over 1000 object surface points,
+the contact point's and the contact force's euclidean errors.
 
 Runs cover objects × regimes × estimators × policies × episodes, for one tactile source::
 
@@ -17,10 +19,11 @@ Repeatability: episode i of every (object, regime) grasps with seed ``seed + i``
 estimator and policy sees the same grasps. The tactile source's noise comes from its own
 generator keyed by (episode seed, object, regime, tactile source, policy), not by the estimator:
 the paper ran every method on the same logged data, and so does this. The estimator's
-generator is keyed by (episode seed, object, estimator, regime, tactile source, policy). Neither
-depends on the order of the runs or on the worker, so ``workers=W`` gives what ``workers=1``
-gives, bit for bit (the timing fields aside); each episode also runs in a world of its own, so
-none depends on the one run before it.
+generator is keyed by (episode seed, object, estimator, regime, tactile source, policy), the
+policy's by (episode seed, object, regime, tactile source, policy). None depends on the order
+of the runs or on the worker, so ``workers=W`` gives what ``workers=1`` gives, bit for bit (the
+timing fields aside); each episode also runs in a world of its own, so none depends on the one
+run before it.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -51,7 +55,9 @@ from estimation.metrics import (
     symmetry_group,
 )
 from estimation.registry import ESTIMATORS
+from policies.info_gain import InfoGainPolicy
 from tacgraph_gym.objects import INSERTION_OBJECTS, OBJECT_NAMES
+from tacgraph_gym.pokes import POKE_ACTION_DIM
 from tacgraph_gym.tactile_source import (
     TACTILE_SOURCES,
     OracleNoiseConfig,
@@ -66,9 +72,13 @@ __all__ = [
     "EpisodeResult",
     "EvaluationConfig",
     "EvaluationResult",
+    "InfoGainPolicy",
+    "Policy",
+    "RandomPolicy",
     "ScriptedPolicy",
     "StepResult",
     "episode_rngs",
+    "policy_rng",
     "run_evaluation",
 ]
 
@@ -89,10 +99,26 @@ _REGIME_TITLES = {"tactile": "Tactile", "vision+tactile": "Vision + Tactile"}
 
 
 # ----------------------------------------------------------------------------- policies
+class Policy(Protocol):
+    """What the evaluation asks of a policy: a fresh one is built per episode, reset with
+    the known meshes and a generator of its own, then asked for each poke in turn."""
+
+    name: str
+
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Starts an episode (the meshes; the only randomness the policy may draw from)."""
+
+    def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
+        """The next poke given the latest estimate, or None to insert now."""
+
+
 class ScriptedPolicy:
     """The paper's protocol: its three fixed angled pokes (``PAPER_POKES``), then insert."""
 
     name = "scripted"
+
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Nothing to prepare: the pokes are fixed."""
 
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
         """The next poke, or None to insert now.
@@ -104,8 +130,44 @@ class ScriptedPolicy:
         return PAPER_POKES[pokes_done] if pokes_done < len(PAPER_POKES) else None
 
 
-#: Policies by name; each builds a fresh policy per episode (later issues add more).
-POLICIES: dict[str, Callable[[], ScriptedPolicy]] = {"scripted": ScriptedPolicy}
+class RandomPolicy:
+    """A baseline: ``pokes`` uniformly random pokes (``Poke.from_action`` of an action drawn
+    uniformly from [-1, 1]^4, over the built-in environment's poke region), then insert.
+
+    Args:
+        pokes: Pokes per episode (the paper's three by default).
+    """
+
+    name = "random"
+
+    def __init__(self, pokes: int = len(PAPER_POKES)):
+        self.pokes = pokes
+        self._rng: np.random.Generator | None = None
+
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Keeps ``rng``: every poke is drawn from it, so a seeded generator repeats them."""
+        self._rng = rng
+
+    def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
+        """A fresh random poke, or None once ``pokes`` have been made.
+
+        Args:
+            estimate: The estimator's latest output (unused).
+            pokes_done: How many pokes this episode has made so far.
+        """
+        if self._rng is None:
+            raise RuntimeError("RandomPolicy: next_poke() before reset(); call reset() first")
+        if pokes_done >= self.pokes:
+            return None
+        return Poke.from_action(self._rng.uniform(-1.0, 1.0, POKE_ACTION_DIM))
+
+
+#: Policies by name; each builds a fresh policy per episode.
+POLICIES: dict[str, Callable[[], Policy]] = {
+    "scripted": ScriptedPolicy,
+    "random": RandomPolicy,
+    "info-gain": InfoGainPolicy,
+}
 
 
 # ----------------------------------------------------------------------------- config
@@ -236,14 +298,23 @@ def episode_rngs(
     Keys are ``zlib.crc32`` of the "|"-joined names, so they are stable across processes and
     Python versions (``hash()`` of a string is not).
     """
-
-    def rng(*names: str) -> np.random.Generator:
-        key = zlib.crc32("|".join(names).encode("utf-8"))
-        return np.random.default_rng([episode_seed, key])
-
-    return rng(object_name, regime, tactile, policy), rng(
-        object_name, estimator, regime, tactile, policy
+    return _keyed_rng(episode_seed, object_name, regime, tactile, policy), _keyed_rng(
+        episode_seed, object_name, estimator, regime, tactile, policy
     )
+
+
+def policy_rng(
+    episode_seed: int, object_name: str, regime: str, tactile: str, policy: str
+) -> np.random.Generator:
+    """The policy's generator of one episode: keyed like the tactile source's, not by the
+    estimator, so a random policy makes the same pokes for every estimator (under a tag of
+    its own, so its draws are not the sensor's)."""
+    return _keyed_rng(episode_seed, "policy", object_name, regime, tactile, policy)
+
+
+def _keyed_rng(episode_seed: int, *names: str) -> np.random.Generator:
+    key = zlib.crc32("|".join(names).encode("utf-8"))
+    return np.random.default_rng([episode_seed, key])
 
 
 # ----------------------------------------------------------------------------- results
@@ -325,14 +396,36 @@ class EvaluationResult:
     wall_s: float
 
     def to_json(self) -> dict:
-        """``{"config": ..., "episodes": [...]}``, ready for ``json.dump``."""
+        """``{"config": ..., "summary": [...], "episodes": [...]}``, ready for ``json.dump``."""
         config = _jsonable(dataclasses.asdict(self.config))
         for replaced in ("object", "vision"):  # set per object and regime, not by the template
             del config["world"][replaced]
         return {
             "config": config,
+            "summary": self.summary(),
             "episodes": [episode.to_json() for episode in self.episodes],
         }
+
+    def summary(self) -> list[dict]:
+        """Per object, regime, estimator and policy (the episodes' order): the episode count,
+        the mean final ADD (mm), the insertions that succeeded and the mean number of pokes."""
+        groups: dict[tuple[str, str, str, str], list[EpisodeResult]] = {}
+        for episode in self.episodes:
+            key = (episode.object, episode.regime, episode.estimator, episode.policy)
+            groups.setdefault(key, []).append(episode)
+        return [
+            {
+                "object": key[0],
+                "regime": key[1],
+                "estimator": key[2],
+                "policy": key[3],
+                "episodes": len(episodes),
+                "final_add_mm_mean": float(np.mean([e.final_add_mm for e in episodes])),
+                "inserted": sum(e.inserted for e in episodes),
+                "pokes_mean": float(np.mean([len(e.pokes) for e in episodes])),
+            }
+            for key, episodes in groups.items()
+        ]
 
     def markdown(self) -> str:
         """The paper's Tables I–IV and the t = 0 vs final ADD table, as Markdown."""
@@ -394,6 +487,7 @@ def _run_episode(
     with TactileWorld(config.world_config(task.object_spec, task.regime)) as world:
         mesh = world.object.mesh
         scene = Scene(object_mesh=mesh, environment_mesh=world.environment.mesh)
+        policy.reset(scene, policy_rng(task.seed, label, task.regime, config.tactile, task.policy))
         object_points = surface_points(mesh, ADD_POINTS)
         symmetries = symmetry_group(mesh)
 
@@ -733,9 +827,17 @@ class _Tables:
                 reference = f"{paper[0]} / {paper[1]}" if paper else "—"
                 cells.append(f"{k} / {len(episodes)} [{reference}]")
             lines.append(["Overall" if label is None else label, *cells])
+        pokes = []
+        for row in self.rows:
+            episodes = [episode for episode in self._select(row) if episode.object in labels]
+            counts = [len(episode.pokes) for episode in episodes]
+            reference = len(PAPER_POKES) if row.policy == "scripted" else "—"
+            pokes.append(f"{_mean_std(counts)} [{reference}]")
+        lines.append(["Pokes per episode", *pokes])
         note = (
             "Open loop from the final rest-pose estimate. The paper inserted in the tactile "
-            "regime only; its Overall is over its four objects."
+            "regime only; its Overall is over its four objects. Pokes per episode: mean (std) "
+            "over the same episodes (the paper made three)."
         )
         return _section(title, header, lines, note=note)
 

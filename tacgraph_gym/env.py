@@ -566,7 +566,7 @@ class PegInsertionDiscreteEnv(PegInsertionEnv):
     | action | poke | tilt (deg) | azimuth (deg) | target x, y (mm) |
     |---|---|---|---|---|
     | 0 | ``paper_plate_front_of_wall`` | 20 | 180 | −15, 0 |
-    | 1 | ``paper_step_top_edge`` | 25 | 0 | 8, −12 |
+    | 1 | ``paper_step_top_edge`` | 25 | 0 | 25, −12 |
     | 2 | ``paper_step_top_side`` | 20 | 90 | 20, 10 |
     | 3 | ``plate_vertical`` | 0 | 0 | −20, 0 |
     | 4 | ``step_top_vertical`` | 0 | 0 | 20, 0 |

@@ -4,13 +4,20 @@ A poke tilts the gripper away from vertical by ``tilt_rad`` toward the azimuth
 ``azimuth_rad`` (world xy-plane, from +x toward +y) and moves it along its own approach axis
 (gripper +z) so that the object's leading point heads for ``target_xy_m`` on the environment.
 It stops when the grasp force reaches ``force_threshold_n`` or after ``travel_limit_m``.
+
+:func:`free_travel` predicts, from the meshes alone, how far a held object moves along a
+poke before it first touches the environment, and where: :meth:`TactileWorld.poke` uses it
+to skip the free-space part of the approach, and the ``info-gain`` policy to predict what a
+poke would feel for each rest-pose hypothesis.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from estimation.se3 import check_finite
@@ -127,3 +134,209 @@ PAPER_POKES: tuple[Poke, ...] = (
     Poke(tilt_rad=float(np.deg2rad(25.0)), azimuth_rad=0.0, target_xy_m=(0.025, -0.012)),
     Poke(tilt_rad=float(np.deg2rad(20.0)), azimuth_rad=float(np.pi / 2), target_xy_m=(0.02, 0.01)),
 )
+
+
+class FreeTravel(NamedTuple):
+    """Where rigid moves of the object first meet the environment (see :func:`free_travel`).
+
+    Attributes:
+        travel_m: (P,) m, how far each pose can move along its direction before it touches;
+            inf where it never does.
+        contact_point_world: (P, 3) m, world frame, the first-touch point; NaN where none.
+        contact_normal_world: (P, 3) unit, world frame, the contact normal at the touch,
+            pointing out of the environment (the direction of the force on the object): the
+            environment's face normal where an object vertex lands on it, minus the object's
+            where an environment point does; NaN where none.
+    """
+
+    travel_m: np.ndarray
+    contact_point_world: np.ndarray
+    contact_normal_world: np.ndarray
+
+
+def free_travel(
+    object_mesh: trimesh.Trimesh,
+    world_T_object: np.ndarray,
+    environment_mesh: trimesh.Trimesh,
+    direction_world: np.ndarray,
+    tie_m: float = 1e-4,
+    environment_points: np.ndarray | None = None,
+    cull: bool = False,
+) -> FreeTravel:
+    """How far the object can translate along a direction before it meets the environment.
+
+    Vertex rays both ways between the two meshes: each object vertex cast along the
+    direction onto the environment, and each environment vertex cast back onto the object,
+    so a corner touching a face is found either way (an edge crossing an edge is not, unless
+    ``environment_points`` samples the edge: :meth:`TactileWorld.poke` backs off instead).
+    The touch is the mean of the hits within ``tie_m`` of the first, weighted down linearly
+    to 0 at ``tie_m`` (a face landing flat touches at many vertices at once, and a grasp that
+    gives under the poke's force brings nearby ones into contact too), and its normal the
+    same mean of their surface normals: the environment's face normal for an object vertex,
+    minus the object's face normal for an environment point.
+
+    Batched: P poses of one object, each with its own direction, in two ray casts.
+
+    Args:
+        object_mesh: The object, object frame, m.
+        world_T_object: (4, 4) or (P, 4, 4) the object's pose(s).
+        environment_mesh: The environment, world frame, m.
+        direction_world: (3,) or (P, 3) unit direction(s) of motion, world frame.
+        tie_m: Hits within this much more travel than the first share the touch, m
+            (positive).
+        environment_points: (M, 3) m, world frame, the points of the environment cast back
+            onto the object (default: its vertices).
+        cull: Cast only the rays that can matter: the object vertices whose travel to the
+            environment's bounding box is within ``tie_m`` of the best travel found so
+            far, and the environment points whose ray meets the object's bounding sphere.
+            The same result up to rounding, in several times fewer rays for a long object;
+            off by default, so that one pose rounds as :meth:`TactileWorld.poke` always has.
+    """
+    world_T_object = np.asarray(world_T_object, float).reshape(-1, 4, 4)
+    count = len(world_T_object)
+    directions = np.array(np.broadcast_to(np.asarray(direction_world, float), (count, 3)))
+    rotations, translations = world_T_object[:, :3, :3], world_T_object[:, :3, 3]
+    if environment_points is None:
+        environment_points = np.asarray(environment_mesh.vertices)
+    environment_points = np.asarray(environment_points, float)
+
+    # Environment points back onto the object (object frame), against the motion.
+    object_R_world = np.ascontiguousarray(rotations.transpose(0, 2, 1))
+    object_t_world = -np.matmul(object_R_world, translations[:, :, None])[:, :, 0]
+    env_points = np.matmul(environment_points, rotations) + object_t_world[:, None]
+    back = -np.matmul(object_R_world, directions[:, :, None])[:, :, 0]
+    if cull:
+        pose, point = _rays_meeting_bounds(object_mesh, env_points, back)
+    else:
+        pose, point = np.divmod(np.arange(count * len(environment_points)), len(environment_points))
+    hits, index, faces = object_mesh.ray.intersects_location(
+        env_points[pose, point], back[pose], multiple_hits=False
+    )
+    pose, point = pose[index], point[index]
+    object_normals = np.asarray(object_mesh.face_normals)[faces]
+    backward = _Hits(
+        pose=pose,
+        distance_m=_along(env_points[pose, point] - hits, pose, -back),
+        point_world=environment_points[point],
+        normal_world=-np.matmul(rotations[pose], object_normals[:, :, None])[:, :, 0],
+    )
+
+    # Object vertices onto the environment (world frame).
+    vertices = np.asarray(object_mesh.vertices)
+    origins = np.matmul(vertices, rotations.transpose(0, 2, 1)) + translations[:, None]
+    env_normals = np.asarray(environment_mesh.face_normals)
+
+    def cast(pose: np.ndarray, vertex: np.ndarray) -> _Hits:
+        hits, index, faces = environment_mesh.ray.intersects_location(
+            origins[pose, vertex], directions[pose], multiple_hits=False
+        )
+        pose, vertex = pose[index], vertex[index]
+        along = _along(hits - origins[pose, vertex], pose, directions)
+        return _Hits(pose, along, hits, env_normals[faces])
+
+    if not cull:
+        forward = [cast(*np.divmod(np.arange(count * len(vertices)), len(vertices)))]
+    else:
+        # The likeliest first touches first; then only the vertices that can still beat them.
+        bound = _box_travel_m(origins, directions, environment_mesh.bounds)
+        first = min(_CULL_FIRST, len(vertices))
+        likeliest = np.argpartition(bound, first - 1, axis=1)[:, :first]
+        forward = [cast(np.repeat(np.arange(count), first), likeliest.ravel())]
+        best = np.full(count, np.inf)
+        for cast_hits in (backward, forward[0]):
+            np.minimum.at(best, cast_hits.pose, cast_hits.distance_m)
+        rest = bound <= best[:, None] + tie_m
+        rest[np.arange(count)[:, None], likeliest] = False
+        forward.append(cast(*np.nonzero(rest)))
+    return _first_touch(count, backward, *forward, tie_m=tie_m)
+
+
+def free_travel_m(
+    object_mesh: trimesh.Trimesh,
+    world_T_object: np.ndarray,
+    environment_mesh: trimesh.Trimesh,
+    direction_world: np.ndarray,
+) -> tuple[float, np.ndarray | None]:
+    """:func:`free_travel` for one pose: (travel in m, inf if never; the (3,) first-touch
+    point in m, world frame, or None)."""
+    result = free_travel(object_mesh, world_T_object, environment_mesh, direction_world)
+    travel = float(result.travel_m[0])
+    return travel, (result.contact_point_world[0] if np.isfinite(travel) else None)
+
+
+#: With ``cull``, the vertices per pose cast first (those nearest the environment's box).
+_CULL_FIRST = 4
+
+
+class _Hits(NamedTuple):
+    """Ray hits of one cast: the pose each belongs to, its travel, where, and the normal."""
+
+    pose: np.ndarray
+    distance_m: np.ndarray
+    point_world: np.ndarray
+    normal_world: np.ndarray
+
+
+def _along(vectors: np.ndarray, pose: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Each (H, 3) row's component along its pose's direction in ``directions`` (P, 3).
+
+    For one pose, one matrix-vector product: how ``TactileWorld.poke`` has always rounded it
+    (a BLAS product rounds differently from an elementwise sum, and its physics starts from
+    this travel).
+    """
+    if len(directions) == 1:
+        return vectors @ directions[0]
+    return np.einsum("ij,ij->i", vectors, directions[pose])
+
+
+def _box_travel_m(origins: np.ndarray, directions: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(P, N) m, how far each of the (P, N, 3) origins moves along its pose's (P, 3) direction
+    before it enters the box ``bounds`` (inf if never): a lower bound on its travel to
+    anything inside the box (a slab test, the box grown by a micrometre)."""
+    low, high = bounds[0] - 1e-6, bounds[1] + 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / directions[:, None, :]
+        to_low, to_high = (low - origins) * inverse, (high - origins) * inverse
+    # fmin and fmax skip the NaN of 0 * inf (a ray parallel to a slab, starting on it).
+    near = np.maximum(np.fmax.reduce(np.fmin(to_low, to_high), axis=2), 0.0)
+    far = np.fmin.reduce(np.fmax(to_low, to_high), axis=2)
+    return np.where(far >= near, near, np.inf)
+
+
+def _rays_meeting_bounds(
+    object_mesh: trimesh.Trimesh, points: np.ndarray, directions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(pose, point) indices of the rays from the (P, M, 3) points along their pose's (P, 3)
+    direction that meet the object's bounding sphere (the others cannot hit it)."""
+    low, high = object_mesh.bounds
+    center, radius = (low + high) / 2, np.linalg.norm(high - low) / 2 + 1e-6
+    to_center = center - points
+    ahead = np.einsum("pmi,pi->pm", to_center, directions)
+    squared = np.einsum("pmi,pmi->pm", to_center, to_center)
+    meets = (squared - ahead**2 <= radius**2) & ((ahead >= 0) | (squared <= radius**2))
+    return np.nonzero(meets)
+
+
+def _first_touch(count: int, *casts: _Hits, tie_m: float) -> FreeTravel:
+    """Per pose, the least travel over every cast's hits, and the touch: the mean of the hits
+    weighted by 1 - (their travel - the least) / tie_m, clipped at 0, so that the point moves
+    continuously with the pose when a face or an edge lands nearly flat."""
+    pose = np.concatenate([cast.pose for cast in casts])
+    distance = np.concatenate([cast.distance_m for cast in casts])
+    points = np.concatenate([cast.point_world for cast in casts])
+    normals = np.concatenate([cast.normal_world for cast in casts])
+    travel = np.full(count, np.inf)
+    np.minimum.at(travel, pose, distance)
+    weight = np.clip(1.0 - (distance - travel[pose]) / tie_m, 0.0, 1.0)
+
+    def weighted_sum(values: np.ndarray) -> np.ndarray:  # per pose; float even without hits
+        return np.bincount(pose, weight * values, count).astype(float)
+
+    total = weighted_sum(np.ones(len(pose)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        point = np.stack([weighted_sum(points[:, i]) for i in range(3)], 1) / total[:, None]
+        normal = np.stack([weighted_sum(normals[:, i]) for i in range(3)], 1)
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    none = total == 0
+    point[none], normal[none] = np.nan, np.nan
+    return FreeTravel(travel, point, normal)

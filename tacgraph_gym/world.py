@@ -45,6 +45,7 @@ from tacgraph_gym.pokes import (
     POKE_START_DISTANCE_M,
     WORLD_R_GRIPPER_HOME,
     Poke,
+    free_travel_m,
 )
 from tacgraph_gym.sim import BulletSim
 from tacgraph_gym.tactile import GelPadConfig, PadReading, PadRenderer
@@ -361,23 +362,11 @@ class TactileWorld:
 
     def _free_travel_m(self, direction: np.ndarray) -> float:
         """How far the object can move along ``direction`` before it meets the environment
-        (m, inf if never): vertex rays both ways between the two meshes."""
-        env = self.environment.mesh
-        world_T_object = self._sim.pose("object")
-        object_points = transform_points(world_T_object, self._vertices)
-        hits, rays, _ = env.ray.intersects_location(
-            object_points, np.broadcast_to(direction, object_points.shape), multiple_hits=False
+        (m, inf if never): see :func:`tacgraph_gym.pokes.free_travel_m`."""
+        travel_m, _ = free_travel_m(
+            self.object.mesh, self._sim.pose("object"), self.environment.mesh, direction
         )
-        distances = [((hits - object_points[rays]) @ direction).min()] if len(hits) else []
-        object_T_world = invert_pose(world_T_object)
-        env_points = transform_points(object_T_world, np.asarray(env.vertices))
-        back = np.broadcast_to(-object_T_world[:3, :3] @ direction, env_points.shape)
-        hits, rays, _ = self.object.mesh.ray.intersects_location(
-            env_points, back, multiple_hits=False
-        )
-        if len(hits):
-            distances.append(((env_points[rays] - hits) @ (-back[0])).min())
-        return float(min(distances)) if distances else float("inf")
+        return travel_m
 
     def insert(self, gripper_T_object_rest) -> InsertionResult:
         """Open-loop insertion from a rest-pose estimate (the paper's protocol); ends the episode.

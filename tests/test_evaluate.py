@@ -43,7 +43,7 @@ def _without_timing(value):
 
 def test_json_has_every_field_with_the_right_types(cli_run):
     result, _ = cli_run
-    assert set(result) == {"config", "episodes"}
+    assert set(result) == {"config", "summary", "episodes"}
     assert result["config"]["objects"] == ["wrench"] and result["config"]["episodes"] == 2
     assert [episode["seed"] for episode in result["episodes"]] == [4, 5]
     for episode in result["episodes"]:
@@ -136,6 +136,41 @@ def test_tables_aggregate_as_hand_computed(tmp_path):
     assert "2.50 (0.87) [3.72 (3.78)]" in markdown  # contact: overall, pooled over steps
     assert "0.50 (0.00) [0.61 (0.36)]" in markdown  # force
     assert "1 / 2 [7 / 10]" in markdown and "3 / 4 [23 / 40]" in markdown  # insertion
+    assert "| Pokes per episode | 1.00 (0.00) [3]" in markdown  # one poke each; the paper's 3
+    summary = EvaluationResult(config, episodes, 1.0).summary()
+    assert [(row["object"], row["inserted"], row["pokes_mean"]) for row in summary] == [
+        ("cylinder", 1, 1.0),
+        ("peg", 2, 1.0),
+    ]
+    assert summary[0]["final_add_mm_mean"] == pytest.approx(2.0)
+
+
+def test_active_and_random_policies_run_and_repeat_across_workers(tmp_path):
+    """``--policies info-gain,random`` on one object and one episode: rows in every table,
+    the pokes in the JSON, the same results from two workers."""
+    json_path = tmp_path / "eval.json"
+    argv = ["evaluate", "--objects", "rectangle", "--episodes", "1", "--seed", "2"]
+    assert main([*argv, "--policies", "info-gain,random", "--json", str(json_path)]) == 0
+    result = json.loads(json_path.read_text())
+    episodes = {episode["policy"]: episode for episode in result["episodes"]}
+    assert set(episodes) == {"info-gain", "random"}
+    assert len(episodes["random"]["pokes"]) == 3
+    assert 0 <= len(episodes["info-gain"]["pokes"]) <= 3
+    for episode in episodes.values():
+        assert len(episode["steps"]) == len(episode["pokes"]) + 1
+    assert {row["policy"]: row["pokes_mean"] for row in result["summary"]} == {
+        policy: float(len(episode["pokes"])) for policy, episode in episodes.items()
+    }
+    config = EvaluationConfig(
+        objects=("rectangle",), policies=("info-gain", "random"), episodes=1, seed=2, workers=2
+    )
+    parallel = run_evaluation(config, progress=False)
+    assert _without_timing(parallel.to_json()["episodes"]) == _without_timing(result["episodes"])
+    markdown = parallel.markdown()
+    for method in ("TacGraph · info-gain", "TacGraph · random"):
+        assert markdown.count(f"| {method} ") >= 4  # Tables I-III and ADD at t = 0 vs final
+        assert f"{method} (Tactile)" in markdown  # Table IV
+    assert "| Pokes per episode " in markdown
 
 
 def test_objects_expand_and_are_named():
