@@ -46,7 +46,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from estimation.interface import Estimate, Estimator, Scene
+from estimation.interface import Estimate, Estimator, Observation, Scene
 from estimation.metrics import (
     add_m,
     contact_error_m,
@@ -108,6 +108,9 @@ class Policy(Protocol):
     def reset(self, scene: Scene, rng: np.random.Generator) -> None:
         """Starts an episode (the meshes; the only randomness the policy may draw from)."""
 
+    def observe(self, observation: Observation) -> None:
+        """The latest tactile observation (only learned policies read it)."""
+
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
         """The next poke given the latest estimate, or None to insert now."""
 
@@ -119,6 +122,9 @@ class ScriptedPolicy:
 
     def reset(self, scene: Scene, rng: np.random.Generator) -> None:
         """Nothing to prepare: the pokes are fixed."""
+
+    def observe(self, observation: Observation) -> None:
+        """Unused: the pokes are fixed."""
 
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
         """The next poke, or None to insert now.
@@ -148,6 +154,9 @@ class RandomPolicy:
         """Keeps ``rng``: every poke is drawn from it, so a seeded generator repeats them."""
         self._rng = rng
 
+    def observe(self, observation: Observation) -> None:
+        """Unused: the pokes are random."""
+
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
         """A fresh random poke, or None once ``pokes`` have been made.
 
@@ -168,6 +177,22 @@ POLICIES: dict[str, Callable[[], Policy]] = {
     "random": RandomPolicy,
     "info-gain": InfoGainPolicy,
 }
+
+
+def make_policy(name: str) -> Policy:
+    """A policy by name: one of :data:`POLICIES`, or ``ALGO:PATH`` for a trained SB3 model
+    (e.g. ``ppo:policies/checkpoints/ppo_wrench.zip``, see :mod:`policies.learned`)."""
+    if name in POLICIES:
+        return POLICIES[name]()
+    if ":" in name:
+        from policies.learned import LearnedPolicy
+
+        algo, path = name.split(":", 1)
+        return LearnedPolicy(algo, path)
+    raise ValueError(
+        f"unknown policy {name!r}; choose from {', '.join(POLICIES)}, or ALGO:PATH for a "
+        "trained model (e.g. ppo:runs/ppo/model.zip)"
+    )
 
 
 # ----------------------------------------------------------------------------- config
@@ -215,7 +240,11 @@ class EvaluationConfig:
         _set(self, "objects", _unique("objects", objects, key=object_label))
         _set(self, "estimators", _choices("estimator", self.estimators, ESTIMATORS))
         _set(self, "regimes", _choices("regime", self.regimes, REGIMES))
-        _set(self, "policies", _choices("policy", self.policies, POLICIES))
+        policies = _as_tuple("policy", self.policies)
+        for name in policies:
+            if name not in POLICIES:
+                make_policy(name)  # a trained model: check now that it loads
+        _set(self, "policies", _unique("policy", policies))
         if self.tactile not in TACTILE_SOURCES:
             raise ValueError(
                 f"unknown tactile source {self.tactile!r}; "
@@ -483,7 +512,7 @@ def _run_episode(
     kwargs = {"config": config.oracle_noise} if config.tactile == "oracle" else {}
     source: TactileSource = make_tactile_source(config.tactile, **kwargs)
     estimator: Estimator = _import(estimator_specs[task.estimator])()
-    policy = POLICIES[task.policy]()
+    policy = make_policy(task.policy)
     with TactileWorld(config.world_config(task.object_spec, task.regime)) as world:
         mesh = world.object.mesh
         scene = Scene(object_mesh=mesh, environment_mesh=world.environment.mesh)
@@ -493,6 +522,7 @@ def _run_episode(
 
         frame = world.reset(seed=task.seed)
         observation = source.observe(frame, sensor_rng)
+        policy.observe(observation)
         estimate, update_ms = _timed(estimator.reset, scene, observation, estimator_rng)
         steps = [
             _score(object_points, symmetries, frame, observation.in_contact, estimate, update_ms)
@@ -502,6 +532,7 @@ def _run_episode(
             frame = world.poke(poke)
             pokes.append(poke)
             observation = source.observe(frame, sensor_rng)
+            policy.observe(observation)
             estimate, update_ms = _timed(estimator.update, observation)
             steps.append(
                 _score(

@@ -271,6 +271,9 @@ class InfoGainPolicy:
         rest, weights = self.scored_particles(estimate)
         return disagreement_m(self.predict(rest).features(), weights)
 
+    def observe(self, observation) -> None:
+        """Unused: the particles carry what the score needs."""
+
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
         """The most disputed candidate not yet made, or None to insert now.
 

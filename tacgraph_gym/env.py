@@ -472,11 +472,7 @@ class PegInsertionEnv(gym.Env):
 
     # ------------------------------------------------------------------------- observation
     def _make_observation_space(self) -> spaces.Dict:
-        bounds = _observation_bounds(self.config.max_pokes)
-        items: dict[str, spaces.Space] = {
-            key: spaces.Box(np.float32(low), np.float32(high), shape, np.float32)
-            for key, (shape, low, high) in bounds.items()
-        }
+        items = dict(float_observation_space(self.config.max_pokes).spaces)
         if self.config.tactile_images:
             height, width = self._world.config.pad.resolution_px
             stride = self.config.tactile_image_stride
@@ -602,6 +598,16 @@ class PegInsertionDiscreteEnv(PegInsertionEnv):
 
 
 # ----------------------------------------------------------------------------- pure helpers
+def float_observation_space(max_pokes: int) -> spaces.Dict:
+    """The observation space without the pad images (what a policy on the estimate sees)."""
+    return spaces.Dict(
+        {
+            key: spaces.Box(np.float32(low), np.float32(high), shape, np.float32)
+            for key, (shape, low, high) in _observation_bounds(max_pokes).items()
+        }
+    )
+
+
 def _observation_bounds(max_pokes: int) -> dict[str, tuple[tuple[int, ...], Any, Any]]:
     """key -> (shape, low, high) of the float observations (see the env docstring)."""
     wrench = np.repeat([FORCE_BOUND_N, TORQUE_BOUND_NM], 3)

@@ -24,6 +24,21 @@ def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
     assert main([*argv, "--timesteps", "24", "--resume"]) == 0
     assert latest_checkpoint(out)[1] == 24
 
+    # The checkpoint is an evaluation policy: --policies ppo:PATH.
+    from policies.evaluate import EvaluationConfig, run_evaluation
+
+    result = run_evaluation(
+        EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'model.zip'}",), episodes=1),
+        progress=False,
+    )
+    (episode,) = result.episodes
+    assert (
+        episode.policy == f"ppo:{out / 'model.zip'}"
+        and len(episode.steps) == len(episode.pokes) + 1
+    )
+    with pytest.raises(FileNotFoundError, match="tacgraph train"):
+        EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'missing.zip'}",))
+
     model = PPO.load(out / "model.zip")
     env = gym.make("TacGraph/PegInsertion-v0", object="wrench")
     observation, _ = env.reset(seed=0)

@@ -1,0 +1,76 @@
+"""A trained Stable-Baselines3 policy as an evaluation policy: ``--policies ppo:PATH``.
+
+The model sees what the env's agent saw (``tacgraph_gym.env.estimate_observation`` of the
+latest estimate and tactile observation) and its action is decoded as the env decodes it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from estimation.interface import Estimate, Observation, Scene
+from tacgraph_gym.pokes import POKE_ACTION_DIM, Poke
+
+
+class LearnedPolicy:
+    """Acts with a saved SB3 model trained on ``TacGraph/PegInsertion-v0``.
+
+    Args:
+        algo: The SB3 algorithm that saved the model (``ppo``, ``sac``, ...).
+        path: The model's ``.zip``.
+        max_pokes: Pokes before the insertion is forced (the env's default, 3).
+        force_threshold_n: The pokes' force threshold (the env's default).
+
+    Raises:
+        FileNotFoundError: If the file does not exist.
+        ValueError: If the algorithm is unknown or the model does not fit the env's spaces.
+    """
+
+    def __init__(self, algo: str, path, max_pokes: int = 3, force_threshold_n: float = 3.0):
+        from policies.train import ALGORITHMS, _import_sb3
+        from tacgraph_gym.env import float_observation_space
+
+        if algo not in ALGORITHMS or algo == "dqn":
+            raise ValueError(
+                f"--policies {algo}:PATH: algo must be one of ppo, a2c, sac, td3, ddpg"
+            )
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no trained model at {path} (make one with tacgraph train)")
+        self.name = f"{algo}:{path}"
+        self.max_pokes = max_pokes
+        self.force_threshold_n = force_threshold_n
+        self._model = getattr(_import_sb3(), algo.upper()).load(path, device="cpu")
+        self._space = float_observation_space(max_pokes)
+        if self._model.observation_space != self._space:
+            raise ValueError(
+                f"{path} was trained on a different observation space; retrain it with this "
+                "version's tacgraph train"
+            )
+        self._observation: Observation | None = None
+
+    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+        """Deterministic actions: nothing to draw."""
+        self._observation = None
+
+    def observe(self, observation: Observation) -> None:
+        """The latest tactile observation (the model reads the measured wrench and contact)."""
+        self._observation = observation
+
+    def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
+        from tacgraph_gym.env import estimate_observation
+
+        if self._observation is None:
+            raise RuntimeError(
+                f"{self.name}: next_poke() before observe(); the evaluation calls it"
+            )
+        if pokes_done >= self.max_pokes:
+            return None
+        observation = estimate_observation(estimate, self._observation, pokes_done, self._space)
+        action, _ = self._model.predict(observation, deterministic=True)
+        action = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
+        if action[POKE_ACTION_DIM] > 0:
+            return None
+        return Poke.from_action(action[:POKE_ACTION_DIM], force_threshold_n=self.force_threshold_n)
