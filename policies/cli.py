@@ -149,14 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="tactile and/or vision+tactile (default tactile)",
     )
     evaluate.add_argument("--tactile", default="oracle", help="tactile source: oracle (default)")
-    evaluate.add_argument("--policies", default="scripted", help="policies (default scripted)")
+    evaluate.add_argument(
+        "--policies",
+        default="scripted,info-gain",
+        help="scripted, random, info-gain, or ALGO:PATH of a trained model "
+        "(default scripted,info-gain)",
+    )
     evaluate.add_argument(
         "--episodes", type=int, default=10, help="grasps per object and regime (default 10)"
     )
     evaluate.add_argument(
         "--seed", type=int, default=0, help="episode i grasps with seed S + i (default 0)"
     )
-    evaluate.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    evaluate.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     evaluate.add_argument("--json", default=None, help="write every episode and step here")
     evaluate.add_argument("--markdown", default=None, help="write the tables here")
     evaluate.set_defaults(func=_evaluate)
