@@ -47,7 +47,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import functools
-import hashlib
 import os
 import sys
 import tempfile
@@ -63,6 +62,8 @@ import trimesh
 from scipy.spatial import ConvexHull
 from shapely import affinity
 from shapely.geometry import MultiPolygon, Polygon, box
+
+from estimation.sdf import mesh_hash
 
 OBJECT_NAMES = (
     "cylinder",
@@ -115,7 +116,7 @@ class ObjectModel:
     @functools.cached_property
     def mesh_hash(self) -> str:
         """A stable hex digest of the mesh's vertices and faces, for on-disk caches."""
-        return _mesh_hash(self.mesh)
+        return mesh_hash(self.mesh)
 
 
 def load_object(
@@ -295,7 +296,7 @@ def _cache_dir() -> Path:
 
 def _cached_vhacd_parts(mesh: trimesh.Trimesh) -> tuple[np.ndarray, ...]:
     """Convex parts of a concave mesh from V-HACD, read from or written to the disk cache."""
-    cache_path = _cache_dir() / f"{_mesh_hash(mesh)}.npz"
+    cache_path = _cache_dir() / f"{mesh_hash(mesh)}.npz"
     if cache_path.exists():
         try:
             with np.load(cache_path) as data:
@@ -486,13 +487,6 @@ def _positive(name: str, value: float) -> float:
     if not np.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name} must be a positive finite length in m, got {value}")
     return value
-
-
-def _mesh_hash(mesh: trimesh.Trimesh) -> str:
-    digest = hashlib.sha256()
-    digest.update(np.ascontiguousarray(mesh.vertices, dtype="<f8").tobytes())
-    digest.update(np.ascontiguousarray(mesh.faces, dtype="<i8").tobytes())
-    return digest.hexdigest()
 
 
 def freeze_parts(parts) -> tuple[np.ndarray, ...]:
