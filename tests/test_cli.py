@@ -48,3 +48,11 @@ def test_bad_object_is_a_clear_error_not_a_traceback(tmp_path, capsys):
     error = capsys.readouterr().err
     assert "teapot" in error and "cylinder" in error
     assert main(["bench", "--objects", "cylinder", "--repeats", "0"]) == 2
+
+
+def test_the_main_job_compares_scripted_and_info_gain_on_the_insertion_objects():
+    from policies.cli import build_parser
+
+    args = build_parser().parse_args(["evaluate"])
+    assert args.policies.split(",") == ["scripted", "info-gain"]
+    assert args.objects == "insertion" and args.regimes == "tactile" and args.tactile == "oracle"

@@ -28,6 +28,7 @@ def cli_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("evaluate")
     json_path, markdown_path = folder / "eval.json", folder / "eval.md"
     argv = ["evaluate", "--objects", "wrench", "--episodes", "2", "--seed", "4"]
+    argv += ["--policies", "scripted", "--workers", "1"]
     argv += ["--json", str(json_path), "--markdown", str(markdown_path)]
     assert main(argv) == 0
     yield json.loads(json_path.read_text()), markdown_path.read_text()
