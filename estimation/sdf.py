@@ -29,8 +29,6 @@ guarded by a lock.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 import threading
 import warnings
 import zipfile
@@ -41,6 +39,7 @@ import igl
 import numpy as np
 import trimesh
 
+from estimation.cache import atomic_write, cache_dir
 from estimation.se3 import check_finite
 
 # Bump when the cached grid's layout or the way it is computed changes.
@@ -285,7 +284,7 @@ def signed_distance_field(
         cached = _MEMORY_CACHE.get(key)
     if cached is not None:
         return cached
-    cache_path = _cache_dir() / f"{key}.npz"
+    cache_path = cache_dir("sdf") / f"{key}.npz"
     field = _load_cached(cache_path, mesh, config, bounds_m)
     if field is None:
         field = SignedDistanceField(mesh, config, bounds_m)
@@ -387,11 +386,6 @@ def _grid_values(exact: ExactSignedDistance, origin_m, voxel_m: float, shape) ->
     return values_m
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("TACGRAPH_CACHE") or Path.home() / ".cache" / "tacgraph_gym"
-    return Path(root) / "sdf"
-
-
 def _cache_key(digest: str, config: SdfConfig, bounds_m) -> str:
     bounds = (
         "mesh" if bounds_m is None else repr(check_finite("bounds_m", bounds_m, (2, 3)).tolist())
@@ -419,21 +413,15 @@ def _load_cached(path: Path, mesh, config, bounds_m) -> SignedDistanceField | No
 
 
 def _save_cached(path: Path, field: SignedDistanceField) -> None:
-    temp_name = None
+    def write(handle):
+        np.savez(
+            handle,
+            values_m=field.values_m,
+            origin_m=field.bounds_m[0],
+            mesh_hash=np.array(field.mesh_hash),
+        )
+
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(
-            dir=path.parent, prefix=path.stem, suffix=".tmp", delete=False
-        ) as handle:
-            temp_name = handle.name
-            np.savez(
-                handle,
-                values_m=field.values_m,
-                origin_m=field.bounds_m[0],
-                mesh_hash=np.array(field.mesh_hash),
-            )
-        os.replace(temp_name, path)
+        atomic_write(path, write)
     except OSError as error:
         warnings.warn(f"could not cache the SDF grid in {path}: {error}", stacklevel=3)
-        if temp_name is not None and os.path.exists(temp_name):
-            os.unlink(temp_name)

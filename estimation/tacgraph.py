@@ -80,8 +80,6 @@ class TacGraphConfig:
             the step's initial estimate (the others cannot touch it).
         isam_iterations: Extra iSAM2 relinearise-and-solve passes per step.
         relinearize: iSAM2's relinearisation thresholds per variable type.
-        retire_weight: Particles whose weight falls below this stop being updated (0 keeps
-            all; costs only grow with new factors, so a retired particle cannot come back).
         marginalize_lag: Keep this many steps nonlinear and fold older ones into a Gaussian
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
@@ -107,7 +105,6 @@ class TacGraphConfig:
     penetration_margin_m: float = 0.01
     isam_iterations: int = 1
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
-    retire_weight: float = 0.0
     marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     environment_sdf: SdfConfig | None = None
@@ -128,17 +125,13 @@ class _ParticleGraph:
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = 1
         self.isam = gtsam.ISAM2(params)
-        self.graph = gtsam.NonlinearFactorGraph()
         self.rest_T = rest_T
         self.values = None
         self.cost = np.inf
         self.alive = True
-        self.retired = False
         self.rest_threshold = np.repeat(threshold.rest, 3)
         self.scored_rest = None
-        self.steps: list = []  # per kept step: (iSAM2 index, factor, position in scored)
-        self.folded: list = []
-        self.scored: list = []
+        self.steps: list = []  # per kept nonlinear step: [(iSAM2 factor index, factor)]
 
     def add(
         self,
@@ -164,25 +157,14 @@ class _ParticleGraph:
         except RuntimeError:  # indeterminant system, or a solver failure: this particle is out
             self.alive, self.cost = False, np.inf
             return
-        # Bookkeeping: this step's nonlinear factors (iSAM2 index, position in ``scored``)
-        # for the next fold, and the list of factors that scores the particle.
-        if removed:
-            gone = {position for _, _, position in self.folded}
-            keep = [i for i in range(len(self.scored)) if i not in gone]
-            remap = {old: new for new, old in enumerate(keep)}
-            self.scored = [self.scored[i] for i in keep]
-            self.steps = [[(j, f, remap[p]) for j, f, p in step] for step in self.steps]
-        step = []
-        for i, index in enumerate(indices):
-            factor = factors.at(i)
-            self.scored.append(factor)
-            if not isinstance(factor, gtsam.LinearContainerFactor):
-                step.append((index, factor, len(self.scored) - 1))
-        if foldable:
-            self.steps.append(step)
-        self.graph = gtsam.NonlinearFactorGraph()
-        for factor in self.scored:
-            self.graph.add(factor)
+        if foldable:  # this step's nonlinear factors, for the fold that will take them
+            self.steps.append(
+                [
+                    (index, factors.at(i))
+                    for i, index in enumerate(indices)
+                    if not isinstance(factors.at(i), gtsam.LinearContainerFactor)
+                ]
+            )
         self.rest_T = self.values.atPose3(REST).matrix()
         self.cost = self._cost(factors)
         self.alive = bool(np.isfinite(self.cost) and np.all(np.isfinite(self.rest_T)))
@@ -203,13 +185,12 @@ class _ParticleGraph:
         old = gtsam.NonlinearFactorGraph()
         removed, eliminate = [], []
         oldest = self.steps.pop(0)
-        for index, factor, _ in oldest:
+        for index, factor in oldest:
             if isinstance(factor, gtsam.PriorFactorPoint3):
                 continue  # kept: see the docstring
             old.add(factor)
             removed.append(index)
             eliminate += [key for key in factor.keys() if key != REST and key not in eliminate]
-        self.folded = [item for item in oldest if item[0] in removed]
         if old.size() == 0:
             return factors, []
         linear = old.linearize(estimate)
@@ -230,8 +211,10 @@ class _ParticleGraph:
             np.abs(self.scored_rest.localCoordinates(rest)) > self.rest_threshold
         )
         if moved:
+            # iSAM2's own graph: the kept steps, the folded ones as Gaussian factors (removed
+            # slots are empty and score nothing).
             self.scored_rest = rest
-            cost = self.graph.error(self.values)
+            cost = self.isam.getFactorsUnsafe().error(self.values)
         else:
             cost = self.cost + new_factors.error(self.values)
         return float(cost) if np.isfinite(cost) else np.inf
@@ -301,7 +284,8 @@ class TacGraph(Estimator):
                     REST, points, self._object_sdf, cfg.point_sigma_m, cfg.point_huber_k
                 )
             )
-            self._add_penetration(factors, particle, observation)
+            _, env_value, _ = self._environment_query(rest_T, observation)
+            self._add_penetration(factors, observation, env_value)
             values = gtsam.Values()
             values.insert(REST, gtsam.Pose3(rest_T))
             particle.add(factors, values, cfg.isam_iterations, foldable=False)
@@ -315,13 +299,16 @@ class TacGraph(Estimator):
         self._t += 1
         t = self._t
         for particle in self._particles:
-            if not particle.alive or particle.retired:
+            if not particle.alive:
                 continue
             factors = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
-            self._add_penetration(factors, particle, observation)
+            world_p, env_value, env_gradient = self._environment_query(particle.rest_T, observation)
+            self._add_penetration(factors, observation, env_value)
             if observation.in_contact:
-                contact0, force0 = self._contact_guess(particle.rest_T, observation)
+                contact0, force0 = self._contact_guess(
+                    observation, world_p, env_value, env_gradient
+                )
                 values.insert(_contact_key(t), contact0)
                 values.insert(_force_key(t), force0)
                 factors.add(
@@ -365,11 +352,17 @@ class TacGraph(Estimator):
         return self._estimate_from(observation)
 
     # ------------------------------------------------------------------------- helpers
-    def _add_penetration(self, factors, particle: _ParticleGraph, observation: Observation) -> None:
-        """h2 on the object samples that are near the environment at this step."""
-        world_T_object = observation.world_T_gripper @ observation.in_hand_T @ particle.rest_T
+    def _environment_query(self, rest_T, observation: Observation):
+        """The object samples in the world at this step, and their environment SDF values and
+        gradients: what h2's sample selection and the contact guess both need."""
+        world_T_object = observation.world_T_gripper @ observation.in_hand_T @ rest_T
         world_p = transform_points(world_T_object, self._object_samples)
-        near = self._environment_sdf.value(world_p) < self.config.penetration_margin_m
+        value, gradient = self._environment_sdf.value_and_gradient(world_p)
+        return world_p, value, gradient
+
+    def _add_penetration(self, factors, observation: Observation, env_value) -> None:
+        """h2 on the object samples that are near the environment at this step."""
+        near = env_value < self.config.penetration_margin_m
         if near.any():
             factors.add(
                 non_penetration_factor(
@@ -382,12 +375,10 @@ class TacGraph(Estimator):
                 )
             )
 
-    def _contact_guess(self, rest_T, observation: Observation) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _contact_guess(observation: Observation, world_p, value, gradient):
         """c_t: the object sample deepest into (or closest to) the environment, projected onto
         it; f_t: the measured force in the world frame."""
-        world_T_object = observation.world_T_gripper @ observation.in_hand_T @ rest_T
-        world_p = transform_points(world_T_object, self._object_samples)
-        value, gradient = self._environment_sdf.value_and_gradient(world_p)
         index = int(np.argmin(value))
         contact = world_p[index] - value[index] * gradient[index]
         force = observation.world_T_gripper[:3, :3] @ observation.grasp_wrench[:3]
@@ -404,9 +395,6 @@ class TacGraph(Estimator):
         if trusted:
             weights[finite] = np.exp(-(costs[finite] - costs[best_index]))
             weights /= weights.sum()
-        retire = self.config.retire_weight
-        for particle, weight in zip(particles, weights, strict=True):
-            particle.retired = retire > 0 and weight < retire
         order = np.argsort(costs, kind="stable")
         listing = tuple(
             Particle(particles[i].rest_T.copy(), float(costs[i]), float(weights[i])) for i in order

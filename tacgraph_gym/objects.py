@@ -63,6 +63,7 @@ from scipy.spatial import ConvexHull
 from shapely import affinity
 from shapely.geometry import MultiPolygon, Polygon, box
 
+from estimation.cache import atomic_write, cache_dir
 from estimation.sdf import mesh_hash
 
 OBJECT_NAMES = (
@@ -289,14 +290,9 @@ def _check_graspable(mesh: trimesh.Trimesh, what: str, max_width_m: float) -> No
 # ---------------------------------------------------------------- V-HACD and its disk cache
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("TACGRAPH_CACHE") or Path.home() / ".cache" / "tacgraph_gym"
-    return Path(root) / "vhacd"
-
-
 def _cached_vhacd_parts(mesh: trimesh.Trimesh) -> tuple[np.ndarray, ...]:
     """Convex parts of a concave mesh from V-HACD, read from or written to the disk cache."""
-    cache_path = _cache_dir() / f"{mesh_hash(mesh)}.npz"
+    cache_path = cache_dir("vhacd") / f"{mesh_hash(mesh)}.npz"
     if cache_path.exists():
         try:
             with np.load(cache_path) as data:
@@ -306,20 +302,10 @@ def _cached_vhacd_parts(mesh: trimesh.Trimesh) -> tuple[np.ndarray, ...]:
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # A corrupt or foreign file: recompute and overwrite it below.
     parts = _vhacd_parts(mesh)
-    temp_name = None
     try:
-        cache_path.parent.mkdir(parents=True, exist_ok=True)
-        # Write beside the target then rename, so a kill never leaves a half-written cache.
-        with tempfile.NamedTemporaryFile(
-            dir=cache_path.parent, prefix=cache_path.stem, suffix=".tmp", delete=False
-        ) as handle:
-            temp_name = handle.name
-            np.savez(handle, *parts)
-        os.replace(temp_name, cache_path)
+        atomic_write(cache_path, lambda handle: np.savez(handle, *parts))
     except OSError as error:
         warnings.warn(f"could not cache V-HACD parts in {cache_path}: {error}", stacklevel=3)
-        if temp_name is not None and os.path.exists(temp_name):
-            os.unlink(temp_name)
     return parts
 
 

@@ -8,8 +8,6 @@ Bodies are added by name; poses are 4x4 ``world_T_body`` arrays of the body's *o
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,13 +15,8 @@ import numpy as np
 import pybullet as pb
 import trimesh
 
+from estimation.cache import atomic_write, cache_dir
 from estimation.se3 import invert_pose, make_pose, pose_from_pos_quat, pose_to_pos_quat
-
-
-def cache_dir() -> Path:
-    """The on-disk cache for generated assets (``$TACGRAPH_CACHE`` or ~/.cache/tacgraph_gym)."""
-    root = os.environ.get("TACGRAPH_CACHE") or Path.home() / ".cache" / "tacgraph_gym"
-    return Path(root)
 
 
 def _write_compound_obj(parts: tuple[np.ndarray, ...]) -> Path:
@@ -35,10 +28,9 @@ def _write_compound_obj(parts: tuple[np.ndarray, ...]) -> Path:
     digest = hashlib.sha1()
     for part in parts:
         digest.update(np.ascontiguousarray(part, dtype=np.float64).tobytes())
-    path = cache_dir() / "bullet" / f"{digest.hexdigest()[:20]}.obj"
+    path = cache_dir("bullet") / f"{digest.hexdigest()[:20]}.obj"
     if path.exists():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
     lines, base = [], 1
     for index, part in enumerate(parts):
         hull = trimesh.convex.convex_hull(part)
@@ -46,10 +38,7 @@ def _write_compound_obj(parts: tuple[np.ndarray, ...]) -> Path:
         lines.extend(f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in hull.vertices)
         lines.extend(f"f {a + base} {b + base} {c + base}" for a, b, c in hull.faces)
         base += len(hull.vertices)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".obj.tmp")
-    with os.fdopen(fd, "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, lambda handle: handle.write("\n".join(lines) + "\n"), binary=False)
     return path
 
 
