@@ -8,6 +8,10 @@ with ``ξ = (ω, v)``, rotation first; a Point3 ``p ⊕ d = p + d``. Under ``o_r
 seen in the object frame moves as ``q - ω × q - v`` and a point ``P`` fixed on the object moves
 in the outer frame as ``R (P + ω × P + v)``; the Jacobians below follow from these.
 
+h3 and h4 see three-vectors, where numpy's per-call overhead was most of their cost (and they
+are linearised a dozen times per particle and step): their arithmetic is in small compiled
+(numba) functions, ``_h3_jacobians`` and ``_force_balance``, written out like the numpy.
+
 Variables: the rest pose ``o_r`` (gripper_T_object_rest), and per contact step the contact point
 ``c_t`` (world, m) and force ``f_t`` (world, N, on the object). Observations: the gripper pose
 ``g_t``, in-hand displacement ``δ_t`` and grasp wrench ``w_t``.
@@ -15,28 +19,12 @@ Variables: the rest pose ``o_r`` (gripper_T_object_rest), and per contact step t
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import gtsam
+import numba
 import numpy as np
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (N, 3) arrays (np.cross's axis handling costs more than the
-    arithmetic on the small arrays these factors see)."""
-    return np.column_stack(
-        [
-            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-        ]
-    )
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(3,) vector to its (3, 3) cross-product matrix: skew(a) @ b = a × b."""
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 # ----------------------------------------------------------------------------- h1
@@ -57,8 +45,20 @@ def geometric_consistency_error(
     if not jacobian:
         return object_sdf.value(object_p), None
     value, gradient = object_sdf.value_and_gradient(object_p)
-    # δq = q × ω - v, so dS/dω = g × q and dS/dv = -g.
-    return value, np.hstack([_cross(gradient, object_p), -gradient])
+    return value, _h1_jacobian(gradient, object_p)
+
+
+@numba.njit(cache=True)
+def _h1_jacobian(gradient, object_p):
+    """δq = q × ω - v, so dS/dω = g × q and dS/dv = -g; (N, 6)."""
+    jac = np.empty((len(object_p), 6))
+    for n in range(len(object_p)):
+        g, q = gradient[n], object_p[n]
+        jac[n, 0] = g[1] * q[2] - g[2] * q[1]
+        jac[n, 1] = g[2] * q[0] - g[0] * q[2]
+        jac[n, 2] = g[0] * q[1] - g[1] * q[0]
+        jac[n, 3], jac[n, 4], jac[n, 5] = -g[0], -g[1], -g[2]
+    return jac
 
 
 # ----------------------------------------------------------------------------- h2
@@ -80,18 +80,55 @@ def non_penetration_error(
         environment_sdf: The environment's SDF (world-frame points).
         jacobian: Also return the (N, 6) Jacobian with respect to o_r.
     """
-    world_T_object = world_T_gripper @ in_hand_T @ rest_T
+    return _non_penetration(
+        rest_T, world_T_gripper @ in_hand_T, object_p_samples, environment_sdf, jacobian
+    )
+
+
+def _non_penetration(rest_T, world_T_hand, object_p_samples, environment_sdf, jac):
+    """h2 with g δ = ``world_T_hand`` given (fixed per factor, so formed once)."""
+    world_T_object = world_T_hand @ rest_T
     rotation = world_T_object[:3, :3]
     world_p = object_p_samples @ rotation.T + world_T_object[:3, 3]
-    if not jacobian:
+    if not jac:
         return np.minimum(0.0, environment_sdf.value(world_p)), None
     value, gradient = environment_sdf.value_and_gradient(world_p)
-    active = value < 0.0
-    # δx = R (ω × P + v), so dS/dω = P × (R^T g) and dS/dv = R^T g.
-    object_gradient = gradient @ rotation
-    jac = np.hstack([_cross(object_p_samples, object_gradient), object_gradient])
-    jac[~active] = 0.0
-    return np.where(active, value, 0.0), jac
+    return _h2_residual_and_jacobian(
+        value, gradient, np.ascontiguousarray(rotation), object_p_samples
+    )
+
+
+@numba.njit(cache=True)
+def _h2_residual_and_jacobian(value, gradient, rotation, object_p):
+    """min(0, S) and its (N, 6) Jacobian, zero where S >= 0: δx = R (ω × P + v), so
+    dS/dω = P × (Rᵀ g) and dS/dv = Rᵀ g."""
+    residual = np.zeros(len(value))
+    jac = np.zeros((len(value), 6))
+    for n in range(len(value)):
+        if value[n] >= 0.0:
+            continue
+        residual[n] = value[n]
+        g0 = (
+            rotation[0, 0] * gradient[n, 0]
+            + rotation[1, 0] * gradient[n, 1]
+            + rotation[2, 0] * gradient[n, 2]
+        )
+        g1 = (
+            rotation[0, 1] * gradient[n, 0]
+            + rotation[1, 1] * gradient[n, 1]
+            + rotation[2, 1] * gradient[n, 2]
+        )
+        g2 = (
+            rotation[0, 2] * gradient[n, 0]
+            + rotation[1, 2] * gradient[n, 1]
+            + rotation[2, 2] * gradient[n, 2]
+        )
+        p = object_p[n]
+        jac[n, 0] = p[1] * g2 - p[2] * g1
+        jac[n, 1] = p[2] * g0 - p[0] * g2
+        jac[n, 2] = p[0] * g1 - p[1] * g0
+        jac[n, 3], jac[n, 4], jac[n, 5] = g0, g1, g2
+    return residual, jac
 
 
 # ----------------------------------------------------------------------------- h3
@@ -109,22 +146,51 @@ def contact_kinematics_error(
     Returns:
         (2,) residuals, and with ``jacobian`` the (2, 6) Jacobian in o_r and (2, 3) in c.
     """
+    world_T_hand = world_T_gripper @ in_hand_T
+    return _contact_kinematics(
+        rest_T, world_p_contact, world_T_hand, environment_sdf, object_sdf, jacobian
+    )
+
+
+def _contact_kinematics(rest_T, world_p_contact, world_T_hand, environment_sdf, object_sdf, jac):
+    """h3 with g δ = ``world_T_hand`` given (fixed per factor, so formed once)."""
     contact = np.asarray(world_p_contact, float).reshape(1, 3)
     env_value, env_gradient = environment_sdf.value_and_gradient(contact)
     # y = (g δ)⁻¹ c in the gripper frame; q = o_r⁻¹ y in the object frame.
-    world_T_hand = world_T_gripper @ in_hand_T
     hand_p = (contact - world_T_hand[:3, 3]) @ world_T_hand[:3, :3]
     object_p = (hand_p - rest_T[:3, 3]) @ rest_T[:3, :3]
     obj_value, obj_gradient = object_sdf.value_and_gradient(object_p)
     residual = np.array([env_value[0], obj_value[0]])
-    if not jacobian:
+    if not jac:
         return residual, None, None
-    jac_rest = np.zeros((2, 6))
-    jac_rest[1, :3] = _cross(obj_gradient, object_p)[0]
-    jac_rest[1, 3:] = -obj_gradient[0]
-    world_R_object = world_T_hand[:3, :3] @ rest_T[:3, :3]
-    jac_contact = np.vstack([env_gradient[0], obj_gradient[0] @ world_R_object.T])
+    jac_rest, jac_contact = _h3_jacobians(
+        env_gradient[0], obj_gradient[0], object_p[0], world_T_hand, rest_T
+    )
     return residual, jac_rest, jac_contact
+
+
+@numba.njit(cache=True)
+def _h3_jacobians(env_gradient, obj_gradient, object_p, world_T_hand, rest_T):
+    """h3's Jacobians: row 0 (SDF_env(c)) depends on c alone, with gradient g_env; row 1
+    (SDF_obj(q)) moves as δq = q × ω - v under o_r and as (g δ o_r)ᵀ dc under c."""
+    jac_rest = np.zeros((2, 6))
+    jac_rest[1, 0] = obj_gradient[1] * object_p[2] - obj_gradient[2] * object_p[1]
+    jac_rest[1, 1] = obj_gradient[2] * object_p[0] - obj_gradient[0] * object_p[2]
+    jac_rest[1, 2] = obj_gradient[0] * object_p[1] - obj_gradient[1] * object_p[0]
+    jac_contact = np.empty((2, 3))
+    for i in range(3):
+        jac_rest[1, 3 + i] = -obj_gradient[i]
+        jac_contact[0, i] = env_gradient[i]
+    # Row 1 in c: g_obj · (R_hand R_rest)ᵀ dc.
+    for i in range(3):
+        total = 0.0
+        for j in range(3):
+            world_R_object_ij = 0.0
+            for k in range(3):
+                world_R_object_ij += world_T_hand[i, k] * rest_T[k, j]
+            total += world_R_object_ij * obj_gradient[j]
+        jac_contact[1, i] = total
+    return jac_rest, jac_contact
 
 
 # ----------------------------------------------------------------------------- h4
@@ -141,17 +207,53 @@ def force_balance_error(
     Returns:
         (6,) residuals, and with ``jacobian`` the (6, 3) Jacobians in c and in f.
     """
-    gripper_R_world = world_T_gripper[:3, :3].T
-    force = gripper_R_world @ np.asarray(world_f_contact, float)
-    lever = gripper_R_world @ (np.asarray(world_p_contact, float) - world_T_gripper[:3, 3])
-    predicted = np.concatenate([force, _cross(lever[None], force[None])[0]])
-    residual = predicted - grasp_wrench
+    residual, jac_contact, jac_force = _force_balance(
+        np.ascontiguousarray(world_T_gripper),
+        np.asarray(world_p_contact, float),
+        np.asarray(world_f_contact, float),
+        np.asarray(grasp_wrench, float),
+    )
     if not jacobian:
         return residual, None, None
-    force_skew = _skew(force)
-    lever_skew = _skew(lever)
-    jac_contact = np.vstack([np.zeros((3, 3)), -force_skew @ gripper_R_world])
-    jac_force = np.vstack([gripper_R_world, lever_skew @ gripper_R_world])
+    return residual, jac_contact, jac_force
+
+
+@numba.njit(cache=True)
+def _force_balance(world_T_gripper, world_p_contact, world_f_contact, grasp_wrench):
+    """h4 and its Jacobians. With R = g's rotation, F = Rᵀ f and lever ℓ = Rᵀ (c - g's
+    origin): residual [F; ℓ × F] - w; d/dc = [0; -[F]ₓ Rᵀ], d/df = [Rᵀ; [ℓ]ₓ Rᵀ]."""
+    force = np.empty(3)
+    lever = np.empty(3)
+    for i in range(3):
+        force[i] = 0.0
+        lever[i] = 0.0
+        for k in range(3):
+            force[i] += world_T_gripper[k, i] * world_f_contact[k]
+            lever[i] += world_T_gripper[k, i] * (world_p_contact[k] - world_T_gripper[k, 3])
+    residual = np.empty(6)
+    for i in range(3):
+        residual[i] = force[i] - grasp_wrench[i]
+    residual[3] = lever[1] * force[2] - lever[2] * force[1] - grasp_wrench[3]
+    residual[4] = lever[2] * force[0] - lever[0] * force[2] - grasp_wrench[4]
+    residual[5] = lever[0] * force[1] - lever[1] * force[0] - grasp_wrench[5]
+    force_skew = np.array(
+        [[0.0, -force[2], force[1]], [force[2], 0.0, -force[0]], [-force[1], force[0], 0.0]]
+    )
+    lever_skew = np.array(
+        [[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]]
+    )
+    jac_contact = np.zeros((6, 3))
+    jac_force = np.empty((6, 3))
+    for i in range(3):
+        for j in range(3):
+            jac_force[i, j] = world_T_gripper[j, i]  # Rᵀ
+            force_term = 0.0
+            lever_term = 0.0
+            for k in range(3):
+                force_term += force_skew[i, k] * world_T_gripper[j, k]
+                lever_term += lever_skew[i, k] * world_T_gripper[j, k]
+            jac_contact[3 + i, j] = -force_term
+            jac_force[3 + i, j] = lever_term
     return residual, jac_contact, jac_force
 
 
@@ -166,15 +268,22 @@ def huber_residual(residual: np.ndarray, jacobian: np.ndarray | None, threshold:
     Σ r'²/2 is the Huber cost; the Jacobian is scaled by dr'/dr = threshold / |r'| outside."""
     if threshold <= 0:
         return residual, jacobian
-    outside = np.abs(residual) > threshold
-    if not outside.any():
-        return residual, jacobian
+    if jacobian is None:
+        return _huber(residual, np.zeros((len(residual), 0)), threshold)[0], None
+    return _huber(residual, jacobian, threshold)
+
+
+@numba.njit(cache=True)
+def _huber(residual, jacobian, threshold):
     robust = residual.copy()
-    magnitude = np.sqrt(2 * threshold * np.abs(residual[outside]) - threshold**2)
-    robust[outside] = np.sign(residual[outside]) * magnitude
-    if jacobian is not None:
-        jacobian = jacobian.copy()
-        jacobian[outside] *= (threshold / magnitude)[:, None]
+    jacobian = jacobian.copy()
+    for n in range(len(residual)):
+        magnitude = abs(residual[n])
+        if magnitude <= threshold:
+            continue
+        magnitude = math.sqrt(2.0 * threshold * magnitude - threshold * threshold)
+        robust[n] = math.copysign(magnitude, residual[n])
+        jacobian[n] *= threshold / magnitude
     return robust, jacobian
 
 
@@ -188,26 +297,21 @@ def _h1(points, sdf, huber_m, this, values, H):
     return residual
 
 
-def _h2(world_T_gripper, in_hand_T, samples, sdf, this, values, H):
-    residual, jac = non_penetration_error(
-        _pose(values, this.keys()[0]), world_T_gripper, in_hand_T, samples, sdf, H is not None
+def _h2(world_T_hand, samples, sdf, this, values, H):
+    residual, jac = _non_penetration(
+        _pose(values, this.keys()[0]), world_T_hand, samples, sdf, H is not None
     )
     if H is not None:
         H[0] = jac
     return residual
 
 
-def _h3(world_T_gripper, in_hand_T, env_sdf, obj_sdf, this, values, H):
+def _h3(world_T_hand, env_sdf, obj_sdf, this, values, H):
     keys = this.keys()
-    residual, jac_rest, jac_contact = contact_kinematics_error(
-        _pose(values, keys[0]),
-        values.atPoint3(keys[1]),
-        world_T_gripper,
-        in_hand_T,
-        env_sdf,
-        obj_sdf,
+    residual, jac_rest, jac_contact = _contact_kinematics(
+        _pose(values, keys[0]), values.atPoint3(keys[1]), world_T_hand, env_sdf, obj_sdf,
         H is not None,
-    )
+    )  # fmt: skip
     if H is not None:
         H[0], H[1] = jac_rest, jac_contact
     return residual
@@ -238,7 +342,9 @@ def non_penetration_factor(
     rest_key, world_T_gripper, in_hand_T, object_p_samples, environment_sdf, sigma_m: float
 ):
     noise = gtsam.noiseModel.Isotropic.Sigma(len(object_p_samples), sigma_m)
-    error = partial(_h2, world_T_gripper, in_hand_T, object_p_samples, environment_sdf)
+    world_T_hand = np.asarray(world_T_gripper, float) @ np.asarray(in_hand_T, float)
+    samples = np.ascontiguousarray(object_p_samples, dtype=float)
+    error = partial(_h2, world_T_hand, samples, environment_sdf)
     return gtsam.CustomFactor(noise, [rest_key], error)
 
 
@@ -246,7 +352,8 @@ def contact_kinematics_factor(
     rest_key, contact_key, world_T_gripper, in_hand_T, environment_sdf, object_sdf, sigma_m: float
 ):
     noise = gtsam.noiseModel.Isotropic.Sigma(2, sigma_m)
-    error = partial(_h3, world_T_gripper, in_hand_T, environment_sdf, object_sdf)
+    world_T_hand = np.asarray(world_T_gripper, float) @ np.asarray(in_hand_T, float)
+    error = partial(_h3, world_T_hand, environment_sdf, object_sdf)
     return gtsam.CustomFactor(noise, [rest_key, contact_key], error)
 
 

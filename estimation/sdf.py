@@ -8,9 +8,10 @@ the mesh's frame, m; negative inside, positive outside):
   off the grid fall back to the exact distance. Used for the grasped object, whose SDF is
   evaluated at thousands of points per step. Build it through :func:`signed_distance_field`,
   which caches grids in memory and on disk.
-- :class:`ExactSignedDistance`: the exact distance from a libigl AABB tree. Used for the
-  environment: it has few faces, so it is fast, and unlike a grid it keeps the plate's and
-  the step's edges sharp.
+- :class:`ExactSignedDistance`: the exact distance, by compiled brute force over the faces
+  for small queries (:mod:`estimation.sdf_kernels`) and from a libigl AABB tree for large
+  ones. Used for the environment: it has few faces, so it is fast, and unlike a grid it keeps
+  the plate's and the step's edges sharp.
 
 Signs come from the generalised winding number, not from libigl's pseudonormal test: on the
 built-in wrench at 0.5 mm the pseudonormal test puts 20 grid nodes up to 5.5 mm outside
@@ -39,6 +40,7 @@ import igl
 import numpy as np
 import trimesh
 
+from estimation import sdf_kernels
 from estimation.cache import atomic_write, cache_dir
 from estimation.se3 import check_finite
 
@@ -48,6 +50,10 @@ _CACHE_FORMAT = 1
 _ON_SURFACE_M = 1e-9
 # Grid nodes per libigl call while building, to bound the memory of the temporary arrays.
 _BUILD_CHUNK_NODES = 500_000
+# Up to this many point-face pairs, brute force (compiled, ~13 ns a pair) beats libigl's AABB
+# tree and winding number (~15 us a call plus ~0.5 us a point for the environment); measured
+# on the environment (28 faces), a box and a 1280-face sphere.
+_BRUTE_FORCE_PAIRS = 20_000
 
 _MEMORY_CACHE: dict[str, SignedDistanceField] = {}
 _MEMORY_CACHE_LOCK = threading.Lock()
@@ -78,12 +84,14 @@ class SdfConfig:
 
 
 class ExactSignedDistance:
-    """Exact signed distance to a watertight mesh (libigl AABB tree, winding-number sign).
+    """Exact signed distance to a watertight mesh (winding-number sign).
 
     The gradient is ``sign * (x - closest) / |x - closest|``; within 1e-9 m of the surface it
-    is the outward normal of the closest face. Cost per point grows with the face count (the
-    winding number sums over all faces): about 0.6 us per point for the 28-face environment,
-    6 us for a 400-face object, on one core.
+    is the outward normal of the closest face. Queries of up to ``_BRUTE_FORCE_PAIRS``
+    point-face pairs run a compiled loop over the faces (1 us for one point, 0.2 us a point
+    for the 28-face environment); larger ones libigl's AABB tree and winding number (15 us a
+    call, then about 0.6 us per point for the environment, 6 us for a 400-face object), on
+    one core.
 
     Args:
         mesh: Watertight, consistently wound, outward-facing mesh, m. Copied.
@@ -113,6 +121,14 @@ class ExactSignedDistance:
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         if len(points_m) == 0:
             return np.zeros(0), np.zeros((0, 3))
+        if len(points_m) * len(self._faces) <= _BRUTE_FORCE_PAIRS:
+            value_m = np.empty(len(points_m))
+            gradient = np.empty((len(points_m) if with_gradient else 0, 3))
+            sdf_kernels.mesh_signed_distance(
+                self._vertices_m, self._faces, self._face_normals, _ON_SURFACE_M,
+                points_m, value_m, gradient,
+            )  # fmt: skip
+            return value_m, gradient if with_gradient else None
         squared_m2, face, closest_m = self._tree.squared_distance(
             self._vertices_m, self._faces, points_m
         )
@@ -185,14 +201,11 @@ class SignedDistanceField:
         self._shape = _grid_shape(lower_m, upper_m, config)
         self._origin_m = lower_m
         self._inv_voxel = 1.0 / config.voxel_m
-        self._last_node = np.array(self._shape, dtype=float) - 1.0
-        self._last_cell = np.array(self._shape, dtype=np.intp) - 2
+        self._last_node = _read_only(np.array(self._shape, dtype=float) - 1.0)
+        self._last_cell = _read_only(np.array(self._shape, dtype=np.int64) - 2)
         self.bounds_m = _read_only(np.stack([lower_m, lower_m + self._last_node * config.voxel_m]))
         _, stride_y, stride_z = self._shape
-        self._strides = (stride_y * stride_z, stride_z)
-        # Corner k of a cell has bits (x, y, z) = (k >> 2, (k >> 1) & 1, k & 1).
-        corner_bits = np.array([[k >> 2, (k >> 1) & 1, k & 1] for k in range(8)])
-        self._corner_offsets = corner_bits @ np.array([stride_y * stride_z, stride_z, 1])
+        self._strides = _read_only(np.array([stride_y * stride_z, stride_z], dtype=np.int64))
 
     def _set_values(self, values_m: np.ndarray) -> None:
         self._values_m = _read_only(np.ascontiguousarray(values_m, dtype=np.float32))
@@ -220,51 +233,20 @@ class SignedDistanceField:
         return self._evaluate(_check_points(points_m), with_gradient=True)
 
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
-        grid_p = (points_m - self._origin_m) * self._inv_voxel
-        on_grid = np.all((grid_p >= 0.0) & (grid_p <= self._last_node), axis=1)
-        if on_grid.all():
-            return self._interpolate(grid_p, with_gradient)
         value_m = np.empty(len(points_m))
-        gradient = np.empty((len(points_m), 3)) if with_gradient else None
-        if on_grid.any():
-            grid_value, grid_gradient = self._interpolate(grid_p[on_grid], with_gradient)
-            value_m[on_grid] = grid_value
+        gradient = np.empty((len(points_m) if with_gradient else 0, 3))
+        on_grid = np.empty(len(points_m), dtype=bool)
+        count = sdf_kernels.trilinear(
+            self._flat_values_m, self._strides, self._last_cell, self._last_node,
+            self._origin_m, self._inv_voxel, points_m, value_m, gradient, on_grid,
+        )  # fmt: skip
+        if count < len(points_m):
+            off_grid = ~on_grid
+            exact_value, exact_gradient = self._exact._evaluate(points_m[off_grid], with_gradient)
+            value_m[off_grid] = exact_value
             if with_gradient:
-                gradient[on_grid] = grid_gradient
-        off_grid = ~on_grid
-        exact_value, exact_gradient = self._exact._evaluate(points_m[off_grid], with_gradient)
-        value_m[off_grid] = exact_value
-        if with_gradient:
-            gradient[off_grid] = exact_gradient
-        return value_m, gradient
-
-    def _interpolate(self, grid_p: np.ndarray, with_gradient: bool):
-        """Trilinear interpolation at (N, 3) points in voxel units, all on the grid."""
-        # grid_p >= 0, so truncation is floor; the last node belongs to the last cell.
-        cell = np.minimum(grid_p.astype(np.intp), self._last_cell)
-        t = grid_p - cell
-        tx, ty, tz = t[:, 0], t[:, 1:2], t[:, 2:3]
-        flat = cell[:, 0] * self._strides[0] + cell[:, 1] * self._strides[1] + cell[:, 2]
-        corners = self._flat_values_m[flat[:, None] + self._corner_offsets].astype(np.float64)
-        # Along z: the four (x, y) edges in the order 00, 01, 10, 11.
-        low_z = corners[:, 0::2]
-        step_z = corners[:, 1::2] - low_z
-        along_z = low_z + tz * step_z
-        # Along y: x = 0 and x = 1.
-        low_y = along_z[:, 0::2]
-        step_y = along_z[:, 1::2] - low_y
-        along_y = low_y + ty * step_y
-        step_x = along_y[:, 1] - along_y[:, 0]
-        value_m = along_y[:, 0] + tx * step_x
-        if not with_gradient:
-            return value_m, None
-        step_z_y = step_z[:, 0::2] + ty * (step_z[:, 1::2] - step_z[:, 0::2])
-        gradient = np.empty((len(grid_p), 3))
-        gradient[:, 0] = step_x
-        gradient[:, 1] = step_y[:, 0] + tx * (step_y[:, 1] - step_y[:, 0])
-        gradient[:, 2] = step_z_y[:, 0] + tx * (step_z_y[:, 1] - step_z_y[:, 0])
-        gradient *= self._inv_voxel
-        return value_m, gradient
+                gradient[off_grid] = exact_gradient
+        return value_m, gradient if with_gradient else None
 
 
 def signed_distance_field(

@@ -88,18 +88,23 @@ def check_finite(name: str, value, shape: tuple[int, ...] | None = None) -> np.n
         value: Anything numpy can turn into a float array.
         shape: The expected shape; ``-1`` matches any length along that axis.
     """
-    try:
-        array = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{name} must be numeric, got {type(value).__name__}") from error
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        array = value  # the common case, on the estimator's hot path: no conversion
+    else:
+        try:
+            array = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{name} must be numeric, got {type(value).__name__}") from error
     if shape is not None:
-        matches = array.ndim == len(shape) and all(
-            want in (-1, got) for want, got in zip(shape, array.shape, strict=True)
-        )
+        matches = array.ndim == len(shape)
+        if matches:
+            for want, got in zip(shape, array.shape, strict=True):
+                if want != -1 and want != got:
+                    matches = False
         if not matches:
             want = "x".join("N" if s == -1 else str(s) for s in shape)
             raise ValueError(f"{name} must have shape ({want}), got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ValueError(f"{name} contains NaN or inf: {array!r}")
     return array
 

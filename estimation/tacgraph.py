@@ -84,10 +84,15 @@ class TacGraphConfig:
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
         object_sdf: Grid settings of the object's SDF.
-        environment_sdf: Grid settings of the environment's SDF, or None (the default) for
-            the exact distance: a plate-and-step environment has few faces, so exact is as
-            fast as a grid here and does not round the SDF within a voxel of its edges
-            (measured: a 1 mm grid made the final ADD worse, 1.9 mm against 0.55 mm).
+        environment_sdf: Grid settings of the environment's SDF in the factors, or None
+            (the default) for the exact distance: a plate-and-step environment has few
+            faces, so exact is as fast as a grid here and does not round the SDF within a
+            voxel of its edges (measured: a 1 mm grid made the final ADD worse, 1.9 mm
+            against 0.55 mm).
+        environment_broad_phase_voxel_m: Voxel of a coarse environment grid that only picks
+            h2's samples and the contact guess at each step (a voxel's rounding at edges is
+            far inside ``penetration_margin_m``). The exact distance of all 400 samples cost
+            a quarter of an update; the grid, a few microseconds.
     """
 
     particles: int = 16
@@ -108,6 +113,7 @@ class TacGraphConfig:
     marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     environment_sdf: SdfConfig | None = None
+    environment_broad_phase_voxel_m: float = 2e-3
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
 
@@ -246,6 +252,13 @@ class TacGraph(Estimator):
             if cfg.environment_sdf is not None
             else ExactSignedDistance(scene.environment_mesh)
         )
+        # Padded past the margin: a sample off this grid is further than the margin from the
+        # environment's bounding box, so from the environment.
+        voxel_m = cfg.environment_broad_phase_voxel_m
+        self._environment_broad_phase = signed_distance_field(
+            scene.environment_mesh,
+            SdfConfig(voxel_m=voxel_m, padding_m=cfg.penetration_margin_m + 2 * voxel_m),
+        )
         samples, _ = scene.object_mesh.sample(cfg.object_samples, return_index=True, seed=0)
         self._object_samples = np.asarray(samples)
         self._t = 0
@@ -354,10 +367,18 @@ class TacGraph(Estimator):
     # ------------------------------------------------------------------------- helpers
     def _environment_query(self, rest_T, observation: Observation):
         """The object samples in the world at this step, and their environment SDF values and
-        gradients: what h2's sample selection and the contact guess both need."""
+        gradients from the broad-phase grid (+inf off it: those samples are further than the
+        margin from the environment): what h2's sample selection and the contact guess need."""
         world_T_object = observation.world_T_gripper @ observation.in_hand_T @ rest_T
         world_p = transform_points(world_T_object, self._object_samples)
-        value, gradient = self._environment_sdf.value_and_gradient(world_p)
+        lower_m, upper_m = self._environment_broad_phase.bounds_m
+        on_grid = np.all((world_p >= lower_m) & (world_p <= upper_m), axis=1)
+        value = np.full(len(world_p), np.inf)
+        gradient = np.zeros((len(world_p), 3))
+        if on_grid.any():
+            value[on_grid], gradient[on_grid] = self._environment_broad_phase.value_and_gradient(
+                world_p[on_grid]
+            )
         return world_p, value, gradient
 
     def _add_penetration(self, factors, observation: Observation, env_value) -> None:
@@ -375,10 +396,11 @@ class TacGraph(Estimator):
                 )
             )
 
-    @staticmethod
-    def _contact_guess(observation: Observation, world_p, value, gradient):
+    def _contact_guess(self, observation: Observation, world_p, value, gradient):
         """c_t: the object sample deepest into (or closest to) the environment, projected onto
         it; f_t: the measured force in the world frame."""
+        if not np.isfinite(value).any():  # contact reported, but no sample near: ask exactly
+            value, gradient = self._environment_sdf.value_and_gradient(world_p)
         index = int(np.argmin(value))
         contact = world_p[index] - value[index] * gradient[index]
         force = observation.world_T_gripper[:3, :3] @ observation.grasp_wrench[:3]

@@ -276,6 +276,28 @@ def test_wrench_sign_is_right_where_the_pseudonormal_test_fails():
     assert np.all(grid.value(points_m) > 0.0009)
 
 
+@pytest.mark.parametrize("name", ["rectangle", "cylinder", "wrench", "screwdriver"])
+def test_brute_force_and_libigl_agree_near_every_surface(name, monkeypatch):
+    # Small queries take the compiled brute-force path, large ones libigl's AABB tree: the
+    # two must agree in value, gradient and sign right at the surface, where sign is hardest.
+    from tacgraph_gym.objects import load_object
+
+    mesh = load_object(name).mesh
+    exact = ExactSignedDistance(mesh)
+    rng = np.random.default_rng(3)
+    surface_m = np.asarray(mesh.sample(500, seed=0))
+    points_m = np.vstack([surface_m + rng.normal(0, s, surface_m.shape) for s in (1e-5, 1e-3)])
+    brute_value_m, brute_gradient = exact.value_and_gradient(points_m[:10])
+    monkeypatch.setattr(sdf, "_BRUTE_FORCE_PAIRS", 0)
+    igl_value_m, igl_gradient = exact.value_and_gradient(points_m)
+    np.testing.assert_allclose(brute_value_m, igl_value_m[:10], rtol=0, atol=1e-12)
+    monkeypatch.setattr(sdf, "_BRUTE_FORCE_PAIRS", 10**9)
+    brute_value_m, brute_gradient = exact.value_and_gradient(points_m)
+    np.testing.assert_allclose(brute_value_m, igl_value_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(brute_gradient, igl_gradient, rtol=0, atol=1e-9)
+    assert (igl_value_m < 0).sum() > 100 and (igl_value_m > 0).sum() > 100
+
+
 def test_empty_input_returns_empty_arrays(box_mesh, box_grid):
     for evaluator in (box_grid, ExactSignedDistance(box_mesh)):
         value_m, gradient = evaluator.value_and_gradient(np.zeros((0, 3)))
