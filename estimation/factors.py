@@ -45,11 +45,11 @@ def geometric_consistency_error(
     if not jacobian:
         return object_sdf.value(object_p), None
     value, gradient = object_sdf.value_and_gradient(object_p)
-    return value, _h1_jacobian(gradient, object_p)
+    return value, geometric_consistency_jacobian(gradient, object_p)
 
 
 @numba.njit(cache=True)
-def _h1_jacobian(gradient, object_p):
+def geometric_consistency_jacobian(gradient, object_p):
     """δq = q × ω - v, so dS/dω = g × q and dS/dv = -g; (N, 6)."""
     jac = np.empty((len(object_p), 6))
     for n in range(len(object_p)):

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimation.factors import geometric_consistency_error, huber_residual
+from estimation.factors import geometric_consistency_jacobian, huber_residual
 from estimation.se3 import make_pose
 
 
@@ -27,7 +27,10 @@ class ParticleConfig:
     """How the initial rest-pose particles are drawn. Lengths in m, angles in rad.
 
     Attributes:
-        directions: Closing-axis candidates (distinct face normals) to try.
+        directions: Closing-axis candidates (distinct face normals) to try. Curved faces
+            match the observed width along many normals: with 8, a quarter cylinder's
+            grasp was missed (final ADD 23 mm in one episode of ten; 16 keeps all ten under
+            1 mm).
         rotations: Rotations about the closing axis per direction, over half a turn.
         offsets: Offsets along the fingers per (direction, rotation).
         tip_range_m: Where along gripper +z the object's far end may start.
@@ -38,7 +41,7 @@ class ParticleConfig:
         distinct_m: Particles closer than this (m, rotation counted at 20 mm) are duplicates.
     """
 
-    directions: int = 8
+    directions: int = 16
     rotations: int = 8
     offsets: int = 2
     tip_range_m: tuple[float, float] = (0.03, 0.06)
@@ -56,34 +59,76 @@ def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: flo
     Returns:
         The refined (4, 4) rest pose and its mean (robust) squared residual (m²).
     """
+    poses, costs = icp_refine_many(
+        np.asarray(rest_T, float)[None], points_gripper, object_sdf, iterations, damping, huber_m
+    )
+    return poses[0], float(costs[0])
 
-    def evaluate(pose, jacobian=False):
-        residual, jac = geometric_consistency_error(pose, points_gripper, object_sdf, jacobian)
-        return huber_residual(residual, jac, huber_m)
 
-    pose = rest_T.copy()
-    residual, _ = evaluate(pose)
-    cost = float(np.mean(residual**2))
+def icp_refine_many(
+    rest_T: np.ndarray, points_gripper, object_sdf, iterations: int, damping: float, huber_m=0.0
+):
+    """:func:`icp_refine` of C candidate poses at once: every candidate's points go to the SDF
+    in one call, and the 6 x 6 systems are solved together (one candidate at a time spent
+    most of its time in per-call overhead: 1.5 ms a candidate, against 0.1 ms batched). A
+    candidate stops at its first step that does not lower its cost.
+
+    Args:
+        rest_T: (C, 4, 4) starting rest poses.
+        points_gripper: (N, 3) observed points, gripper frame, m.
+
+    Returns:
+        (C, 4, 4) refined poses and their (C,) mean (robust) squared residuals, m².
+    """
+    poses = np.array(rest_T, dtype=float)
+    points = np.asarray(points_gripper, float)
+    count, n_points = len(poses), len(points)
+
+    def evaluate(batch: np.ndarray, jacobian: bool):
+        # q = R^T (P - t) for every candidate: (B, N, 3).
+        object_p = (points[None] - batch[:, None, :3, 3]) @ batch[:, :3, :3]
+        flat = object_p.reshape(-1, 3)
+        if jacobian:
+            value, gradient = object_sdf.value_and_gradient(flat)
+            jac = geometric_consistency_jacobian(gradient, flat)
+        else:
+            value, jac = object_sdf.value(flat), None
+        value, jac = huber_residual(value, jac, huber_m)
+        residual = value.reshape(len(batch), n_points)
+        return residual, None if jac is None else jac.reshape(len(batch), n_points, 6)
+
+    residual, _ = evaluate(poses, jacobian=False)
+    costs = np.mean(residual**2, axis=1)
+    active = np.arange(count)
     for _ in range(iterations):
-        residual, jac = evaluate(pose, jacobian=True)
-        hessian = jac.T @ jac
-        lam = damping * np.trace(hessian) / 6 + 1e-12
-        step = np.linalg.solve(hessian + lam * np.eye(6), -jac.T @ residual)
-        candidate = pose @ _exp(step)
-        new_residual, _ = evaluate(candidate)
-        new_cost = float(np.mean(new_residual**2))
-        if new_cost >= cost:
+        if len(active) == 0:
             break
-        pose, cost = candidate, new_cost
-        if np.linalg.norm(step) < 1e-7:
-            break
-    return pose, cost
+        residual, jac = evaluate(poses[active], jacobian=True)
+        jac_t = jac.transpose(0, 2, 1)
+        hessian = jac_t @ jac
+        lam = damping * np.trace(hessian, axis1=1, axis2=2) / 6 + 1e-12
+        gradient = (jac_t @ residual[..., None])[..., 0]
+        step = np.linalg.solve(hessian + lam[:, None, None] * np.eye(6), -gradient[..., None])[
+            ..., 0
+        ]
+        candidates = poses[active] @ _exp_many(step)
+        new_residual, _ = evaluate(candidates, jacobian=False)
+        new_costs = np.mean(new_residual**2, axis=1)
+        better = new_costs < costs[active]
+        poses[active[better]] = candidates[better]
+        costs[active[better]] = new_costs[better]
+        keep = better & (np.linalg.norm(step, axis=1) >= 1e-7)
+        active = active[keep]
+    return poses, costs
 
 
-def _exp(xi: np.ndarray) -> np.ndarray:
-    """Pose3 exponential map of (ω, v) (first-order translation: fine for small ICP steps)."""
-    rotation = Rotation.from_rotvec(xi[:3]).as_matrix()
-    return make_pose(rotation, xi[3:])
+def _exp_many(xi: np.ndarray) -> np.ndarray:
+    """Pose3 exponential maps of (B, 6) (ω, v) (first-order translation: fine for small ICP
+    steps), (B, 4, 4)."""
+    poses = np.tile(np.eye(4), (len(xi), 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+    poses[:, :3, 3] = xi[:, 3:]
+    return poses
 
 
 def initial_rest_poses(
@@ -137,28 +182,21 @@ def initial_rest_poses(
                 t_z = tip - rotated[:, 2].max()
                 candidates.append(make_pose(gripper_R_object, [t_x, t_y, t_z]))
 
-    refined = []
-    for pose in candidates:
-        pose, cost = icp_refine(
-            pose,
-            points_gripper,
-            object_sdf,
-            config.icp_iterations,
-            config.icp_damping,
-            config.icp_huber_m,
-        )
-        refined.append((pose, cost, False))
-    for pose in extra or []:
-        pose, cost = icp_refine(
-            np.asarray(pose, float),
-            points_gripper,
-            object_sdf,
-            config.icp_iterations,
-            config.icp_damping,
-            config.icp_huber_m,
-        )
-        refined.append((pose, cost, True))
-
+    starts = candidates + [np.asarray(pose, float) for pose in extra or []]
+    if not starts:
+        return []
+    poses, costs = icp_refine_many(
+        np.stack(starts),
+        points_gripper,
+        object_sdf,
+        config.icp_iterations,
+        config.icp_damping,
+        config.icp_huber_m,
+    )
+    refined = [
+        (pose, float(cost), index >= len(candidates))
+        for index, (pose, cost) in enumerate(zip(poses, costs, strict=True))
+    ]
     refined.sort(key=lambda item: (not item[2], item[1]))
     chosen: list[tuple[np.ndarray, float]] = []
     for pose, cost, _ in refined:
