@@ -80,6 +80,23 @@ def test_contact_resolves_what_local_geometry_cannot(name, seed):
     assert all(np.all(np.isfinite(e.world_T_object)) for e in estimates)
 
 
+def test_hopeless_particles_are_retired_and_stay_out_of_the_estimate(wrench_exact):
+    scene, frames, observations = wrench_exact
+    keep_all, _ = _run(
+        TacGraph(TacGraphConfig(particles=6, retire_cost_margin=None)), scene, frames, observations
+    )
+    assert all(np.isfinite(p.cost) for p in keep_all[-1].particles)
+    # A margin of 0 retires every particle but the best at each update: later updates then
+    # refine that one alone, and the retired ones are listed with infinite cost, weight 0.
+    only_best, _ = _run(
+        TacGraph(TacGraphConfig(particles=6, retire_cost_margin=0.0)), scene, frames, observations
+    )
+    final = only_best[-1]
+    assert final.trusted and np.isfinite(final.particles[0].cost)
+    assert all(not np.isfinite(p.cost) and p.weight == 0.0 for p in final.particles[1:])
+    assert final.particles[0].weight == 1.0
+
+
 def test_registry_builds_tacgraph_and_rejects_unknown_names():
     assert isinstance(make_estimator("tacgraph"), TacGraph)
     with pytest.raises(ValueError, match="tacgraph"):
