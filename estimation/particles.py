@@ -19,7 +19,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from estimation.factors import geometric_consistency_jacobian, huber_residual
-from estimation.se3 import make_pose
+from estimation.interface import Observation
+from estimation.se3 import invert_pose, make_pose, transform_points
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,24 @@ def _exp_many(xi: np.ndarray) -> np.ndarray:
     poses[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
     poses[:, :3, 3] = xi[:, 3:]
     return poses
+
+
+def t0_points(observation: Observation, max_points: int, rng: np.random.Generator) -> np.ndarray:
+    """The t = 0 cloud P, gripper frame, that every estimator starts from: the tactile points, the
+    camera's cloud moved into the gripper frame, then a random subset of ``max_points``.
+
+    Returns:
+        (N, 3) m, gripper frame.
+    """
+    points = observation.points_gripper
+    if observation.vision_points_world is not None:
+        gripper_T_world = invert_pose(observation.world_T_gripper)
+        points = np.vstack(
+            [points, transform_points(gripper_T_world, observation.vision_points_world)]
+        )
+    if len(points) > max_points:
+        points = points[np.sort(rng.choice(len(points), max_points, replace=False))]
+    return points
 
 
 def initial_rest_poses(

@@ -10,6 +10,10 @@ from estimation.interface import Estimator
 #: are only needed when it is asked for.
 ESTIMATORS: dict[str, str] = {
     "tacgraph": "estimation.tacgraph:TacGraph",
+    "icp": "estimation.icp:Icp",
+    "chsel": "estimation.chsel_estimator:Chsel",
+    "scope-v1": "estimation.scope:ScopeV1",
+    "scope-v2": "estimation.scope:ScopeV2",
 }
 
 

@@ -26,9 +26,9 @@ from estimation.factors import (
     non_penetration_factor,
 )
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
-from estimation.particles import ParticleConfig, initial_rest_poses
+from estimation.particles import ParticleConfig, initial_rest_poses, t0_points
 from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
-from estimation.se3 import check_rigid_transform, invert_pose, transform_points
+from estimation.se3 import check_rigid_transform, transform_points
 
 REST = gtsam.symbol("o", 0)
 
@@ -269,14 +269,7 @@ class TacGraph(Estimator):
         self._object_samples = np.asarray(samples)
         self._t = 0
 
-        points = observation.points_gripper
-        if observation.vision_points_world is not None:
-            gripper_T_world = invert_pose(observation.world_T_gripper)
-            points = np.vstack(
-                [points, transform_points(gripper_T_world, observation.vision_points_world)]
-            )
-        if len(points) > cfg.max_points:
-            points = points[np.sort(rng.choice(len(points), cfg.max_points, replace=False))]
+        points = t0_points(observation, cfg.max_points, rng)
         self._points = points
 
         seeds = initial_rest_poses(

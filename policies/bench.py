@@ -2,7 +2,8 @@
 
 Rows (this grows with later issues): a grasp (``TactileWorld.reset``, which includes
 rendering the t = 0 pads), a poke (``TactileWorld.poke``: approach, settle, observe,
-retract), and rendering both pads alone; the estimator's update by K and T; the time the
+retract), and rendering both pads alone; the estimator's update by K and T (TacGraph by K,
+the baselines with their own particle settings); the time the
 ``info-gain`` policy takes to choose a poke (TacGraph, K = 16); and a whole episode
 (grasp, pokes, estimation, insertion: ``scripted``, TacGraph, K = 16).
 """
@@ -110,22 +111,27 @@ def bench_estimator(
     steps=ESTIMATOR_STEPS,
     episodes: int = 2,
 ) -> list[dict]:
-    """Update time by particle count K and step T: rows of the issue's format."""
+    """Update time by particle count K and step T: rows of the issue's format.
+
+    TacGraph runs once per K in ``particles``; every other estimator runs once, with its own
+    particle settings (its defaults), and its rows report the particle count it kept.
+    """
     from estimation.registry import make_estimator
     from estimation.tacgraph import TacGraphConfig
 
     horizon = max(steps) + 2
     inputs = [_observations(object_name, horizon, seed) for seed in range(episodes)]
     rows = []
-    for count in particles:
+    for count in particles if name == "tacgraph" else [None]:
         per_step: dict[int, list[float]] = {t: [] for t in range(1, horizon + 1)}
         init_ms = []
         for scene, observations in inputs:
             kwargs = {"config": TacGraphConfig(particles=count)} if name == "tacgraph" else {}
             estimator = make_estimator(name, **kwargs)
             start = time.perf_counter()
-            estimator.reset(scene, observations[0], np.random.default_rng(0))
+            estimate = estimator.reset(scene, observations[0], np.random.default_rng(0))
             init_ms.append(1e3 * (time.perf_counter() - start))
+            kept = count if count is not None else len(estimate.particles)
             for t, observation in enumerate(observations[1:], start=1):
                 start = time.perf_counter()
                 estimator.update(observation)
@@ -135,7 +141,7 @@ def bench_estimator(
             rows.append(
                 {
                     "estimator": name,
-                    "particles": count,
+                    "particles": kept,
                     "steps": t,
                     "update_ms_median": float(np.median(window)),
                     "update_ms_p95": float(np.percentile(window, 95)),

@@ -457,7 +457,8 @@ class EvaluationResult:
         ]
 
     def markdown(self) -> str:
-        """The paper's Tables I–IV and the t = 0 vs final ADD table, as Markdown."""
+        """The paper's Tables I–IV, the t = 0 vs final ADD table and the estimators' update
+        times, as Markdown."""
         return _report(self)
 
 
@@ -624,7 +625,7 @@ def _preflight(config: EvaluationConfig) -> dict[str, str]:
     specs = {name: ESTIMATORS[name] for name in config.estimators}
     for name, spec in specs.items():
         try:
-            _import(spec)
+            _import(spec)()  # building one imports an optional baseline's own dependencies
         except (ImportError, AttributeError) as error:
             raise RuntimeError(f"estimator {name!r} ({spec}) cannot be loaded: {error}") from error
     for object_spec in config.objects:
@@ -719,6 +720,7 @@ def _report(result: EvaluationResult) -> str:
     parts += tables.force()
     parts += tables.insertion()
     parts += tables.add_t0_vs_final()
+    parts += tables.update_time()
     return "\n".join(parts) + "\n"
 
 
@@ -888,6 +890,22 @@ class _Tables:
             "pokes: what contact resolves that the tactile point cloud cannot."
         )
         return _section("ADD at t = 0 vs final (mm)", header, lines, note=note)
+
+    def update_time(self) -> list[str]:
+        header = ["Regime", "Method", "Reset (ms)", "Update (ms)", "Episodes"]
+        lines = []
+        for row in self.rows:
+            episodes = self._select(row)
+            reset = [step.update_ms for episode in episodes for step in episode.steps[:1]]
+            update = [step.update_ms for episode in episodes for step in episode.steps[1:]]
+            times = [_mean_std(reset), _mean_std(update), str(len(episodes))]
+            lines.append([*self._lead(row), *times])
+        note = (
+            "Wall time of the estimator's reset (t = 0: initial particles, ICP, set-up) and of "
+            "each later update, mean (std) over every step of every object (the paper reports "
+            "no timings). Each estimator runs with its own particle settings."
+        )
+        return _section("Update time per estimator (ms)", header, lines, note=note)
 
 
 def _step_values(episodes: list[EpisodeResult], name: str) -> list[float]:
