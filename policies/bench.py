@@ -121,6 +121,12 @@ def bench_estimator(
 
     horizon = max(steps) + 2
     inputs = [_observations(object_name, horizon, seed) for seed in range(episodes)]
+    # One untimed episode first: the first use in a process loads the compiled SDF kernels
+    # (numba's disk cache, ~0.3 s) and builds the SDF grids, once per process, not per reset.
+    scene, observations = inputs[0]
+    warm_up = make_estimator(name)
+    warm_up.reset(scene, observations[0], np.random.default_rng(0))
+    warm_up.update(observations[1])
     rows = []
     for count in particles if name == "tacgraph" else [None]:
         per_step: dict[int, list[float]] = {t: [] for t in range(1, horizon + 1)}
