@@ -85,6 +85,63 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _make_tactile_data(args: argparse.Namespace) -> int:
+    from tacgraph_gym.tactile_data import TactileDataConfig, make_tactile_data
+
+    config = TactileDataConfig(
+        objects=tuple(_split(args.objects)),
+        samples=args.samples,
+        seed=args.seed,
+        shard_size=args.shard_size,
+        pokes_per_grasp=args.pokes_per_grasp,
+        deltas_per_grasp=args.deltas_per_grasp,
+        end_in_pad_probability=args.end_in_pad,
+    )
+    paths = make_tactile_data(config, Path(args.out), progress=not args.quiet)
+    print(f"wrote {len(paths)} shards ({config.samples} samples) to {args.out}")
+    return 0
+
+
+def _train_tactile(args: argparse.Namespace) -> int:
+    from estimation.tactile_training import TactileTrainConfig, train_tactile
+
+    config = TactileTrainConfig(
+        depth_epochs=args.depth_epochs,
+        marker_epochs=args.marker_epochs,
+        patience=args.patience,
+        batch_size=args.batch_size,
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        threads=args.threads,
+        max_steps=args.max_steps,
+    )
+    folders = [Path(folder) for folder in _split(args.data)]
+    summary = train_tactile(folders, Path(args.out), config, progress=not args.quiet)
+    print(json.dumps(summary, indent=1))
+    print(f"wrote the weights, logs (*.csv) and summary.json to {args.out}")
+    return 0
+
+
+def _eval_tactile(args: argparse.Namespace) -> int:
+    from policies.tactile_eval import TactileEvalConfig, evaluate_tactile
+
+    config = TactileEvalConfig(
+        objects=tuple(_split(args.objects)),
+        grasps=args.grasps,
+        seed=args.seed,
+        threads=args.threads,
+        weights=args.weights,
+    )
+    result = evaluate_tactile(config, progress=not args.quiet)
+    print(json.dumps(result, indent=1))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
 def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
@@ -183,6 +240,95 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="continue from the newest checkpoint in --out"
     )
     train.set_defaults(func=_train)
+
+    data = commands.add_parser(
+        "make-tactile-data",
+        help="labelled pad readings (random grasps, pokes, delta motions) for the tactile models",
+        description="Generates the tactile models' training data as the paper collected it "
+        "(section V-B), in resumable, seeded shards. See tacgraph_gym/tactile_data.py.",
+    )
+    data.add_argument(
+        "--objects",
+        default="cylinder,rectangle,quarter_cylinder",
+        help="comma-separated objects to grasp (default: the three train objects)",
+    )
+    data.add_argument("--samples", type=int, default=6000, help="total samples (default 6000)")
+    data.add_argument("--out", required=True, help="output folder (rerun to resume)")
+    data.add_argument("--seed", type=int, default=0, help="data set seed (default 0)")
+    data.add_argument("--shard-size", type=int, default=240, help="samples per shard file")
+    data.add_argument("--pokes-per-grasp", type=int, default=2, help="random pokes per grasp")
+    data.add_argument(
+        "--deltas-per-grasp", type=int, default=3, help="random delta motions per grasp"
+    )
+    data.add_argument(
+        "--end-in-pad",
+        type=float,
+        default=0.0,
+        help="share of delta motions with the grasp slid so an object end lies in the pads",
+    )
+    data.add_argument("--quiet", action="store_true", help="no progress bar")
+    data.set_defaults(func=_make_tactile_data)
+
+    train_tactile = commands.add_parser(
+        "train-tactile",
+        help="train the depth, displacement and wrench models (resumable, early stopping)",
+        description="Trains the three tactile models on make-tactile-data shards, with a "
+        "validation split by grasp, early stopping, CSV logs and resumable checkpoints; "
+        "writes depth.pt, displacement.pt, wrench.pt and summary.json to --out.",
+    )
+    train_tactile.add_argument(
+        "--data", required=True, help="folder(s) of make-tactile-data shards, comma-separated"
+    )
+    train_tactile.add_argument(
+        "--out", required=True, help="output folder (estimation/weights to ship the models)"
+    )
+    train_tactile.add_argument(
+        "--depth-epochs", type=int, default=12, help="most epochs of the depth model (default 12)"
+    )
+    train_tactile.add_argument(
+        "--marker-epochs",
+        type=int,
+        default=60,
+        help="most epochs of the displacement and wrench models, each (default 60)",
+    )
+    train_tactile.add_argument(
+        "--patience", type=int, default=6, help="stop after this many epochs without progress"
+    )
+    train_tactile.add_argument("--batch-size", type=int, default=32, help="samples per step")
+    train_tactile.add_argument(
+        "--val-fraction", type=float, default=0.15, help="share of grasps held out (0-1)"
+    )
+    train_tactile.add_argument("--seed", type=int, default=0, help="split and init seed")
+    train_tactile.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    train_tactile.add_argument(
+        "--max-steps", type=int, default=None, help="stop each model after this many steps"
+    )
+    train_tactile.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_tactile.set_defaults(func=_train_tactile)
+
+    eval_tactile = commands.add_parser(
+        "eval-tactile",
+        help="the tactile models' errors on objects and grasps they never trained on",
+        description="Grasps each object with unseen seeds, pokes it at random and with the "
+        "paper's pokes, and compares the learned models with the simulator's truth: depth "
+        "(mm), point cloud (mm), displacement (mm, deg), wrench (N, N·mm), contact P/R/F1.",
+    )
+    eval_tactile.add_argument(
+        "--objects",
+        default="slanted_rectangle,wrench,screwdriver",
+        help="comma-separated objects (default: the three test objects)",
+    )
+    eval_tactile.add_argument("--grasps", type=int, default=20, help="grasps per object")
+    eval_tactile.add_argument(
+        "--seed", type=int, default=1_000_000, help="first grasp seed (default 1000000)"
+    )
+    eval_tactile.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    eval_tactile.add_argument(
+        "--weights", default=None, help="folder of model files (default: the shipped weights)"
+    )
+    eval_tactile.add_argument("--json", default=None, help="also write the results here")
+    eval_tactile.add_argument("--quiet", action="store_true", help="no progress bar")
+    eval_tactile.set_defaults(func=_eval_tactile)
     return parser
 
 

@@ -183,6 +183,7 @@ class OracleTactileSource:
 #: source's torch is only needed when asked for).
 TACTILE_SOURCES: dict[str, str] = {
     "oracle": "tacgraph_gym.tactile_source:OracleTactileSource",
+    "learned": "tacgraph_gym.learned_source:LearnedTactileSource",
 }
 
 
