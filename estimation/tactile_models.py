@@ -586,6 +586,18 @@ class TactileModels:
         rgb_pooled = np.asarray(rgb_pooled)
         if rgb_pooled.ndim != 5 or rgb_pooled.shape[1:] != (2, h, w, 3):
             raise ValueError(f"rgb_pooled must be (N, 2, {h}, {w}, 3), got {rgb_pooled.shape}")
+        # One thread, always: torch's CPU kernels sum in an order that depends on the thread
+        # count, and the evaluation's worker processes must give the serial run's results
+        # bit for bit (one thread is also the fastest for these small models: 5.5 ms a pair).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._predict_batch(rgb_pooled, background_pooled, marker_shift_px, gap_m)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _predict_batch(self, rgb_pooled, background_pooled, marker_shift_px, gap_m):
+        h, w = self.geometry.pooled_px
         count = rgb_pooled.shape[0]
         difference = image_difference(rgb_pooled, background_pooled).reshape(count * 2, 3, h, w)
         depth_mm = self.depth(torch.from_numpy(difference)).clamp_min(0.0).numpy()

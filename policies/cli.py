@@ -43,7 +43,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         objects=tuple(_split(args.objects)),
         estimators=tuple(_split(args.estimators)),
         regimes=tuple(_split(args.regimes)),
-        tactile=args.tactile,
+        **({"tactile": args.tactile} if args.tactile else {}),  # default: EvaluationConfig's
         policies=tuple(_split(args.policies)),
         episodes=args.episodes,
         seed=args.seed,
@@ -205,7 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="tactile",
         help="tactile and/or vision+tactile (default tactile)",
     )
-    evaluate.add_argument("--tactile", default="oracle", help="tactile source: oracle (default)")
+    evaluate.add_argument(
+        "--tactile",
+        default=None,
+        help="tactile source: learned (the trained models; the default where they are "
+        "present) or oracle (the truth with the learned models' measured noise)",
+    )
     evaluate.add_argument(
         "--policies",
         default="scripted,info-gain",

@@ -62,6 +62,7 @@ from tacgraph_gym.tactile_source import (
     TACTILE_SOURCES,
     OracleNoiseConfig,
     TactileSource,
+    default_tactile_source,
     make_tactile_source,
 )
 from tacgraph_gym.world import PAPER_POKES, Frame, Poke, TactileWorld, WorldConfig
@@ -205,7 +206,8 @@ class EvaluationConfig:
             or ``"insertion"`` (the four insertion objects).
         estimators: Names from :data:`estimation.registry.ESTIMATORS`.
         regimes: Any of :data:`REGIMES`.
-        tactile: A tactile source from :data:`tacgraph_gym.tactile_source.TACTILE_SOURCES`.
+        tactile: A tactile source from :data:`tacgraph_gym.tactile_source.TACTILE_SOURCES`;
+            default ``learned`` where the trained models are present, else ``oracle``.
         policies: Names from :data:`POLICIES`.
         episodes: Episodes (grasps) per object and regime.
         seed: Episode i grasps with seed ``seed + i``; non-negative.
@@ -222,7 +224,7 @@ class EvaluationConfig:
     objects: tuple[str, ...] = INSERTION_OBJECTS
     estimators: tuple[str, ...] = ("tacgraph",)
     regimes: tuple[str, ...] = ("tactile",)
-    tactile: str = "oracle"
+    tactile: str = field(default_factory=default_tactile_source)
     policies: tuple[str, ...] = ("scripted",)
     episodes: int = 10
     seed: int = 0

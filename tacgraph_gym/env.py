@@ -40,7 +40,11 @@ from estimation.registry import ESTIMATORS, make_estimator
 from estimation.se3 import invert_pose, rotation_angle_rad, transform_points
 from tacgraph_gym.camera import CameraConfig
 from tacgraph_gym.pokes import POKE_ACTION_DIM, Poke
-from tacgraph_gym.tactile_source import TACTILE_SOURCES, make_tactile_source
+from tacgraph_gym.tactile_source import (
+    TACTILE_SOURCES,
+    default_tactile_source,
+    make_tactile_source,
+)
 from tacgraph_gym.world import PAPER_POKES, Frame, InsertionResult, TactileWorld, WorldConfig
 
 __all__ = [
@@ -101,7 +105,8 @@ class PegInsertionConfig:
         estimator: A name from :data:`estimation.registry.ESTIMATORS`.
         estimator_kwargs: Passed to the estimator, e.g. ``{"config": TacGraphConfig(particles=4)}``
             (copied).
-        tactile: A name from :data:`tacgraph_gym.tactile_source.TACTILE_SOURCES`.
+        tactile: A name from :data:`tacgraph_gym.tactile_source.TACTILE_SOURCES`; default
+            ``learned`` where the trained models are present (they ship), else ``oracle``.
         tactile_kwargs: Passed to the tactile source, e.g. ``{"config": OracleNoiseConfig()}``
             (copied).
         vision: Add the external camera's cloud at t = 0 (the paper's vision+tactile regime).
@@ -129,7 +134,7 @@ class PegInsertionConfig:
     object: str | os.PathLike = "cylinder"
     estimator: str = "tacgraph"
     estimator_kwargs: dict[str, Any] = field(default_factory=dict)
-    tactile: str = "oracle"
+    tactile: str = field(default_factory=default_tactile_source)
     tactile_kwargs: dict[str, Any] = field(default_factory=dict)
     vision: bool = False
     max_pokes: int = 3

@@ -18,16 +18,19 @@ from __future__ import annotations
 import importlib
 import math
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+import estimation
 from estimation.interface import Observation
 from tacgraph_gym.world import Frame
 
 __all__ = [
     "TACTILE_SOURCES",
+    "default_tactile_source",
     "OracleNoiseConfig",
     "OracleTactileSource",
     "TactileSource",
@@ -47,9 +50,13 @@ class TactileSource(Protocol):
 class OracleNoiseConfig:
     """Noise of the ``oracle`` tactile source. SI units; every sigma is one standard deviation.
 
-    The defaults are the accuracy of a good trained tactile model (0.1 mm, 0.2°, 0.1 N), so an
-    estimator evaluated on them meets realistic, non-zero input noise. All zeros (and a large
-    ``max_points_per_pad``) gives the ground truth itself.
+    The defaults are the shipped learned models' errors on the test objects they never saw
+    (``tacgraph eval-tactile``, README), so that oracle results predict learned ones: mean
+    error norms of 0.19 mm (points to the surface), 0.155 mm and 0.53° (δ), 0.46 N and
+    10.3 N·mm (wrench), turned into per-axis sigmas (a 3-D Gaussian's mean norm is 1.60 σ, a
+    point's distance to the surface 0.80 σ). The learned errors are not isotropic (the force
+    error lies mostly along the closing axis), so these are a summary, not a model. All
+    zeros (and a large ``max_points_per_pad``) gives the ground truth itself.
 
     Attributes:
         points_sigma_m: Isotropic Gaussian noise added to each tactile point, per axis.
@@ -65,12 +72,12 @@ class OracleNoiseConfig:
             above this, as the paper detects contact from the wrench.
     """
 
-    points_sigma_m: float = 1e-4
+    points_sigma_m: float = 2.4e-4
     max_points_per_pad: int = 800
     displacement_sigma_m: float = 1e-4
-    displacement_sigma_rad: float = 0.0035
-    force_sigma_n: float = 0.1
-    torque_sigma_nm: float = 0.002
+    displacement_sigma_rad: float = 0.0058
+    force_sigma_n: float = 0.29
+    torque_sigma_nm: float = 0.0064
     contact_threshold_n: float = 0.5
 
     def __post_init__(self):
@@ -185,6 +192,18 @@ TACTILE_SOURCES: dict[str, str] = {
     "oracle": "tacgraph_gym.tactile_source:OracleTactileSource",
     "learned": "tacgraph_gym.learned_source:LearnedTactileSource",
 }
+
+# The learned source's model files (estimation.tactile_models.WEIGHTS_DIR and WEIGHT_FILES),
+# looked for without importing torch.
+_LEARNED_WEIGHTS = Path(estimation.__file__).resolve().parent / "weights"
+_LEARNED_FILES = ("depth.pt", "displacement.pt", "wrench.pt")
+
+
+def default_tactile_source() -> str:
+    """``"learned"`` where the trained models are present (the shipped weights), else
+    ``"oracle"``: the default tactile source of the env, the evaluation and the CLI."""
+    present = all((_LEARNED_WEIGHTS / name).is_file() for name in _LEARNED_FILES)
+    return "learned" if present else "oracle"
 
 
 def make_tactile_source(name: str, **kwargs) -> TactileSource:

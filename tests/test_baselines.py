@@ -23,15 +23,24 @@ from estimation.registry import make_estimator
 from estimation.scope import SCOPE_V2, Scope, ScopeConfig, ScopeV1, ScopeV2
 from estimation.sdf import SdfConfig, signed_distance_field
 from estimation.se3 import pose_from_rotvec, transform_points
-from tacgraph_gym.tactile_source import OracleTactileSource
+from tacgraph_gym.tactile_source import OracleNoiseConfig, OracleTactileSource
 from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
+
+# The mechanics tests run on light input noise (a third of the learned models' errors, the
+# oracle's defaults): what they check is how each baseline works, not how it copes.
+LIGHT_NOISE = OracleNoiseConfig(
+    points_sigma_m=1e-4,
+    displacement_sigma_rad=0.0035,
+    force_sigma_n=0.1,
+    torque_sigma_nm=0.002,
+)
 
 
 def _episode(name: str, seed: int):
     """Frames and default-noise oracle observations of one paper-protocol episode."""
     with TactileWorld(WorldConfig(object=name)) as world:
         rng = np.random.default_rng(seed)
-        source = OracleTactileSource()
+        source = OracleTactileSource(LIGHT_NOISE)
         frames = [world.reset(seed=seed)] + [world.poke(poke) for poke in PAPER_POKES]
         observations = [source.observe(frame, rng) for frame in frames]
         scene = Scene(world.object.mesh, world.environment.mesh)

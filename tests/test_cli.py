@@ -52,7 +52,10 @@ def test_bad_object_is_a_clear_error_not_a_traceback(tmp_path, capsys):
 
 def test_the_main_job_compares_scripted_and_info_gain_on_the_insertion_objects():
     from policies.cli import build_parser
+    from policies.evaluate import EvaluationConfig
 
     args = build_parser().parse_args(["evaluate"])
     assert args.policies.split(",") == ["scripted", "info-gain"]
-    assert args.objects == "insertion" and args.regimes == "tactile" and args.tactile == "oracle"
+    assert args.objects == "insertion" and args.regimes == "tactile"
+    # No --tactile: the evaluation's default, the learned models wherever they are present.
+    assert args.tactile is None and EvaluationConfig().tactile == "learned"

@@ -17,6 +17,7 @@ from policies.evaluate import (
     run_evaluation,
 )
 from tacgraph_gym.objects import INSERTION_OBJECTS, OBJECT_NAMES
+from tacgraph_gym.tactile_source import default_tactile_source
 from tacgraph_gym.world import PAPER_POKES
 
 TIMING = ("update_ms", "wall_s")
@@ -51,7 +52,7 @@ def test_json_has_every_field_with_the_right_types(cli_run):
         assert episode["object"] == "wrench" and episode["estimator"] == "tacgraph"
         assert (episode["regime"], episode["tactile"], episode["policy"]) == (
             "tactile",
-            "oracle",
+            default_tactile_source(),
             "scripted",
         )
         assert isinstance(episode["inserted"], bool)
