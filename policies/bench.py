@@ -32,6 +32,8 @@ TARGETS_MS = {
     "pads_ms": 20.0,
     "update_ms_k16": 20.0,
     "choose_ms_k16": 30.0,
+    "tactile_models_ms": 10.0,
+    "episode_ms": 1000.0,
 }
 #: Particles of the policy and episode rows, and at most this many episodes per object.
 POLICY_PARTICLES = 16
@@ -158,16 +160,51 @@ def bench_estimator(
 
 
 def _episode_inputs(name: str, seed: int):
-    """A fresh world, TacGraph with K = 16, the oracle source and its generator."""
+    """A fresh world, TacGraph with K = 16, the default tactile source (the learned models
+    where present) and a generator."""
     from estimation.interface import Scene
     from estimation.registry import make_estimator
     from estimation.tacgraph import TacGraphConfig
-    from tacgraph_gym.tactile_source import OracleTactileSource
+    from tacgraph_gym.tactile_source import default_tactile_source, make_tactile_source
 
     world = TactileWorld(WorldConfig(object=name))
     scene = Scene(world.object.mesh, world.environment.mesh)
     estimator = make_estimator("tacgraph", config=TacGraphConfig(particles=POLICY_PARTICLES))
-    return world, scene, estimator, OracleTactileSource(), np.random.default_rng(seed)
+    source = make_tactile_source(default_tactile_source())
+    return world, scene, estimator, source, np.random.default_rng(seed)
+
+
+def bench_tactile_models(name: str, repeats: int) -> dict | None:
+    """The learned source on one object's frames (a grasp and its paper pokes per repeat):
+    the three models on both pads (``predict``), and the whole ``observe`` (with the point
+    cloud's de-projection), medians. None where the models are not present."""
+    from tacgraph_gym.tactile_source import default_tactile_source, make_tactile_source
+
+    if default_tactile_source() != "learned":
+        return None
+    source = make_tactile_source("learned")
+    frames = []
+    with TactileWorld(WorldConfig(object=name)) as world:
+        for seed in range(repeats):
+            frames.append(world.reset(seed=seed))
+            frames += [world.poke(poke) for poke in PAPER_POKES]
+    rng = np.random.default_rng(0)
+    source.observe(frames[0], rng)  # the first call loads the models
+    predict_s, observe_s = [], []
+    for frame in frames:
+        start = time.perf_counter()
+        source.predict(frame)
+        predict_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        source.observe(frame, rng)
+        observe_s.append(time.perf_counter() - start)
+    return {
+        "object": name,
+        "frames": len(frames),
+        "predict_ms_median": 1e3 * float(np.median(predict_s)),
+        "predict_ms_p95": 1e3 * float(np.percentile(predict_s, 95)),
+        "observe_ms_median": 1e3 * float(np.median(observe_s)),
+    }
 
 
 def bench_policy(name: str, episodes: int) -> dict:
@@ -268,6 +305,9 @@ def run_benchmark(
         key: float(np.median([row[key] for row in rows]))
         for key in ("reset_ms", "poke_ms", "pads_ms")
     }
+    tactile_rows = [
+        row for row in (bench_tactile_models(name, min(repeats, 5)) for name in names) if row
+    ]
     estimator_rows = []
     for name in estimators or []:
         estimator_rows += bench_estimator(name, particles=particles)
@@ -284,6 +324,7 @@ def run_benchmark(
         "targets_ms": TARGETS_MS,
         "rows": rows,
         "median_over_objects": overall,
+        "tactile_models": tactile_rows,
         "estimator": estimator_rows,
         "policy": policy_rows,
         "episode": episode_rows,
@@ -298,6 +339,16 @@ def run_benchmark(
         f"{'median':<20}{overall['reset_ms']:>10.1f}{overall['poke_ms']:>10.1f}{'':>10}"
         f"{overall['pads_ms']:>10.1f}"
     )
+    if tactile_rows:
+        print(
+            f"\n{'learned models':<20}{'frames':>7}{'predict ms':>12}{'p95 ms':>9}"
+            f"{'observe ms':>12}"
+        )
+        for row in tactile_rows:
+            print(
+                f"{row['object']:<20}{row['frames']:>7}{row['predict_ms_median']:>12.1f}"
+                f"{row['predict_ms_p95']:>9.1f}{row['observe_ms_median']:>12.1f}"
+            )
     if estimator_rows:
         print(f"\n{'estimator':<12}{'K':>4}{'T':>5}{'update ms':>11}{'p95 ms':>9}{'init ms':>9}")
         for row in estimator_rows:
@@ -334,7 +385,8 @@ def run_benchmark(
         f"targets: grasp <= {targets['reset_ms']:.0f} ms, poke <= {targets['poke_ms']:.0f} ms, "
         f"pads <= {targets['pads_ms']:.0f} ms, TacGraph update at K = 16 <= "
         f"{targets['update_ms_k16']:.0f} ms, info-gain choice at K = 16 <= "
-        f"{targets['choose_ms_k16']:.0f} ms"
+        f"{targets['choose_ms_k16']:.0f} ms, learned models on both pads <= "
+        f"{targets['tactile_models_ms']:.0f} ms"
     )
     print(f"machine: {result['machine']}; one core: {one_core}; {result['date']}")
     if json_path:

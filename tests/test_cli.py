@@ -40,6 +40,9 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     for row in rows:
         assert row["estimator"] == "tacgraph"
         assert 0 < row["update_ms_median"] <= row["update_ms_p95"]
+    (models,) = result["tactile_models"]  # the shipped learned models, on the cylinder
+    assert models["frames"] == 4  # a grasp and the paper's three pokes
+    assert 0 < models["predict_ms_median"] <= models["predict_ms_p95"]
     assert "poke ms" in capsys.readouterr().out
 
 
