@@ -293,10 +293,13 @@ def run_benchmark(
     one_core: bool = True,
     estimators: list[str] | None = ("tacgraph",),
     particles=ESTIMATOR_PARTICLES,
+    steps=ESTIMATOR_STEPS,
 ) -> dict:
     """Times every object, prints a table, optionally writes JSON; returns the result."""
     if repeats < 1:
         raise ValueError(f"--repeats must be at least 1, got {repeats}")
+    if not steps or min(steps) < 1 or not particles or min(particles) < 1:
+        raise ValueError(f"--steps and --particles must be positive, got {steps}, {particles}")
     names = list(OBJECT_NAMES) if objects in (["all"], []) else objects
     if one_core:
         _pin_to_one_core()
@@ -310,7 +313,7 @@ def run_benchmark(
     ]
     estimator_rows = []
     for name in estimators or []:
-        estimator_rows += bench_estimator(name, particles=particles)
+        estimator_rows += bench_estimator(name, particles=particles, steps=steps)
     policy_rows, episode_rows = [], []
     if "tacgraph" in (estimators or []):
         episodes = min(repeats, POLICY_EPISODES)

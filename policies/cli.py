@@ -32,6 +32,7 @@ def _bench(args: argparse.Namespace) -> int:
         one_core=not args.all_cores,
         estimators=estimators,
         particles=tuple(int(k) for k in _split(args.particles)),
+        steps=tuple(int(t) for t in _split(args.steps)),
     )
     return 0
 
@@ -181,7 +182,14 @@ def build_parser() -> argparse.ArgumentParser:
         help='estimators whose update time to measure (comma-separated), or "none"',
     )
     bench.add_argument(
-        "--particles", default="1,4,16,64", help="particle counts K of the estimator rows"
+        "--particles",
+        default="1,4,16,64",
+        help="particle counts K of TacGraph's rows (the baselines keep their own settings)",
+    )
+    bench.add_argument(
+        "--steps",
+        default="3,10,30",
+        help="steps T of the estimator rows (each the median over updates T-2..T+2)",
     )
     bench.set_defaults(func=_bench)
 
