@@ -55,7 +55,9 @@ def wrench_exact():
 def test_noise_free_inputs_with_the_true_rest_pose_among_particles_give_the_truth(wrench_exact):
     scene, frames, observations = wrench_exact
     truth = frames[0].truth.gripper_T_object_rest
-    estimator = TacGraph(TacGraphConfig(particles=4))
+    # Noise-free wrench: h4's sigmas a half of the defaults' (which allow for the learned
+    # models' noise), as one would set them for an exact sensor.
+    estimator = TacGraph(TacGraphConfig(particles=4, force_sigma_n=0.3, torque_sigma_nm=0.006))
     estimates, adds = _run(estimator, scene, frames, observations, initial_rest_poses=[truth])
     assert adds[-1] < 0.1e-3, [a * 1e3 for a in adds]
     final = estimates[-1]
