@@ -74,10 +74,10 @@ FORMAT_VERSION = 1
 DEPTH_SCALE = 32.0
 #: The command that regenerates the shipped weights, quoted by every loading error.
 REGENERATE = (
-    "tacgraph make-tactile-data --samples 8000 --out /work/data/tactile --seed 0 && "
+    "tacgraph make-tactile-data --samples 8000 --out data/tactile --seed 0 && "
     "tacgraph make-tactile-data --samples 3000 --pokes-per-grasp 0 --deltas-per-grasp 4 "
-    "--end-in-pad 0.75 --out /work/data/tactile_ends --seed 1 && "
-    "tacgraph train-tactile --data /work/data/tactile,/work/data/tactile_ends "
+    "--end-in-pad 0.75 --out data/tactile_ends --seed 1 && "
+    "tacgraph train-tactile --data data/tactile,data/tactile_ends "
     "--out estimation/weights"
 )
 _MARKER_CHANNELS = 10
