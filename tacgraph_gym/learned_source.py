@@ -32,6 +32,7 @@ from estimation.interface import Observation
 from estimation.se3 import pose_from_rotvec
 from estimation.tactile_models import WEIGHTS_DIR, TactileModels, TactilePrediction, deproject
 from tacgraph_gym.tactile import GelPadConfig, PadRenderer
+from tacgraph_gym.tactile_source import subsample_rows
 from tacgraph_gym.world import Frame
 
 __all__ = ["LearnedSourceConfig", "LearnedTactileSource", "no_contact_image"]
@@ -143,12 +144,7 @@ class LearnedTactileSource:
             grasp_wrench, in_contact = prediction.grasp_wrench, prediction.in_contact
         points = []
         for pad_points in self.points(frame, prediction):
-            if len(pad_points) > self.config.max_points_per_pad:
-                keep = rng.choice(
-                    len(pad_points), size=self.config.max_points_per_pad, replace=False
-                )
-                pad_points = pad_points[np.sort(keep)]
-            points.append(pad_points)
+            points.append(subsample_rows(pad_points, self.config.max_points_per_pad, rng))
         return Observation(
             world_T_gripper=frame.world_T_gripper.copy(),
             points_gripper=np.concatenate(points, axis=0),

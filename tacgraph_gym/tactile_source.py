@@ -35,6 +35,7 @@ __all__ = [
     "OracleTactileSource",
     "TactileSource",
     "make_tactile_source",
+    "subsample_rows",
 ]
 
 
@@ -180,10 +181,16 @@ class OracleTactileSource:
         """One pad's (N, 3) m cloud, gripper frame: a random subset plus noise."""
         cfg = self.config
         points = np.asarray(points_gripper, dtype=float).reshape(-1, 3)
-        if len(points) > cfg.max_points_per_pad:
-            keep = np.sort(rng.choice(len(points), size=cfg.max_points_per_pad, replace=False))
-            points = points[keep]
+        points = subsample_rows(points, cfg.max_points_per_pad, rng)
         return points + cfg.points_sigma_m * rng.standard_normal(points.shape)
+
+
+def subsample_rows(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``count`` rows of ``points``, drawn uniformly without replacement, in their
+    original order (every tactile source subsamples a pad's cloud this way)."""
+    if len(points) <= count:
+        return points
+    return points[np.sort(rng.choice(len(points), size=count, replace=False))]
 
 
 #: Tactile sources by name, as ``"module:Class"`` (imported on first use, so the learned
