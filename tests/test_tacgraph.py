@@ -99,6 +99,27 @@ def test_hopeless_particles_are_retired_and_stay_out_of_the_estimate(wrench_exac
     assert final.particles[0].weight == 1.0
 
 
+def test_old_steps_fold_into_one_gaussian_factor(wrench_exact):
+    """The fixed-lag smoother's bound: however many steps, each particle's iSAM2 graph keeps at
+    most ``marginalize_lag`` steps of nonlinear factors plus h1, and one folded Gaussian
+    factor for all older steps (one per step made the update grow with T)."""
+    import gtsam
+
+    scene, frames, observations = wrench_exact
+    config = TacGraphConfig(particles=2, marginalize_lag=2, retire_cost_margin=None)
+    estimator = TacGraph(config)
+    estimator.reset(scene, observations[0], np.random.default_rng(0))
+    for observation in observations[1:] * 3:  # nine pokes' worth of contact steps
+        estimator.update(observation)
+    for particle in estimator._particles:
+        graph = particle.isam.getFactorsUnsafe()
+        factors = [graph.at(i) for i in range(graph.size()) if graph.exists(i)]
+        folded = [f for f in factors if isinstance(f, gtsam.LinearContainerFactor)]
+        custom = [f for f in factors if isinstance(f, gtsam.CustomFactor)]
+        assert len(folded) == 1
+        assert len(custom) <= 1 + 3 * config.marginalize_lag  # h1, then h2-h4 per kept step
+
+
 def test_registry_builds_tacgraph_and_rejects_unknown_names():
     assert isinstance(make_estimator("tacgraph"), TacGraph)
     with pytest.raises(ValueError, match="tacgraph"):
