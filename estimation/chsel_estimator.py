@@ -31,11 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from estimation.icp import closest_point_contact, surface_samples
+from estimation.icp import closest_point_contact
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
-from estimation.particles import ParticleConfig, initial_rest_poses, t0_points
-from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
-from estimation.se3 import check_finite, invert_pose, transform_points
+from estimation.metrics import surface_points
+from estimation.particles import ParticleConfig, initial_particles
+from estimation.sdf import ExactSignedDistance, SdfConfig
+from estimation.se3 import check_finite, check_positive_int, invert_pose, transform_points
 
 INSTALL_HINT = 'pip install -e ".[baselines]"'
 #: The fewest transforms CHSEL is given (its re-initialisation needs two elites of a fifth).
@@ -81,9 +82,7 @@ class ChselConfig:
             "free_points",
             "object_samples",
         ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"ChselConfig.{name} must be a positive integer, got {value!r}")
+            check_positive_int(f"ChselConfig.{name}", getattr(self, name))
         if check_finite("ChselConfig.free_radius_m", self.free_radius_m, ()) < 0:
             raise ValueError("ChselConfig.free_radius_m must be >= 0")
         if self.resolution_m is not None:
@@ -174,21 +173,13 @@ class Chsel(Estimator):
         self._rng = rng
         self._environment_mesh = scene.environment_mesh
         self._environment_sdf = ExactSignedDistance(scene.environment_mesh)
-        self._object_samples = surface_samples(scene.object_mesh, cfg.object_samples)
+        self._object_samples = surface_points(scene.object_mesh, cfg.object_samples)
         self._radius_m = float(np.linalg.norm(scene.object_mesh.extents) / 2)
         self._center_object = np.asarray(scene.object_mesh.bounds, float).mean(axis=0)
         self._t = 0
 
-        object_sdf = signed_distance_field(scene.object_mesh, cfg.object_sdf)
-        points = t0_points(observation, cfg.max_points, rng)
-        seeds = initial_rest_poses(
-            scene.object_mesh,
-            object_sdf,
-            points,
-            observation.gripper_gap_m,
-            cfg.particles,
-            rng,
-            cfg.particle,
+        object_sdf, points, seeds = initial_particles(
+            scene, observation, rng, cfg.particles, cfg.max_points, cfg.object_sdf, cfg.particle
         )
         self._rest_T = np.stack([pose for pose, _ in seeds])
         costs = np.array([cost for _, cost in seeds])

@@ -208,10 +208,10 @@ def force_balance_error(
         (6,) residuals, and with ``jacobian`` the (6, 3) Jacobians in c and in f.
     """
     residual, jac_contact, jac_force = _force_balance(
-        np.ascontiguousarray(world_T_gripper),
+        np.ascontiguousarray(world_T_gripper, dtype=float),
         np.asarray(world_p_contact, float),
         np.asarray(world_f_contact, float),
-        np.asarray(grasp_wrench, float),
+        np.ascontiguousarray(grasp_wrench, dtype=float),
     )
     if not jacobian:
         return residual, None, None
@@ -319,8 +319,10 @@ def _h3(world_T_hand, env_sdf, obj_sdf, this, values, H):
 
 def _h4(world_T_gripper, wrench, this, values, H):
     keys = this.keys()
-    residual, jac_contact, jac_force = force_balance_error(
-        values.atPoint3(keys[0]), values.atPoint3(keys[1]), world_T_gripper, wrench, H is not None
+    # The pose and the wrench are contiguous float64 already (the factor made them so), so
+    # the compiled core takes them as they are.
+    residual, jac_contact, jac_force = _force_balance(
+        world_T_gripper, values.atPoint3(keys[0]), values.atPoint3(keys[1]), wrench
     )
     if H is not None:
         H[0], H[1] = jac_contact, jac_force
@@ -361,5 +363,9 @@ def force_balance_factor(
     contact_key, force_key, world_T_gripper, grasp_wrench, sigma_n: float, sigma_nm: float
 ):
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_n] * 3 + [sigma_nm] * 3))
-    error = partial(_h4, world_T_gripper, np.asarray(grasp_wrench, float))
+    error = partial(
+        _h4,
+        np.ascontiguousarray(world_T_gripper, dtype=float),
+        np.ascontiguousarray(grasp_wrench, dtype=float),
+    )
     return gtsam.CustomFactor(noise, [contact_key, force_key], error)

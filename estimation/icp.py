@@ -18,13 +18,13 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-import trimesh
 
 from estimation.factors import geometric_consistency_error, huber_residual
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
-from estimation.particles import ParticleConfig, icp_refine_many, initial_rest_poses, t0_points
-from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
-from estimation.se3 import check_finite, transform_points
+from estimation.metrics import surface_points
+from estimation.particles import ParticleConfig, icp_refine_many, initial_particles
+from estimation.sdf import ExactSignedDistance, SdfConfig
+from estimation.se3 import check_finite, check_positive_int, transform_points
 
 
 @dataclass(frozen=True)
@@ -58,9 +58,7 @@ class IcpConfig:
 
     def __post_init__(self):
         for name in ("particles", "max_points", "object_samples"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"IcpConfig.{name} must be a positive integer, got {value!r}")
+            check_positive_int(f"IcpConfig.{name}", getattr(self, name))
         if isinstance(self.iterations, bool) or self.iterations < 0:
             raise ValueError(f"IcpConfig.iterations must be >= 0, got {self.iterations!r}")
         for name in ("point_sigma_m", "damping"):
@@ -106,12 +104,6 @@ def closest_point_contact(
     return Contact(world_p[index].copy(), force)
 
 
-def surface_samples(mesh: trimesh.Trimesh, count: int) -> np.ndarray:
-    """(count, 3) m area-uniform surface samples, object frame, fixed seed (as TacGraph's)."""
-    samples, _ = mesh.sample(count, return_index=True, seed=0)
-    return np.asarray(samples, float)
-
-
 # ----------------------------------------------------------------------------- ICP
 class Icp(Estimator):
     """The ICP baseline. See the module docstring.
@@ -130,19 +122,11 @@ class Icp(Estimator):
 
     def _reset(self, scene: Scene, observation: Observation, rng: np.random.Generator) -> Estimate:
         cfg = self.config
-        object_sdf = signed_distance_field(scene.object_mesh, cfg.object_sdf)
         self._environment_sdf = ExactSignedDistance(scene.environment_mesh)
-        self._object_samples = surface_samples(scene.object_mesh, cfg.object_samples)
+        self._object_samples = surface_points(scene.object_mesh, cfg.object_samples)
         self._t = 0
-        points = t0_points(observation, cfg.max_points, rng)
-        seeds = initial_rest_poses(
-            scene.object_mesh,
-            object_sdf,
-            points,
-            observation.gripper_gap_m,
-            cfg.particles,
-            rng,
-            cfg.particle,
+        object_sdf, points, seeds = initial_particles(
+            scene, observation, rng, cfg.particles, cfg.max_points, cfg.object_sdf, cfg.particle
         )
         poses, means = icp_refine_many(
             np.stack([pose for pose, _ in seeds]),

@@ -19,7 +19,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from estimation.factors import geometric_consistency_jacobian, huber_residual
-from estimation.interface import Observation
+from estimation.interface import Observation, Scene
+from estimation.sdf import SdfConfig, signed_distance_field
 from estimation.se3 import invert_pose, make_pose, transform_points
 
 
@@ -148,6 +149,32 @@ def t0_points(observation: Observation, max_points: int, rng: np.random.Generato
     if len(points) > max_points:
         points = points[np.sort(rng.choice(len(points), max_points, replace=False))]
     return points
+
+
+def initial_particles(
+    scene: Scene,
+    observation: Observation,
+    rng: np.random.Generator,
+    count: int,
+    max_points: int,
+    object_sdf_config: SdfConfig,
+    config: ParticleConfig = ParticleConfig(),
+    extra: list[np.ndarray] | None = None,
+):
+    """What every estimator starts from (TacGraph, and the baselines, as the paper did): the
+    object's SDF, the t = 0 cloud (:func:`t0_points`) and ``count`` rest-pose particles
+    (:func:`initial_rest_poses`), drawing from ``rng`` in that order.
+
+    Returns:
+        The object SDF, the (N, 3) cloud (gripper frame, m), and the (rest pose, ICP cost)
+        pairs, best first.
+    """
+    object_sdf = signed_distance_field(scene.object_mesh, object_sdf_config)
+    points = t0_points(observation, max_points, rng)
+    seeds = initial_rest_poses(
+        scene.object_mesh, object_sdf, points, observation.gripper_gap_m, count, rng, config, extra
+    )
+    return object_sdf, points, seeds
 
 
 def initial_rest_poses(

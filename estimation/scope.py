@@ -45,11 +45,11 @@ from estimation.contact_particle_filter import (
     low_variance_resample,
     object_surface,
 )
-from estimation.icp import surface_samples
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
-from estimation.particles import ParticleConfig, initial_rest_poses, t0_points
-from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
-from estimation.se3 import check_finite, transform_points
+from estimation.metrics import surface_points
+from estimation.particles import ParticleConfig, initial_particles
+from estimation.sdf import ExactSignedDistance, SdfConfig
+from estimation.se3 import check_finite, check_positive_int, transform_points
 
 
 @dataclass(frozen=True)
@@ -104,9 +104,7 @@ class ScopeConfig:
             "object_samples",
             "grasp_tries",
         ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"ScopeConfig.{name} must be a positive integer, got {value!r}")
+            check_positive_int(f"ScopeConfig.{name}", getattr(self, name))
         if not isinstance(self.contact, ContactParticleFilterConfig):
             raise ValueError("ScopeConfig.contact must be a ContactParticleFilterConfig")
         for name in ("penetration_sigma_m", "contact_sigma_m", "temperature", "grasp_tolerance_m"):
@@ -147,29 +145,21 @@ class Scope(Estimator):
         cfg = self.config
         self._rng = rng
         self._environment_sdf = ExactSignedDistance(scene.environment_mesh)
-        self._object_samples = surface_samples(scene.object_mesh, cfg.object_samples)
+        self._object_samples = surface_points(scene.object_mesh, cfg.object_samples)
         self._center_object = np.asarray(scene.object_mesh.center_mass, float)
         self._filter = ContactParticleFilter(
             object_surface(scene.object_mesh, cfg.contact), cfg.contact
         )
         self._t = 0
 
-        object_sdf = signed_distance_field(scene.object_mesh, cfg.object_sdf)
-        self._object_sdf = object_sdf
-        points = t0_points(observation, cfg.max_points, rng)
+        self._object_sdf, points, seeds = initial_particles(
+            scene, observation, rng, cfg.pose_particles, cfg.max_points, cfg.object_sdf,
+            cfg.particle,
+        )  # fmt: skip
         # The grasp check uses the tactile points alone (a camera cloud is not on the pads).
         tactile = observation.points_gripper
         pads = [tactile[tactile[:, 1] < 0], tactile[tactile[:, 1] >= 0]]
         self._pad_centers = np.array([pad.mean(axis=0) for pad in pads if len(pad)]).reshape(-1, 3)
-        seeds = initial_rest_poses(
-            scene.object_mesh,
-            object_sdf,
-            points,
-            observation.gripper_gap_m,
-            cfg.pose_particles,
-            rng,
-            cfg.particle,
-        )
         poses = np.stack([pose for pose, _ in seeds])
         if len(poses) < cfg.pose_particles:
             # The heuristic found fewer distinct candidates: fill up with perturbed copies of

@@ -109,6 +109,14 @@ def check_finite(name: str, value, shape: tuple[int, ...] | None = None) -> np.n
     return array
 
 
+def check_positive_int(name: str, value) -> int:
+    """Returns ``value`` as an int if it is a positive integer (not a bool), else raises
+    ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
 def check_rigid_transform(name: str, a_T_b) -> np.ndarray:
     """Returns ``a_T_b`` as a (4, 4) float array if it is a proper rigid transform.
 

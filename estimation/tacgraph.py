@@ -26,7 +26,8 @@ from estimation.factors import (
     non_penetration_factor,
 )
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
-from estimation.particles import ParticleConfig, initial_rest_poses, t0_points
+from estimation.metrics import surface_points
+from estimation.particles import ParticleConfig, initial_particles
 from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
 from estimation.se3 import check_rigid_transform, transform_points
 
@@ -266,7 +267,6 @@ class TacGraph(Estimator):
     def _reset(self, scene: Scene, observation: Observation, rng: np.random.Generator) -> Estimate:
         cfg = self.config
         start = time.perf_counter()
-        self._object_sdf = signed_distance_field(scene.object_mesh, cfg.object_sdf)
         self._environment_sdf = (
             signed_distance_field(scene.environment_mesh, cfg.environment_sdf)
             if cfg.environment_sdf is not None
@@ -279,23 +279,13 @@ class TacGraph(Estimator):
             scene.environment_mesh,
             SdfConfig(voxel_m=voxel_m, padding_m=cfg.penetration_margin_m + 2 * voxel_m),
         )
-        samples, _ = scene.object_mesh.sample(cfg.object_samples, return_index=True, seed=0)
-        self._object_samples = np.asarray(samples)
+        self._object_samples = surface_points(scene.object_mesh, cfg.object_samples)
         self._t = 0
-
-        points = t0_points(observation, cfg.max_points, rng)
-        self._points = points
-
-        seeds = initial_rest_poses(
-            scene.object_mesh,
-            self._object_sdf,
-            points,
-            observation.gripper_gap_m,
-            cfg.particles,
-            rng,
-            cfg.particle,
-            self._extra,
-        )
+        self._object_sdf, self._points, seeds = initial_particles(
+            scene, observation, rng, cfg.particles, cfg.max_points, cfg.object_sdf,
+            cfg.particle, self._extra,
+        )  # fmt: skip
+        points = self._points
         self._particles = []
         for rest_T, _ in seeds:
             particle = _ParticleGraph(rest_T, cfg.relinearize)
