@@ -4,7 +4,10 @@ Three small convolutional models turn the two pads' raw readings into the estima
 
 - :class:`DepthUNet`: one pad's RGB image minus its no-contact image -> the gel's indentation
   depth map (the paper's U-Net, trained on the difference image, which it found works better
-  than the raw image). Thresholded and de-projected, it gives the tactile point cloud ``P^T``.
+  than the raw image). The no-contact image rides along as three more channels: a flat press
+  only dims the image, by a fraction of each LED's local light, and the net needs that light
+  to turn the dimming into a depth. Thresholded and de-projected, it gives the tactile point
+  cloud ``P^T``.
 - :class:`MarkerNet` as the *displacement* model: both pads' marker fields -> the in-hand
   displacement ``δ_t`` as ``[t (mm), rotation vector (deg)]``, gripper frame.
 - :class:`MarkerNet` as the *wrench* model: the same inputs -> the grasp wrench ``w_t`` as
@@ -56,7 +59,7 @@ __all__ = [
     "TactileWeightsError",
     "deproject",
     "depth_at_markers",
-    "image_difference",
+    "depth_inputs",
     "load_model",
     "marker_inputs",
     "pool_depth",
@@ -69,9 +72,9 @@ WEIGHTS_DIR = Path(__file__).with_name("weights")
 #: The model files, by model kind.
 WEIGHT_FILES = {"depth": "depth.pt", "displacement": "displacement.pt", "wrench": "wrench.pt"}
 #: Bumped whenever the saved layout changes; an older file is then a clear error.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: The image difference is divided by this many uint8 levels before the depth model.
-DEPTH_SCALE = 32.0
+DEPTH_SCALE = 16.0
 #: The command that regenerates the shipped weights, quoted by every loading error.
 REGENERATE = (
     "tacgraph make-tactile-data --samples 8000 --out data/tactile --seed 0 && "
@@ -181,11 +184,22 @@ def pool_depth(depth_m: np.ndarray, pool: int) -> np.ndarray:
     return depth_m.reshape(*lead, height // pool, pool, width // pool, pool).mean(axis=(-3, -1))
 
 
-def image_difference(rgb_pooled: np.ndarray, background_pooled: np.ndarray) -> np.ndarray:
-    """The depth model's input: (..., h, w, 3) uint8 minus the (h, w, 3) uint8 no-contact
-    image, channels first, in units of :data:`DEPTH_SCALE` levels; (..., 3, h, w) float32."""
-    difference = rgb_pooled.astype(np.float32) - background_pooled.astype(np.float32)
-    return np.moveaxis(difference / DEPTH_SCALE, -1, -3)
+def depth_inputs(rgb_pooled: np.ndarray, background_pooled: np.ndarray) -> np.ndarray:
+    """The depth model's input, channels first: (..., 6, h, w) float32.
+
+    Args:
+        rgb_pooled: (..., h, w, 3) uint8 pooled tactile images.
+        background_pooled: (h, w, 3) uint8 pooled no-contact image.
+
+    Returns:
+        Channels 0-2: the image minus the no-contact image in units of :data:`DEPTH_SCALE`
+        levels; 3-5: the no-contact image, scaled to about [-1, 1].
+    """
+    rgb = np.asarray(rgb_pooled, dtype=np.float32)
+    background = np.asarray(background_pooled, dtype=np.float32)
+    difference = np.moveaxis((rgb - background) / DEPTH_SCALE, -1, -3)
+    light = np.broadcast_to(np.moveaxis(background / 128.0 - 1.0, -1, -3), difference.shape)
+    return np.concatenate([difference, light], axis=-3)
 
 
 def depth_at_markers(depth_mm: np.ndarray, geometry: PadGeometry) -> np.ndarray:
@@ -298,9 +312,11 @@ def deproject(depth_m: np.ndarray, gripper_T_pad: np.ndarray, geometry: PadGeome
 # --------------------------------------------------------------------------------- models
 @dataclass(frozen=True)
 class DepthUNetConfig:
-    """A three-level U-Net. ``channels`` per level, finest first."""
+    """A three-level U-Net. ``channels`` per level, finest first; ``in_channels`` those of
+    :func:`depth_inputs`."""
 
     channels: tuple[int, int, int] = (16, 32, 64)
+    in_channels: int = 6
 
 
 def _block(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -313,7 +329,7 @@ def _block(in_channels: int, out_channels: int) -> nn.Sequential:
 
 
 class DepthUNet(nn.Module):
-    """Difference image (B, 3, h, w) -> indentation depth (B, h / 2, w / 2) in mm.
+    """:func:`depth_inputs` (B, 6, h, w) -> indentation depth (B, h / 2, w / 2) in mm.
 
     h and w must be even. The output is at half the input's resolution (each output
     pixel the mean depth of a 2 x 2 input block; see :func:`pool_depth`) and not clipped;
@@ -327,7 +343,7 @@ class DepthUNet(nn.Module):
         # A stride-2 first layer: it still sees every input pixel, and the rest of the net
         # runs on a quarter of them (inference for both pads within a few ms on one core).
         self.enc0 = nn.Sequential(
-            nn.Conv2d(3, c0, 3, stride=2, padding=1),
+            nn.Conv2d(config.in_channels, c0, 3, stride=2, padding=1),
             nn.ReLU(inplace=True),
             nn.Conv2d(c0, c0, 3, padding=1),
             nn.ReLU(inplace=True),
@@ -345,8 +361,8 @@ class DepthUNet(nn.Module):
         """Nearest upsampling to ``like``'s size (odd sizes too), then a 1 x 1 projection."""
         return project(nn.functional.interpolate(features, size=like.shape[-2:], mode="nearest"))
 
-    def forward(self, difference: torch.Tensor) -> torch.Tensor:
-        e0 = self.enc0(difference)
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        e0 = self.enc0(inputs)
         e1 = self.enc1(nn.functional.max_pool2d(e0, 2))
         e2 = self.enc2(nn.functional.max_pool2d(e1, 2))
         d1 = self.dec1(torch.cat([self._up(e2, e1, self.up1), e1], dim=1))
@@ -599,8 +615,8 @@ class TactileModels:
     def _predict_batch(self, rgb_pooled, background_pooled, marker_shift_px, gap_m):
         h, w = self.geometry.pooled_px
         count = rgb_pooled.shape[0]
-        difference = image_difference(rgb_pooled, background_pooled).reshape(count * 2, 3, h, w)
-        depth_mm = self.depth(torch.from_numpy(difference)).clamp_min(0.0).numpy()
+        inputs = depth_inputs(rgb_pooled, background_pooled).reshape(count * 2, -1, h, w)
+        depth_mm = self.depth(torch.from_numpy(np.ascontiguousarray(inputs))).clamp_min(0.0).numpy()
         depth_mm = depth_mm.reshape(count, 2, *depth_mm.shape[1:])
         grid, globals_ = marker_inputs(
             marker_shift_px,

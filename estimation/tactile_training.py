@@ -39,7 +39,7 @@ from estimation.tactile_models import (
     MarkerNetConfig,
     PadGeometry,
     depth_at_markers,
-    image_difference,
+    depth_inputs,
     marker_inputs,
     pool_depth,
     save_model,
@@ -201,9 +201,9 @@ class _Run:
 
 
 def _depth_batch(rgb, depth_mm, background, index: torch.Tensor):
-    """(2B, 3, h, w) inputs and (2B, h, w) mm labels of the samples ``index``."""
+    """(2B, 6, h, w) inputs and (2B, h, w) mm labels of the samples ``index``."""
     idx = index.numpy()
-    x = image_difference(rgb[idx], background)  # (B, 2, 3, h, w)
+    x = depth_inputs(rgb[idx], background)  # (B, 2, 6, h, w)
     y = _label_depth(depth_mm[idx])
     return torch.from_numpy(x.reshape(-1, *x.shape[2:])), torch.from_numpy(
         y.reshape(-1, *y.shape[2:])
@@ -227,7 +227,7 @@ def _predict_depth(model: DepthUNet, rgb, background, batch: int = 64) -> np.nda
     out = []
     with torch.inference_mode():
         for start in range(0, len(rgb), batch):
-            x = image_difference(rgb[start : start + batch], background)
+            x = depth_inputs(rgb[start : start + batch], background)
             pred = model(torch.from_numpy(x.reshape(-1, *x.shape[2:]))).clamp_min(0.0)
             out.append(pred.numpy().reshape(-1, 2, *pred.shape[1:]))
     return np.concatenate(out)

@@ -16,7 +16,9 @@ Frames (lengths in m):
 Per pad the renderer casts one ray per pixel (and one per marker) from the back of the gel along
 +z of the pad against the object; the indentation depth is how far the first hit lies below the
 gel surface. The RGB image is shaded by photometric stereo from the (slightly blurred) depth map
-with three coloured lights at low elevation, markers are dark dots that follow the object's
+with three coloured point LEDs at the border of the gel, behind its surface (so a flat membrane
+pressed toward the camera sees them at a lower angle and darkens: the cue that makes the depth
+of a flat press observable, as the near LEDs of a GelSight Mini do), markers are dark dots that follow the object's
 in-hand displacement inside the contact patch.
 """
 
@@ -66,8 +68,13 @@ class GelPadConfig:
         led_rgb: Colour of each of the three LEDs (red, green, blue) at full intensity.
         led_azimuth_rad: In-plane direction, from the pad centre toward each LED, as an angle in
             the pad x-y plane from +x toward +y (so -pi/2 is the image top).
-        led_elevation_rad: Elevation of the lights above the gel plane; low, as the LEDs shine
-            in from the border of the gel.
+        led_elevation_rad: Elevation of each LED above the gel plane seen from the pad centre;
+            low, as the LEDs shine in from the border of the gel.
+        led_distance_m: In-plane distance from the pad centre to each LED (outside the sensing
+            area). With ``led_elevation_rad`` it puts the LEDs
+            ``led_distance_m * tan(led_elevation_rad)`` behind the undeformed gel surface, so
+            the light reaches a membrane pressed ``d`` toward the camera at a lower angle: a
+            flat press darkens by about ``d / that height`` (4.6 % at 0.25 mm).
         led_falloff_m: Length over which each LED's glow fades away from its border.
         led_floor: Fraction of each LED's intensity that reaches the far side of the pad.
         vignetting: Relative darkening at the image corners.
@@ -93,6 +100,7 @@ class GelPadConfig:
     )
     led_azimuth_rad: tuple[float, float, float] = (-np.pi / 2, 5 * np.pi / 6, np.pi / 6)
     led_elevation_rad: float = 0.35
+    led_distance_m: float = 0.015
     led_falloff_m: float = 0.004
     led_floor: float = 0.55
     vignetting: float = 0.3
@@ -111,12 +119,21 @@ class GelPadConfig:
             "marker_radius_m": (self.marker_radius_m,),
             "led_falloff_m": (self.led_falloff_m,),
             "led_elevation_rad": (self.led_elevation_rad,),
+            "led_distance_m": (self.led_distance_m,),
         }
         for name, values in positive.items():
             if len(values) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in values):
                 raise ValueError(f"GelPadConfig.{name} must be positive, got {values}")
         if len(self.led_rgb) != 3 or len(self.led_azimuth_rad) != 3:
             raise ValueError("GelPadConfig needs exactly three LEDs (led_rgb, led_azimuth_rad)")
+        led_height_m = self.led_distance_m * np.tan(self.led_elevation_rad)
+        if not led_height_m > self.gel_thickness_m:
+            raise ValueError(
+                f"the LEDs sit led_distance_m * tan(led_elevation_rad) = {led_height_m:.4g} m "
+                f"behind the gel surface, which must exceed gel_thickness_m = "
+                f"{self.gel_thickness_m} m (a fully pressed membrane would pass them); raise "
+                "led_distance_m or led_elevation_rad"
+            )
         if self.image_noise_std < 0 or self.blur_sigma_m < 0:
             raise ValueError("GelPadConfig.image_noise_std and blur_sigma_m must be >= 0")
 
@@ -262,20 +279,19 @@ class PadRenderer:
 
     # ----------------------------------------------------------------------------- shading
     def _build_lighting(self, grid_x: np.ndarray, grid_y: np.ndarray) -> None:
-        """Precomputes the light directions, per-pixel LED intensities and the background."""
+        """Precomputes the LED positions, per-pixel LED intensities and the background."""
         cfg = self.config
         azimuth = np.asarray(cfg.led_azimuth_rad, dtype=float)
-        elevation = cfg.led_elevation_rad
-        # Unit vectors from the gel toward each light, pad frame (the lights sit on the camera
-        # side of the membrane, i.e. at -z).
-        self._light_dirs = np.column_stack(
-            [
-                np.cos(elevation) * np.cos(azimuth),
-                np.cos(elevation) * np.sin(azimuth),
-                np.full(3, -np.sin(elevation)),
-            ]
-        ).astype(np.float32)
-        self._flat_shade = np.float32(np.sin(elevation))
+        # LEDs at the border, on the camera side of the membrane (pad -z), pad frame.
+        self._led_height_m = np.float32(cfg.led_distance_m * np.tan(cfg.led_elevation_rad))
+        self._led_xy = (cfg.led_distance_m * np.column_stack([np.cos(azimuth), np.sin(azimuth)]))
+        self._grid_xy = np.stack([grid_x, grid_y], axis=-1).astype(np.float32)  # (H, W, 2)
+        # (H, W, 3 lights, 2) in-plane offset from each pixel toward each LED
+        self._to_led_xy = (self._led_xy[None, None] - self._grid_xy[:, :, None]).astype(np.float32)
+        # Cosine of incidence on the flat, undeformed membrane: what a pressed one is shaded
+        # relative to, so the no-contact image is exactly the background.
+        flat = self._incidence(np.zeros(grid_x.shape, np.float32), 0.0, 0.0)
+        self._flat_shade = flat
 
         # Each LED glows brightest at the border it sits on and fades across the pad.
         half_extent = np.array([cfg.size_m[1], cfg.size_m[0]]) / 2
@@ -294,6 +310,25 @@ class PadRenderer:
         self._ambient_field = (vignette[..., None] * np.asarray(cfg.ambient_rgb)).astype(np.float32)
         self._background = self._ambient_field + self._led_field @ self._led_rgb
         self._blur_sigma_px = cfg.blur_sigma_m / self._pitch_m
+
+    def _incidence(self, height_m: np.ndarray, slope_x, slope_y) -> np.ndarray:
+        """(H, W, 3 lights) cosine of incidence of each LED's light on the membrane.
+
+        Args:
+            height_m: (H, W) how far the membrane is pressed toward the camera, m.
+            slope_x, slope_y: (H, W) or scalar d height / d pad x, y.
+        """
+        # The membrane is at pad z = -height; its normal toward the camera is
+        # (-dh/dx, -dh/dy, -1) / norm, so a pressed area's rim faces outward, into the lights.
+        # The vector from the membrane to an LED: (to_led_xy, height - led_height).
+        to_led = self._to_led_xy
+        to_led_z = height_m[..., None] - self._led_height_m
+        length = np.sqrt(to_led[..., 0] ** 2 + to_led[..., 1] ** 2 + to_led_z**2)
+        slope_x = np.asarray(slope_x, np.float32)[..., None]
+        slope_y = np.asarray(slope_y, np.float32)[..., None]
+        inv_norm = 1.0 / np.sqrt(1.0 + slope_x**2 + slope_y**2)
+        dot = -slope_x * to_led[..., 0] - slope_y * to_led[..., 1] - to_led_z
+        return (dot * inv_norm / length).astype(np.float32)
 
     def background_rgb(self, side: str) -> np.ndarray:
         """The (H, W, 3) uint8 no-contact image of a pad, without noise or markers' motion.
@@ -314,15 +349,8 @@ class PadRenderer:
             depth_m.astype(np.float32), self._blur_sigma_px, mode="nearest", truncate=3.0
         )
         slope_y, slope_x = np.gradient(height, *self._pitch_m.astype(np.float32))
-        # The membrane is at pad z = -height; its normal toward the camera is
-        # (-dh/dx, -dh/dy, -1) / norm, so a pressed area's rim faces outward, into the lights.
-        inv_norm = 1.0 / np.sqrt(1.0 + slope_x**2 + slope_y**2)
-        light = self._light_dirs
-        lambert = (
-            -slope_x[..., None] * light[:, 0] - slope_y[..., None] * light[:, 1] - light[:, 2]
-        ) * inv_norm[..., None]
-        # Relative to a flat membrane, so flat pressed areas keep the background colour.
-        gain = np.maximum(lambert, 0.0) / self._flat_shade
+        # Relative to the flat membrane, so the background is exactly the no-contact image.
+        gain = np.maximum(self._incidence(height, slope_x, slope_y), 0.0) / self._flat_shade
         return self._ambient_field + (self._led_field * gain) @ self._led_rgb
 
     def _draw_markers(self, image: np.ndarray, centres_px: np.ndarray) -> None:

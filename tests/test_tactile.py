@@ -191,6 +191,32 @@ def test_rgb_is_uint8_and_contact_changes_it(cylinder_renderer, tmp_path):
     assert len(list(tmp_path.glob("*.png"))) == 4
 
 
+def test_a_flat_press_dims_the_image_in_proportion_to_its_depth():
+    """The near LEDs make a flat press's depth visible: with no slope anywhere, the membrane
+    pressed d toward the camera meets their light at a lower angle and darkens by about
+    d / (LED height behind the gel) of the LED light, deeper is darker."""
+    config = GelPadConfig(image_noise_std=0.0)
+    led_height_m = config.led_distance_m * np.tan(config.led_elevation_rad)
+    darkening = []
+    for squeeze_m in (0.0001, 0.0003, 0.0006):
+        renderer = PadRenderer(trimesh.creation.box((0.04, 0.018 + 2 * squeeze_m, 0.06)), config)
+        left, _ = renderer.render(np.eye(4), np.eye(4), 0.018, np.random.default_rng(0))
+        np.testing.assert_allclose(left.depth_m, squeeze_m, atol=1e-9)  # the whole pad, flat
+        background = renderer.background_rgb("left").astype(float)
+        led_light = background - renderer._ambient_field
+        no_marker = np.abs(left.rgb.astype(float) - background).sum(-1) < 40
+        relative = (left.rgb - background)[no_marker].sum() / led_light[no_marker].sum()
+        darkening.append(-relative)
+        # Within 25 % of d / height (the in-plane distance to the LEDs varies over the pad).
+        assert 0.75 < -relative / (squeeze_m / led_height_m) < 1.25
+    assert darkening[0] < darkening[1] < darkening[2]
+
+
+def test_leds_that_a_full_press_would_pass_are_refused():
+    with pytest.raises(ValueError, match="led_distance_m"):
+        GelPadConfig(led_distance_m=0.005)
+
+
 def test_same_seed_gives_identical_readings(cylinder_renderer):
     in_hand_T = pose_from_rotvec([0.01, 0.0, 0.03], [0.0, 0.0005, 0.001])
     args = (in_hand_T @ make_pose(ROT_Y_90), in_hand_T, 0.018)

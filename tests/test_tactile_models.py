@@ -149,12 +149,12 @@ def test_the_shipped_models_meet_a_loose_floor_on_an_unseen_object(shipped, wren
         for i, pad in enumerate((frame.left, frame.right)):
             truth = pool_depth(pad.depth_m, 4)
             contact = truth > 5e-5
-            assert np.abs(prediction.depth_m[i] - truth)[contact].mean() < 3e-4
+            assert np.abs(prediction.depth_m[i] - truth)[contact].mean() < 1.5e-4
         if frame.t > 0:  # at rest the source reports no contact whatever the model says
             assert prediction.in_contact == frame.in_contact
         truth_T = frame.truth.in_hand_T
-        assert np.linalg.norm(prediction.in_hand[:3] - truth_T[:3, 3]) < 6e-4
-        assert np.linalg.norm(prediction.grasp_wrench[:3] - frame.truth.grasp_wrench[:3]) < 1.0
+        assert np.linalg.norm(prediction.in_hand[:3] - truth_T[:3, 3]) < 4e-4
+        assert np.linalg.norm(prediction.grasp_wrench[:3] - frame.truth.grasp_wrench[:3]) < 0.8
 
 
 def test_the_learned_source_gives_a_valid_observation_on_real_frames(wrench_frames):
