@@ -81,7 +81,7 @@ REGENERATE = (
     "tacgraph make-tactile-data --samples 3000 --pokes-per-grasp 0 --deltas-per-grasp 4 "
     "--end-in-pad 0.75 --out data/tactile_ends --seed 1 && "
     "tacgraph train-tactile --data data/tactile,data/tactile_ends "
-    "--out estimation/weights"
+    "--out estimation/weights --depth-epochs 20"
 )
 _MARKER_CHANNELS = 10
 _MARKER_GLOBALS = 3
