@@ -32,6 +32,9 @@ from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
 from estimation.se3 import check_rigid_transform, transform_points
 
 REST = gtsam.symbol("o", 0)
+# Priors that hold iSAM2 at a Levenberg-Marquardt answer (see _ParticleGraph.guard_step).
+_PIN_POSE = gtsam.noiseModel.Isotropic.Sigma(6, 1e-7)
+_PIN_POINT = gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)
 
 
 def _contact_key(t: int) -> int:
@@ -83,6 +86,12 @@ class TacGraphConfig:
         penetration_margin_m: h2 keeps the samples within this distance of the environment at
             the step's initial estimate (the others cannot touch it).
         isam_iterations: Extra iSAM2 relinearise-and-solve passes per step.
+        step_control: Guard every contact step's Gauss-Newton result: when it leaves the
+            particle's H above what it was at the previous estimate (with the new contact and
+            force at their guesses), the step is redone from there by Levenberg-Marquardt on
+            the particle's graph, and iSAM2 is pinned to LM's answer until the next step (see
+            ``_ParticleGraph.guard_step``).
+        lm_iterations: Most LM iterations of such a redone step.
         relinearize: iSAM2's relinearisation thresholds per variable type.
         retire_cost_margin: A particle whose H exceeds the best one's by more than this is
             no longer updated (None keeps all). Such particles have diverged (rest poses
@@ -118,6 +127,8 @@ class TacGraphConfig:
     object_samples: int = 400
     penetration_margin_m: float = 0.01
     isam_iterations: int = 1
+    step_control: bool = False
+    lm_iterations: int = 20
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
     retire_cost_margin: float | None = 1e4
     marginalize_lag: int = 4
@@ -130,7 +141,9 @@ class TacGraphConfig:
 class _ParticleGraph:
     """One particle: its own iSAM2 and a copy of its factors for scoring."""
 
-    def __init__(self, rest_T: np.ndarray, threshold: RelinearizeThreshold):
+    def __init__(
+        self, rest_T: np.ndarray, threshold: RelinearizeThreshold, lm_iterations: int = 0
+    ):
         params = gtsam.ISAM2Params()
         params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams())
         thresholds = gtsam.ISAM2ThresholdMap()
@@ -149,6 +162,20 @@ class _ParticleGraph:
         self.scored_rest = None
         self.steps: list = []  # per kept nonlinear step: [(iSAM2 factor index, factor)]
         self.folded = None  # (iSAM2 index, LinearContainerFactor) of the folded steps
+        self.pins: list[int] = []  # iSAM2 indices of the priors that hold an LM answer
+        self.lm_params = None
+        if lm_iterations:
+            # Marquardt's diagonal damping: the variables are in m, rad and N with mm-level
+            # sigmas, so a damping of lambda * I would need lambda ~ 1e8 to bite (GTSAM's
+            # default upper bound is 1e5, and LM stalled at its start).
+            self.lm_params = gtsam.LevenbergMarquardtParams()
+            self.lm_params.setMaxIterations(lm_iterations)
+            self.lm_params.setDiagonalDamping(True)
+            self.lm_params.setlambdaUpperBound(1e12)
+            # Back in the basin is enough (the next steps refine it): stop at a 1 % gain.
+            self.lm_params.setRelativeErrorTol(1e-2)
+        self.redone_steps = 0
+        self.pending = None  # (start values, H had the step stayed) of the last contact step
 
     def add(
         self,
@@ -162,10 +189,12 @@ class _ParticleGraph:
         step's nonlinear factors into a Gaussian factor on o_r once that many steps are kept
         (see :meth:`_fold_oldest`). ``foldable=False`` (the t = 0 factors: h1 and the rest
         prior) keeps these factors nonlinear for good."""
+        previous, previous_cost = self.values, self.cost
         try:
             removed = []
             if marginalize_lag and len(self.steps) >= marginalize_lag:
                 factors, removed = self._fold_oldest(factors)
+            removed, self.pins = removed + self.pins, []
             result = self.isam.update(factors, values, removed)
             indices = list(result.getNewFactorsIndices())
             if self.folded is not None and self.folded[0] is None:
@@ -186,6 +215,58 @@ class _ParticleGraph:
             )
         self.rest_T = self.values.atPose3(REST).matrix()
         self.cost = self._cost(factors)
+        self.alive = bool(np.isfinite(self.cost) and np.all(np.isfinite(self.rest_T)))
+        self.pending = None
+        if self.lm_params is not None and previous is not None and values.size():
+            # H had the step stayed put: H before it plus the new factors at the previous
+            # estimate and the new variables' guesses (the folded Gaussian stands for factors
+            # already counted in H, so it is left out).
+            start = gtsam.Values(previous)
+            start.insert(values)
+            added = sum(
+                factors.at(i).error(start)
+                for i in range(factors.size())
+                if not isinstance(factors.at(i), gtsam.LinearContainerFactor)
+            )
+            self.pending = (start, previous_cost + added)
+
+    def guard_step(self) -> None:
+        """Redoes the last contact step if its Gauss-Newton result raised H.
+
+        iSAM2 has no step control, and a new contact can make its undamped step overshoot
+        along the directions the touch leaves open: started at the true rest pose, one
+        slanted-rectangle step went 11.7 mm off with H from 1.1 to 713. When that happens
+        (H above its value had the step stayed at the previous estimate, the new contact and
+        force at their guesses), Levenberg-Marquardt solves the same graph from there, and
+        tight priors on every variable hold iSAM2 at LM's answer until the next step removes
+        them (a GN step from that answer, taken at once, overshot again).
+        """
+        if self.pending is None or not self.alive:
+            return
+        start, stayed = self.pending
+        self.pending = None
+        if not self.cost > stayed:
+            return
+        graph = gtsam.NonlinearFactorGraph(self.isam.getFactorsUnsafe())
+        try:
+            optimum = gtsam.LevenbergMarquardtOptimizer(graph, start, self.lm_params).optimize()
+            cost = graph.error(optimum)
+            if not cost < self.cost:
+                return
+            pins = gtsam.NonlinearFactorGraph()
+            for key in optimum.keys():
+                if key == REST:
+                    pins.add(gtsam.PriorFactorPose3(key, optimum.atPose3(key), _PIN_POSE))
+                else:
+                    pins.add(gtsam.PriorFactorPoint3(key, optimum.atPoint3(key), _PIN_POINT))
+            self.pins = list(self.isam.update(pins, gtsam.Values()).getNewFactorsIndices())
+            self.values = self.isam.calculateEstimate()
+        except RuntimeError:  # LM or the pinned solve failed: keep the Gauss-Newton result
+            return
+        self.redone_steps += 1
+        self.rest_T = self.values.atPose3(REST).matrix()
+        self.cost = float(cost)
+        self.scored_rest = None
         self.alive = bool(np.isfinite(self.cost) and np.all(np.isfinite(self.rest_T)))
 
     def _fold_oldest(self, factors: gtsam.NonlinearFactorGraph):
@@ -288,7 +369,9 @@ class TacGraph(Estimator):
         points = self._points
         self._particles = []
         for rest_T, _ in seeds:
-            particle = _ParticleGraph(rest_T, cfg.relinearize)
+            particle = _ParticleGraph(
+                rest_T, cfg.relinearize, cfg.lm_iterations if cfg.step_control else 0
+            )
             factors = gtsam.NonlinearFactorGraph()
             rotation_sigma, translation_sigma = cfg.rest_prior_sigma
             prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
@@ -365,6 +448,9 @@ class TacGraph(Estimator):
             if factors.size() == 0:
                 continue
             particle.add(factors, values, cfg.isam_iterations, cfg.marginalize_lag)
+        if cfg.step_control:
+            for particle in self._particles:
+                particle.guard_step()
         self._retire_hopeless()
         return self._estimate_from(observation)
 
@@ -457,3 +543,15 @@ class TacGraph(Estimator):
             trusted=trusted,
             t=self._t,
         )
+
+
+class TacGraphLM(TacGraph):
+    """TacGraph with step control (``TacGraphConfig.step_control``): a contact step whose
+    Gauss-Newton result raised a particle's H is redone by Levenberg-Marquardt. More accurate
+    where a new contact leaves directions open (the rectangles), several times slower; see
+    the README's "Step control" for the figures."""
+
+    name = "tacgraph-lm"
+
+    def __init__(self, config: TacGraphConfig = TacGraphConfig(step_control=True)):
+        super().__init__(config)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -204,3 +206,28 @@ def test_degenerate_inputs_never_give_nan(wrench_exact):
     assert isinstance(estimate.trusted, bool)
     for particle in estimate.particles:
         assert np.isfinite(particle.weight)
+
+
+@pytest.mark.parametrize("seed", [1, 3, 4])
+def test_step_control_keeps_a_particle_started_at_the_truth_near_it(seed):
+    """Slanted rectangle, default oracle noise, one particle started at the true rest pose:
+    Gauss-Newton alone overshoots on some contact steps and ends more than 2 mm off with a
+    higher H; redoing those steps by Levenberg-Marquardt ends within 1.5 mm, at a lower H."""
+    scene, frames, observations = _episode("slanted_rectangle", seed, OracleNoiseConfig())
+    truth = frames[0].truth.gripper_T_object_rest
+    base = TacGraphConfig(particles=1)
+    base = dataclasses.replace(base, particle=dataclasses.replace(base.particle, icp_iterations=0))
+    finals, costs = [], []
+    for step_control in (False, True):
+        estimator = TacGraph(dataclasses.replace(base, step_control=step_control))
+        estimates, adds = _run(estimator, scene, frames, observations, initial_rest_poses=[truth])
+        finals.append(adds[-1])
+        costs.append(estimates[-1].particles[0].cost)
+    assert finals[0] > 2e-3 and finals[1] < 1.5e-3
+    assert costs[1] < costs[0]
+
+
+def test_tacgraph_lm_is_registered_with_step_control():
+    estimator = make_estimator("tacgraph-lm")
+    assert estimator.name == "tacgraph-lm" and estimator.config.step_control
+    assert not make_estimator("tacgraph").config.step_control
