@@ -27,6 +27,18 @@ import numba
 import numpy as np
 
 
+def _sdf(sdf, points_m: np.ndarray, with_gradient: bool):
+    """(value, gradient or None) of ``sdf`` at points the factor computed itself: through the
+    SDF's unchecked entry point where it has one (``estimation.sdf``'s do), else its checked
+    ``value`` / ``value_and_gradient``."""
+    trusted = getattr(sdf, "evaluate_trusted", None)
+    if trusted is not None:
+        return trusted(np.ascontiguousarray(points_m, dtype=np.float64), with_gradient)
+    if with_gradient:
+        return sdf.value_and_gradient(points_m)
+    return sdf.value(points_m), None
+
+
 # ----------------------------------------------------------------------------- h1
 def geometric_consistency_error(
     rest_T: np.ndarray, gripper_p_points: np.ndarray, object_sdf, jacobian=False
@@ -43,8 +55,8 @@ def geometric_consistency_error(
     rotation, translation = rest_T[:3, :3], rest_T[:3, 3]
     object_p = (gripper_p_points - translation) @ rotation
     if not jacobian:
-        return object_sdf.value(object_p), None
-    value, gradient = object_sdf.value_and_gradient(object_p)
+        return _sdf(object_sdf, object_p, False)[0], None
+    value, gradient = _sdf(object_sdf, object_p, True)
     return value, geometric_consistency_jacobian(gradient, object_p)
 
 
@@ -91,8 +103,8 @@ def _non_penetration(rest_T, world_T_hand, object_p_samples, environment_sdf, ja
     rotation = world_T_object[:3, :3]
     world_p = object_p_samples @ rotation.T + world_T_object[:3, 3]
     if not jac:
-        return np.minimum(0.0, environment_sdf.value(world_p)), None
-    value, gradient = environment_sdf.value_and_gradient(world_p)
+        return np.minimum(0.0, _sdf(environment_sdf, world_p, False)[0]), None
+    value, gradient = _sdf(environment_sdf, world_p, True)
     return _h2_residual_and_jacobian(
         value, gradient, np.ascontiguousarray(rotation), object_p_samples
     )
@@ -155,11 +167,11 @@ def contact_kinematics_error(
 def _contact_kinematics(rest_T, world_p_contact, world_T_hand, environment_sdf, object_sdf, jac):
     """h3 with g δ = ``world_T_hand`` given (fixed per factor, so formed once)."""
     contact = np.asarray(world_p_contact, float).reshape(1, 3)
-    env_value, env_gradient = environment_sdf.value_and_gradient(contact)
+    env_value, env_gradient = _sdf(environment_sdf, contact, True)
     # y = (g δ)⁻¹ c in the gripper frame; q = o_r⁻¹ y in the object frame.
     hand_p = (contact - world_T_hand[:3, 3]) @ world_T_hand[:3, :3]
     object_p = (hand_p - rest_T[:3, 3]) @ rest_T[:3, :3]
-    obj_value, obj_gradient = object_sdf.value_and_gradient(object_p)
+    obj_value, obj_gradient = _sdf(object_sdf, object_p, True)
     residual = np.array([env_value[0], obj_value[0]])
     if not jac:
         return residual, None, None

@@ -118,6 +118,16 @@ class ExactSignedDistance:
         points_m = _check_points(points_m)
         return self._evaluate(points_m, with_gradient=True)
 
+    def evaluate_trusted(self, points_m: np.ndarray, with_gradient: bool = True):
+        """``value_and_gradient`` (gradient None without ``with_gradient``) without the input
+        checks, for the factors' inner loops, which call it thousands of times per episode
+        on points they computed (the checks cost 5 µs a call, a tenth of h3's linearisation).
+
+        Args:
+            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+        """
+        return self._evaluate(points_m, with_gradient)
+
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         if len(points_m) == 0:
             return np.zeros(0), np.zeros((0, 3))
@@ -231,6 +241,16 @@ class SignedDistanceField:
     def value_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances, (N,) m, and their gradients, (N, 3), about unit length."""
         return self._evaluate(_check_points(points_m), with_gradient=True)
+
+    def evaluate_trusted(self, points_m: np.ndarray, with_gradient: bool = True):
+        """``value_and_gradient`` (gradient None without ``with_gradient``) without the input
+        checks, for the factors' inner loops, which call it thousands of times per episode
+        on points they computed (the checks cost 5 µs a call, a tenth of h3's linearisation).
+
+        Args:
+            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+        """
+        return self._evaluate(points_m, with_gradient)
 
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         value_m = np.empty(len(points_m))

@@ -26,13 +26,17 @@ from estimation.se3 import pose_from_rotvec, transform_points
 from tacgraph_gym.tactile_source import OracleNoiseConfig, OracleTactileSource
 from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
 
-# The mechanics tests run on light input noise (a third of the learned models' errors, the
-# oracle's defaults): what they check is how each baseline works, not how it copes.
+# The mechanics tests run on light, fixed input noise (every sigma spelled out, so that the
+# oracle's defaults, which follow the tactile models, do not move them): what they check is
+# how each baseline works, not how it copes.
 LIGHT_NOISE = OracleNoiseConfig(
     points_sigma_m=1e-4,
+    max_points_per_pad=800,
+    displacement_sigma_m=1e-4,
     displacement_sigma_rad=0.0035,
     force_sigma_n=0.1,
     torque_sigma_nm=0.002,
+    contact_threshold_n=0.5,
 )
 
 
