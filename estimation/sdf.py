@@ -83,7 +83,21 @@ class SdfConfig:
             raise ValueError(f"SdfConfig.max_voxels must be an integer >= 8, got {self.max_voxels}")
 
 
-class ExactSignedDistance:
+class _TrustedEvaluation:
+    """The unchecked entry point both SDFs share (each defines ``_evaluate``)."""
+
+    def evaluate_trusted(self, points_m: np.ndarray, with_gradient: bool = True):
+        """``value_and_gradient`` (gradient None without ``with_gradient``) without the input
+        checks, for the factors' inner loops, which call it thousands of times per episode
+        on points they computed (the checks cost 5 µs a call, a tenth of h3's linearisation).
+
+        Args:
+            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+        """
+        return self._evaluate(points_m, with_gradient)
+
+
+class ExactSignedDistance(_TrustedEvaluation):
     """Exact signed distance to a watertight mesh (winding-number sign).
 
     The gradient is ``sign * (x - closest) / |x - closest|``; within 1e-9 m of the surface it
@@ -118,16 +132,6 @@ class ExactSignedDistance:
         points_m = _check_points(points_m)
         return self._evaluate(points_m, with_gradient=True)
 
-    def evaluate_trusted(self, points_m: np.ndarray, with_gradient: bool = True):
-        """``value_and_gradient`` (gradient None without ``with_gradient``) without the input
-        checks, for the factors' inner loops, which call it thousands of times per episode
-        on points they computed (the checks cost 5 µs a call, a tenth of h3's linearisation).
-
-        Args:
-            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
-        """
-        return self._evaluate(points_m, with_gradient)
-
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         if len(points_m) == 0:
             return np.zeros(0), np.zeros((0, 3))
@@ -156,7 +160,7 @@ class ExactSignedDistance:
         return value_m, gradient
 
 
-class SignedDistanceField:
+class SignedDistanceField(_TrustedEvaluation):
     """Signed distances on a regular grid, trilinearly interpolated; exact off the grid.
 
     Inside a cell the value is the trilinear interpolant of the 8 corner distances and the
@@ -241,16 +245,6 @@ class SignedDistanceField:
     def value_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances, (N,) m, and their gradients, (N, 3), about unit length."""
         return self._evaluate(_check_points(points_m), with_gradient=True)
-
-    def evaluate_trusted(self, points_m: np.ndarray, with_gradient: bool = True):
-        """``value_and_gradient`` (gradient None without ``with_gradient``) without the input
-        checks, for the factors' inner loops, which call it thousands of times per episode
-        on points they computed (the checks cost 5 µs a call, a tenth of h3's linearisation).
-
-        Args:
-            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
-        """
-        return self._evaluate(points_m, with_gradient)
 
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         value_m = np.empty(len(points_m))
