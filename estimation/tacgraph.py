@@ -141,9 +141,7 @@ class TacGraphConfig:
 class _ParticleGraph:
     """One particle: its own iSAM2 and a copy of its factors for scoring."""
 
-    def __init__(
-        self, rest_T: np.ndarray, threshold: RelinearizeThreshold, lm_iterations: int = 0
-    ):
+    def __init__(self, rest_T: np.ndarray, threshold: RelinearizeThreshold, lm_iterations: int = 0):
         params = gtsam.ISAM2Params()
         params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams())
         thresholds = gtsam.ISAM2ThresholdMap()

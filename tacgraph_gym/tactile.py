@@ -18,8 +18,8 @@ Per pad the renderer casts one ray per pixel (and one per marker) from the back 
 gel surface. The RGB image is shaded by photometric stereo from the (slightly blurred) depth map
 with three coloured point LEDs at the border of the gel, behind its surface (so a flat membrane
 pressed toward the camera sees them at a lower angle and darkens: the cue that makes the depth
-of a flat press observable, as the near LEDs of a GelSight Mini do), markers are dark dots that follow the object's
-in-hand displacement inside the contact patch.
+of a flat press observable, as the near LEDs of a GelSight Mini do), markers are dark dots
+that follow the object's in-hand displacement inside the contact patch.
 """
 
 from __future__ import annotations
@@ -284,7 +284,7 @@ class PadRenderer:
         azimuth = np.asarray(cfg.led_azimuth_rad, dtype=float)
         # LEDs at the border, on the camera side of the membrane (pad -z), pad frame.
         self._led_height_m = np.float32(cfg.led_distance_m * np.tan(cfg.led_elevation_rad))
-        self._led_xy = (cfg.led_distance_m * np.column_stack([np.cos(azimuth), np.sin(azimuth)]))
+        self._led_xy = cfg.led_distance_m * np.column_stack([np.cos(azimuth), np.sin(azimuth)])
         self._grid_xy = np.stack([grid_x, grid_y], axis=-1).astype(np.float32)  # (H, W, 2)
         # (H, W, 3 lights, 2) in-plane offset from each pixel toward each LED
         self._to_led_xy = (self._led_xy[None, None] - self._grid_xy[:, :, None]).astype(np.float32)
