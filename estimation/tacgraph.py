@@ -32,7 +32,7 @@ from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
 from estimation.se3 import check_rigid_transform, transform_points
 
 REST = gtsam.symbol("o", 0)
-# Priors that hold iSAM2 at a Levenberg-Marquardt answer (see _ParticleGraph.guard_step).
+# Priors that hold iSAM2 at a Levenberg-Marquardt answer (see _ParticleGraph._redo_step).
 _PIN_POSE = gtsam.noiseModel.Isotropic.Sigma(6, 1e-7)
 _PIN_POINT = gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)
 
@@ -90,7 +90,7 @@ class TacGraphConfig:
             particle's H above what it was at the previous estimate (with the new contact and
             force at their guesses), the step is redone from there by Levenberg-Marquardt on
             the particle's graph, and iSAM2 is pinned to LM's answer until the next step (see
-            ``_ParticleGraph.guard_step``).
+            ``_ParticleGraph._redo_step``).
         lm_iterations: Most LM iterations of such a redone step.
         relinearize: iSAM2's relinearisation thresholds per variable type.
         retire_cost_margin: A particle whose H exceeds the best one's by more than this is
@@ -137,6 +137,13 @@ class TacGraphConfig:
     environment_broad_phase_voxel_m: float = 2e-3
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
+    def __post_init__(self):
+        if self.step_control and self.lm_iterations < 1:
+            raise ValueError(
+                f"step_control needs lm_iterations >= 1, got {self.lm_iterations}; "
+                "or set step_control=False"
+            )
+
 
 class _ParticleGraph:
     """One particle: its own iSAM2 and a copy of its factors for scoring."""
@@ -172,8 +179,6 @@ class _ParticleGraph:
             self.lm_params.setlambdaUpperBound(1e12)
             # Back in the basin is enough (the next steps refine it): stop at a 1 % gain.
             self.lm_params.setRelativeErrorTol(1e-2)
-        self.redone_steps = 0
-        self.pending = None  # (start values, H had the step stayed) of the last contact step
 
     def add(
         self,
@@ -214,8 +219,7 @@ class _ParticleGraph:
         self.rest_T = self.values.atPose3(REST).matrix()
         self.cost = self._cost(factors)
         self.alive = bool(np.isfinite(self.cost) and np.all(np.isfinite(self.rest_T)))
-        self.pending = None
-        if self.lm_params is not None and previous is not None and values.size():
+        if self.lm_params is not None and previous is not None and values.size() and self.alive:
             # H had the step stayed put: H before it plus the new factors at the previous
             # estimate and the new variables' guesses (the folded Gaussian stands for factors
             # already counted in H, so it is left out).
@@ -226,10 +230,12 @@ class _ParticleGraph:
                 for i in range(factors.size())
                 if not isinstance(factors.at(i), gtsam.LinearContainerFactor)
             )
-            self.pending = (start, previous_cost + added)
+            if self.cost > previous_cost + added:
+                self._redo_step(start)
 
-    def guard_step(self) -> None:
-        """Redoes the last contact step if its Gauss-Newton result raised H.
+    def _redo_step(self, start: gtsam.Values) -> None:
+        """Redoes a contact step whose Gauss-Newton result raised H, from ``start`` (the
+        previous estimate, the new variables at their guesses).
 
         iSAM2 has no step control, and a new contact can make its undamped step overshoot
         along the directions the touch leaves open: started at the true rest pose, one
@@ -239,12 +245,6 @@ class _ParticleGraph:
         tight priors on every variable hold iSAM2 at LM's answer until the next step removes
         them (a GN step from that answer, taken at once, overshot again).
         """
-        if self.pending is None or not self.alive:
-            return
-        start, stayed = self.pending
-        self.pending = None
-        if not self.cost > stayed:
-            return
         graph = gtsam.NonlinearFactorGraph(self.isam.getFactorsUnsafe())
         try:
             optimum = gtsam.LevenbergMarquardtOptimizer(graph, start, self.lm_params).optimize()
@@ -261,7 +261,6 @@ class _ParticleGraph:
             self.values = self.isam.calculateEstimate()
         except RuntimeError:  # LM or the pinned solve failed: keep the Gauss-Newton result
             return
-        self.redone_steps += 1
         self.rest_T = self.values.atPose3(REST).matrix()
         self.cost = float(cost)
         self.scored_rest = None
@@ -446,9 +445,6 @@ class TacGraph(Estimator):
             if factors.size() == 0:
                 continue
             particle.add(factors, values, cfg.isam_iterations, cfg.marginalize_lag)
-        if cfg.step_control:
-            for particle in self._particles:
-                particle.guard_step()
         self._retire_hopeless()
         return self._estimate_from(observation)
 

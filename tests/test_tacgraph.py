@@ -231,3 +231,8 @@ def test_tacgraph_lm_is_registered_with_step_control():
     estimator = make_estimator("tacgraph-lm")
     assert estimator.name == "tacgraph-lm" and estimator.config.step_control
     assert not make_estimator("tacgraph").config.step_control
+
+
+def test_step_control_without_lm_iterations_is_refused():
+    with pytest.raises(ValueError, match="lm_iterations"):
+        TacGraphConfig(step_control=True, lm_iterations=0)
