@@ -32,7 +32,7 @@ from estimation.interface import Observation
 from estimation.se3 import pose_from_rotvec
 from estimation.tactile_models import WEIGHTS_DIR, TactileModels, TactilePrediction, deproject
 from tacgraph_gym.tactile import GelPadConfig, PadRenderer
-from tacgraph_gym.tactile_source import subsample_rows
+from tacgraph_gym.tactile_source import frame_observation, subsample_rows
 from tacgraph_gym.world import Frame
 
 __all__ = ["LearnedSourceConfig", "LearnedTactileSource", "no_contact_image"]
@@ -145,12 +145,4 @@ class LearnedTactileSource:
         points = []
         for pad_points in self.points(frame, prediction):
             points.append(subsample_rows(pad_points, self.config.max_points_per_pad, rng))
-        return Observation(
-            world_T_gripper=frame.world_T_gripper.copy(),
-            points_gripper=np.concatenate(points, axis=0),
-            in_hand_T=in_hand_T,
-            grasp_wrench=grasp_wrench,
-            in_contact=in_contact,
-            gripper_gap_m=float(frame.gripper_gap_m),
-            vision_points_world=frame.vision_points_world,
-        )
+        return frame_observation(frame, points, in_hand_T, grasp_wrench, in_contact)

@@ -167,15 +167,7 @@ class OracleTactileSource:
             grasp_wrench = truth.grasp_wrench + sigmas * rng.standard_normal(6)
             in_contact = bool(np.linalg.norm(grasp_wrench[:3]) > cfg.contact_threshold_n)
         points = [self._pad_points(pad.points_gripper, rng) for pad in (frame.left, frame.right)]
-        return Observation(
-            world_T_gripper=frame.world_T_gripper.copy(),
-            points_gripper=np.concatenate(points, axis=0),
-            in_hand_T=in_hand_T,
-            grasp_wrench=grasp_wrench,
-            in_contact=in_contact,
-            gripper_gap_m=float(frame.gripper_gap_m),
-            vision_points_world=frame.vision_points_world,
-        )
+        return frame_observation(frame, points, in_hand_T, grasp_wrench, in_contact)
 
     def _pad_points(self, points_gripper: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One pad's (N, 3) m cloud, gripper frame: a random subset plus noise."""
@@ -183,6 +175,23 @@ class OracleTactileSource:
         points = np.asarray(points_gripper, dtype=float).reshape(-1, 3)
         points = subsample_rows(points, cfg.max_points_per_pad, rng)
         return points + cfg.points_sigma_m * rng.standard_normal(points.shape)
+
+
+def frame_observation(
+    frame: Frame, pad_points: list, in_hand_T: np.ndarray, grasp_wrench: np.ndarray, in_contact
+) -> Observation:
+    """The estimator's input at ``frame``: what every tactile source measured (each pad's
+    (N, 3) m cloud in the gripper frame, δ_t, w_t, b_t) beside what the robot knows itself
+    (gripper pose and gap, the camera's cloud)."""
+    return Observation(
+        world_T_gripper=frame.world_T_gripper.copy(),
+        points_gripper=np.concatenate(pad_points, axis=0),
+        in_hand_T=in_hand_T,
+        grasp_wrench=grasp_wrench,
+        in_contact=bool(in_contact),
+        gripper_gap_m=float(frame.gripper_gap_m),
+        vision_points_world=frame.vision_points_world,
+    )
 
 
 def subsample_rows(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
