@@ -284,14 +284,13 @@ class PadRenderer:
         azimuth = np.asarray(cfg.led_azimuth_rad, dtype=float)
         # LEDs at the border, on the camera side of the membrane (pad -z), pad frame.
         self._led_height_m = np.float32(cfg.led_distance_m * np.tan(cfg.led_elevation_rad))
-        self._led_xy = cfg.led_distance_m * np.column_stack([np.cos(azimuth), np.sin(azimuth)])
-        self._grid_xy = np.stack([grid_x, grid_y], axis=-1).astype(np.float32)  # (H, W, 2)
+        led_xy = cfg.led_distance_m * np.column_stack([np.cos(azimuth), np.sin(azimuth)])
+        grid_xy = np.stack([grid_x, grid_y], axis=-1).astype(np.float32)  # (H, W, 2)
         # (H, W, 3 lights, 2) in-plane offset from each pixel toward each LED
-        self._to_led_xy = (self._led_xy[None, None] - self._grid_xy[:, :, None]).astype(np.float32)
+        self._to_led_xy = (led_xy[None, None] - grid_xy[:, :, None]).astype(np.float32)
         # Cosine of incidence on the flat, undeformed membrane: what a pressed one is shaded
         # relative to, so the no-contact image is exactly the background.
-        flat = self._incidence(np.zeros(grid_x.shape, np.float32), 0.0, 0.0)
-        self._flat_shade = flat
+        self._flat_shade = self._incidence(np.zeros(grid_x.shape, np.float32), 0.0, 0.0)
 
         # Each LED glows brightest at the border it sits on and fades across the pad.
         half_extent = np.array([cfg.size_m[1], cfg.size_m[0]]) / 2
