@@ -227,6 +227,51 @@ def test_step_control_keeps_a_particle_started_at_the_truth_near_it(seed):
     assert costs[1] < costs[0]
 
 
+def test_step_control_redoes_only_the_particles_that_can_still_compete(monkeypatch):
+    """A redo is skipped only for a particle whose H before the step was more than the
+    margin above the best H after it; every particle within the margin is redone; and on
+    the rectangle (16 particles, default noise) some are skipped, so the bound does work."""
+    import estimation.tacgraph as tacgraph
+
+    scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
+    margin = 5.0
+    estimator = TacGraph(TacGraphConfig(step_control=True, redo_cost_margin=margin))
+    asked, redone = [], []
+    original_redo = tacgraph._ParticleGraph.redo_step
+    original_steps = TacGraph._redo_steps
+
+    def record_steps(self, redos):
+        asked.append([(previous_cost, particle) for previous_cost, _, particle in redos])
+        original_steps(self, redos)
+
+    def record_redo(particle, start):
+        redone.append(particle)
+        original_redo(particle, start)
+
+    monkeypatch.setattr(TacGraph, "_redo_steps", record_steps)
+    monkeypatch.setattr(tacgraph._ParticleGraph, "redo_step", record_redo)
+    rng = np.random.default_rng(0)
+    estimator.reset(scene, observations[0], rng)
+    skipped = total_redone = 0
+    for observation in observations[1:]:
+        asked.clear()
+        redone.clear()
+        estimator.update(observation)
+        total_redone += len(redone)
+        best = min(p.cost for p in estimator._particles if np.isfinite(p.cost))
+        for previous_cost, particle in asked[0]:
+            if any(particle is done for done in redone):
+                continue
+            skipped += 1
+            assert previous_cost > best + margin
+    assert skipped > 0 and total_redone > 0
+
+
+def test_a_negative_redo_margin_is_refused():
+    with pytest.raises(ValueError, match="redo_cost_margin"):
+        TacGraphConfig(step_control=True, redo_cost_margin=-1.0)
+
+
 def test_tacgraph_lm_is_registered_with_step_control():
     estimator = make_estimator("tacgraph-lm")
     assert estimator.name == "tacgraph-lm" and estimator.config.step_control
