@@ -77,11 +77,11 @@ FORMAT_VERSION = 2
 DEPTH_SCALE = 16.0
 #: The command that regenerates the shipped weights, quoted by every loading error.
 REGENERATE = (
-    "tacgraph make-tactile-data --samples 8000 --out data/tactile --seed 0 && "
-    "tacgraph make-tactile-data --samples 3000 --pokes-per-grasp 0 --deltas-per-grasp 4 "
+    "tacgraph make-tactile-data --samples 16000 --out data/tactile --seed 0 && "
+    "tacgraph make-tactile-data --samples 6000 --pokes-per-grasp 0 --deltas-per-grasp 4 "
     "--end-in-pad 0.75 --out data/tactile_ends --seed 1 && "
     "tacgraph train-tactile --data data/tactile,data/tactile_ends "
-    "--out estimation/weights --depth-epochs 20"
+    "--out estimation/weights --depth-epochs 10"
 )
 _MARKER_CHANNELS = 10
 _MARKER_GLOBALS = 3

@@ -69,6 +69,10 @@ class TactileTrainConfig:
         max_steps: Stop each model after this many optimiser steps (None: no limit).
         depth_lr: Adam learning rate of the depth model.
         marker_lr: Adam learning rate of the displacement and wrench models.
+        marker_weight_decay: Their decoupled weight decay (AdamW). Their first layer holds
+            most of their 288k weights, and without it they overfit the 9k training samples
+            (held-out loss 5x the training loss); 0.3 took the held-out torque error from
+            7.4 to 6.7 N·mm on the same data.
         contact_threshold_n: The contact flag's force-norm threshold, N.
         depth: The depth model's architecture.
         marker: The displacement and wrench models' architecture.
@@ -85,6 +89,7 @@ class TactileTrainConfig:
     max_steps: int | None = None
     depth_lr: float = 2e-3
     marker_lr: float = 1e-3
+    marker_weight_decay: float = 0.3
     contact_threshold_n: float = 0.5
     depth: DepthUNetConfig = DepthUNetConfig()
     marker: MarkerNetConfig = MarkerNetConfig()
@@ -96,6 +101,8 @@ class TactileTrainConfig:
                 raise ValueError(
                     f"--{name.replace('_', '-')} must be a positive integer, got {value}"
                 )
+        if not self.marker_weight_decay >= 0.0:
+            raise ValueError(f"--marker-weight-decay must be >= 0, got {self.marker_weight_decay}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"--max-steps must be positive, got {self.max_steps}")
         if not 0.0 < self.val_fraction < 1.0:
@@ -120,10 +127,16 @@ def _geometry_from_manifest(folder: Path) -> PadGeometry:
 class _Run:
     """The epoch loop shared by the three models: checkpoints, logs, early stopping."""
 
-    def __init__(self, kind: str, index: int, model: nn.Module, lr: float, config, out: Path):
+    def __init__(
+        self, kind: str, index: int, model: nn.Module, lr: float, config, out: Path, decay=0.0
+    ):
         self.kind, self.index, self.model, self.config, self.out = kind, index, model, config, out
         self.max_epochs = config.depth_epochs if kind == "depth" else config.marker_epochs
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        self.optimizer = (
+            torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=decay)
+            if decay
+            else torch.optim.Adam(model.parameters(), lr=lr)
+        )
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, factor=0.5, patience=1
         )
@@ -318,7 +331,7 @@ def _train_marker(kind, index, inputs, data, val, config, out, progress) -> _Run
     train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
     model.target_mean.copy_(torch.from_numpy(target[train_idx].mean(axis=0)))
     model.target_std.copy_(torch.from_numpy(target[train_idx].std(axis=0) + 1e-6))
-    run = _Run(kind, index, model, config.marker_lr, config, out)
+    run = _Run(kind, index, model, config.marker_lr, config, out, config.marker_weight_decay)
     target_t = torch.from_numpy(target)
     normal = (target_t - run.model.target_mean) / run.model.target_std
     data_val = {key: data[key][val_idx] for key in ("kind", "in_contact")}

@@ -115,6 +115,7 @@ def _train_tactile(args: argparse.Namespace) -> int:
         seed=args.seed,
         threads=args.threads,
         max_steps=args.max_steps,
+        marker_weight_decay=args.marker_weight_decay,
     )
     folders = [Path(folder) for folder in _split(args.data)]
     summary = train_tactile(folders, Path(args.out), config, progress=not args.quiet)
@@ -303,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=60,
         help="most epochs of the displacement and wrench models, each (default 60)",
+    )
+    train_tactile.add_argument(
+        "--marker-weight-decay",
+        type=float,
+        default=0.3,
+        help="AdamW weight decay of the displacement and wrench models (default 0.3)",
     )
     train_tactile.add_argument(
         "--patience", type=int, default=6, help="stop after this many epochs without progress"

@@ -53,8 +53,8 @@ class OracleNoiseConfig:
 
     The defaults are the shipped learned models' errors on the test objects they never saw
     (``tacgraph eval-tactile``, README), so that oracle results predict learned ones: mean
-    error norms of 0.028 mm (points to the surface), 0.10 mm and 0.40° (δ), 0.25 N and
-    8.5 N·mm (wrench), turned into per-axis sigmas (a 3-D Gaussian's mean norm is 1.60 σ, a
+    error norms of 0.036 mm (points to the surface), 0.090 mm and 0.35° (δ), 0.22 N and
+    5.8 N·mm (wrench), turned into per-axis sigmas (a 3-D Gaussian's mean norm is 1.60 σ, a
     point's distance to the surface 0.80 σ). The learned errors are not isotropic (the force
     error lies mostly along the closing axis), so these are a summary, not a model. All
     zeros (and a large ``max_points_per_pad``) gives the ground truth itself.
@@ -73,12 +73,12 @@ class OracleNoiseConfig:
             above this, as the paper detects contact from the wrench.
     """
 
-    points_sigma_m: float = 3.5e-5
+    points_sigma_m: float = 4.4e-5
     max_points_per_pad: int = 800
-    displacement_sigma_m: float = 6.4e-5
-    displacement_sigma_rad: float = 0.0044
-    force_sigma_n: float = 0.16
-    torque_sigma_nm: float = 0.0053
+    displacement_sigma_m: float = 5.7e-5
+    displacement_sigma_rad: float = 0.0038
+    force_sigma_n: float = 0.14
+    torque_sigma_nm: float = 0.0036
     contact_threshold_n: float = 0.5
 
     def __post_init__(self):

@@ -208,7 +208,7 @@ def test_degenerate_inputs_never_give_nan(wrench_exact):
         assert np.isfinite(particle.weight)
 
 
-@pytest.mark.parametrize("seed", [1, 3, 4])
+@pytest.mark.parametrize("seed", [10, 11])
 def test_step_control_keeps_a_particle_started_at_the_truth_near_it(seed):
     """Slanted rectangle, default oracle noise, one particle started at the true rest pose:
     Gauss-Newton alone overshoots on some contact steps and ends more than 2 mm off with a

@@ -15,6 +15,7 @@ from estimation.tactile_models import (
     WEIGHTS_DIR,
     DepthUNet,
     DepthUNetConfig,
+    MarkerNet,
     MarkerNetConfig,
     PadGeometry,
     TactileModels,
@@ -218,3 +219,18 @@ def test_the_env_runs_with_the_learned_source():
         assert np.isfinite(reward) and env.observation_space.contains(observation)
     finally:
         env.close()
+
+
+def test_marker_weight_decay_is_applied_and_checked(tmp_path):
+    """The marker models train with AdamW at the configured decay (a decay-free run keeps
+    Adam); a negative decay is refused."""
+    from estimation.tactile_training import _Run
+
+    model = MarkerNet(MarkerNetConfig(conv_channels=4, hidden=16))
+    decayed = _Run("wrench", 2, model, 1e-3, TINY_TRAIN, tmp_path, decay=0.3)
+    plain = _Run("depth", 0, model, 1e-3, TINY_TRAIN, tmp_path)
+    assert isinstance(decayed.optimizer, torch.optim.AdamW)
+    assert decayed.optimizer.param_groups[0]["weight_decay"] == 0.3
+    assert type(plain.optimizer) is torch.optim.Adam
+    with pytest.raises(ValueError, match="marker-weight-decay"):
+        TactileTrainConfig(marker_weight_decay=-0.1)
