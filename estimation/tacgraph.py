@@ -264,8 +264,9 @@ class _ParticleGraph:
         """
         graph = gtsam.NonlinearFactorGraph(self.isam.getFactorsUnsafe())
         try:
-            optimum = gtsam.LevenbergMarquardtOptimizer(graph, start, self.lm_params).optimize()
-            cost = graph.error(optimum)
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, self.lm_params)
+            optimum = optimizer.optimize()
+            cost = optimizer.error()  # H at LM's answer, as LM last evaluated it
             if not cost < self.cost:
                 return
             pins = gtsam.NonlinearFactorGraph()
@@ -480,10 +481,11 @@ class TacGraph(Estimator):
         redos (each a whole LM solve) where particles had diverged.
         """
         margin = self.config.redo_cost_margin
-        finished = [
-            p.cost for p in self._particles if p.alive and not any(p is r[2] for r in redos)
-        ]
-        best = min(finished, default=np.inf)
+        pending = {id(particle) for _, _, particle in redos}
+        best = min(
+            (p.cost for p in self._particles if p.alive and id(p) not in pending),
+            default=np.inf,
+        )
         for previous_cost, start, particle in sorted(redos, key=lambda redo: redo[0]):
             if margin is not None and previous_cost > best + margin:
                 break  # sorted: every later one is further behind
