@@ -9,6 +9,13 @@ damping; an unobserved direction would otherwise be singular); they add a neglig
 Inference (paper IV-D): K rest-pose particles from the grasp-direction heuristic, each refined
 by ICP, each with its own iSAM2 updated incrementally at every step. Each particle is scored by
 its factor-graph cost H; the estimate is the argmin; weights ∝ exp(-H) (relative to the best).
+
+One change to the paper's scheme (``TacGraphConfig.oversample``): t = 0 draws K₀ = 3K particles
+from a finer grid of the heuristic, and the first contact step, the first one that can tell
+them apart, keeps the K with the lowest H. At t = 0 the touch leaves the rotation about the
+closing axis and the position along the fingers open, every candidate fits the cloud equally
+well (their H differ by noise), and choosing K of them by that fit left the true basin out:
+the slanted rectangle's estimate then ended in its half-turned twin, 28 mm off.
 """
 
 from __future__ import annotations
@@ -69,6 +76,15 @@ class TacGraphConfig:
 
     Attributes:
         particles: K, the number of rest-pose particles.
+        oversample: t = 0 draws ``oversample`` × K particles (K₀); the first contact step
+            updates them all and keeps the K with the lowest H (see the module docstring).
+            Measured, oracle inputs, 20 episodes per object (the two rectangles; the other
+            four were as good or better): with 1 (the paper's K), final ADD 2.51 and 6.23
+            mm (the slanted one's failures half-turned twins, 28 mm off); with 3, 2.02 and
+            2.46 mm, none over 10 mm. The first contact's update costs about 3× a later one.
+        particle: The heuristic's grid: twice the paper-like default's rotations and 50 %
+            more offsets (96 candidates on a rectangle, from 32), as K₀ needs more
+            distinct candidates than 32 (K₀ = 48 from the default grid: 4.05 mm).
         point_sigma_m: h1, per observed point (sensor noise plus model error).
         point_huber_k: h1's Huber threshold in sigmas (0 for plain least squares): camera
             clouds carry flying pixels at silhouettes, which a quadratic loss lets pull.
@@ -121,6 +137,7 @@ class TacGraphConfig:
     """
 
     particles: int = 16
+    oversample: int = 3
     point_sigma_m: float = 1e-3
     point_huber_k: float = 1.345
     penetration_sigma_m: float = 5e-4
@@ -143,9 +160,15 @@ class TacGraphConfig:
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     environment_sdf: SdfConfig | None = None
     environment_broad_phase_voxel_m: float = 2e-3
-    particle: ParticleConfig = field(default_factory=ParticleConfig)
+    particle: ParticleConfig = field(
+        default_factory=lambda: ParticleConfig(rotations=16, offsets=3)
+    )
 
     def __post_init__(self):
+        for name in ("particles", "oversample"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if self.step_control and self.lm_iterations < 1:
             raise ValueError(
                 f"step_control needs lm_iterations >= 1, got {self.lm_iterations}; "
@@ -378,9 +401,10 @@ class TacGraph(Estimator):
         self._object_samples = surface_points(scene.object_mesh, cfg.object_samples)
         self._t = 0
         self._object_sdf, self._points, seeds = initial_particles(
-            scene, observation, rng, cfg.particles, cfg.max_points, cfg.object_sdf,
-            cfg.particle, self._extra,
+            scene, observation, rng, cfg.particles * cfg.oversample, cfg.max_points,
+            cfg.object_sdf, cfg.particle, self._extra,
         )  # fmt: skip
+        self._culled = cfg.oversample == 1
         points = self._points
         self._particles = []
         for rest_T, _ in seeds:
@@ -468,7 +492,16 @@ class TacGraph(Estimator):
                 redos.append((redo[0], redo[1], particle))
         self._redo_steps(redos)
         self._retire_hopeless()
+        if observation.in_contact and not self._culled:
+            self._keep_best(cfg.particles)
         return self._estimate_from(observation)
+
+    def _keep_best(self, count: int) -> None:
+        """At the first contact step: keeps the ``count`` particles with the lowest H (the
+        K of ``TacGraphConfig.oversample``), dropped ones for good."""
+        self._particles.sort(key=lambda p: p.cost if p.alive else np.inf)
+        del self._particles[count:]
+        self._culled = True
 
     def _redo_steps(self, redos: list) -> None:
         """Step control (``TacGraphConfig.step_control``): redoes the particles whose

@@ -72,5 +72,6 @@ def test_the_heuristic_puts_a_particle_near_a_curved_grasp():
     truth = frame.truth.gripper_T_object_rest
     points, symmetries = surface_points(scene.object_mesh), symmetry_group(scene.object_mesh)
     adds = [add_m(points, p.gripper_T_object_rest, truth, symmetries) for p in estimate.particles]
-    assert len(adds) == TacGraph().config.particles
+    config = TacGraph().config
+    assert len(adds) == config.particles * config.oversample
     assert min(adds) < 0.01

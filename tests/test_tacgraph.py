@@ -10,8 +10,10 @@ import trimesh
 
 from estimation.interface import Observation, Scene
 from estimation.metrics import add_m, surface_points, symmetry_group
+from estimation.particles import ParticleConfig
 from estimation.registry import make_estimator
 from estimation.tacgraph import TacGraph, TacGraphConfig
+from policies.evaluate import EvaluationConfig, episode_rngs
 from tacgraph_gym.tactile_source import OracleNoiseConfig, OracleTactileSource
 from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
 
@@ -82,6 +84,65 @@ def test_contact_resolves_what_local_geometry_cannot(name, seed):
     assert adds[0] > 3e-3  # the touch alone leaves the pose along the fingers open
     assert adds[-1] < 0.25 * adds[0] and adds[-1] < 3e-3, [a * 1e3 for a in adds]
     assert all(np.all(np.isfinite(e.world_T_object)) for e in estimates)
+
+
+def test_oversampled_particles_are_culled_to_the_k_lowest_costs_at_the_first_contact(
+    monkeypatch,
+):
+    scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
+    estimator = TacGraph(TacGraphConfig(particles=4, oversample=3))
+    first = estimator.reset(scene, observations[0], np.random.default_rng(0))
+    assert len(first.particles) == 12
+    before = []
+    original = TacGraph._keep_best
+
+    def record(self, count):
+        before.append(sorted(p.cost if p.alive else np.inf for p in self._particles))
+        original(self, count)
+
+    monkeypatch.setattr(TacGraph, "_keep_best", record)
+    estimates = [estimator.update(observation) for observation in observations[1:]]
+    assert observations[1].in_contact and len(before) == 1  # once, at the first contact
+    assert len(before[0]) == 12
+    assert [p.cost for p in estimates[0].particles] == before[0][:4]
+    assert all(len(estimate.particles) == 4 for estimate in estimates)
+
+
+def test_oversampling_finds_the_basin_that_the_paper_s_k_particles_miss():
+    """The slanted rectangle's evaluation episode 15 (oracle inputs): the paper's K = 16 from
+    the coarse grid all start in wrong basins and the estimate ends in the half-turned twin,
+    over 20 mm off; 48 from the finer grid, culled to 16 at the first contact, end near the
+    truth."""
+    name, seed = "slanted_rectangle", 15
+    config = EvaluationConfig(objects=(name,))
+    sensor_rng, estimator_rng = episode_rngs(
+        seed, name, "tacgraph", "tactile", "oracle", "scripted"
+    )
+    with TactileWorld(config.world_config(name, "tactile")) as world:
+        frames = [world.reset(seed=seed)] + [world.poke(poke) for poke in PAPER_POKES]
+        scene = Scene(world.object.mesh, world.environment.mesh)
+    source = OracleTactileSource(config.oracle_noise)
+    observations = [source.observe(frame, sensor_rng) for frame in frames]
+    state = estimator_rng.bit_generator.state
+    finals = []
+    for paper in (True, False):
+        estimator_rng.bit_generator.state = state
+        config = (
+            TacGraphConfig(oversample=1, particle=ParticleConfig()) if paper else TacGraphConfig()
+        )
+        estimator = TacGraph(config)
+        estimator.reset(scene, observations[0], estimator_rng)
+        for observation in observations[1:]:
+            estimate = estimator.update(observation)
+        points, symmetries = surface_points(scene.object_mesh), symmetry_group(scene.object_mesh)
+        truth = frames[0].truth.gripper_T_object_rest
+        finals.append(add_m(points, estimate.gripper_T_object_rest, truth, symmetries))
+    assert finals[0] > 20e-3 and finals[1] < 4e-3, [1e3 * add for add in finals]
+
+
+def test_a_zero_oversample_is_refused():
+    with pytest.raises(ValueError, match="oversample"):
+        TacGraphConfig(oversample=0)
 
 
 def test_hopeless_particles_are_retired_and_stay_out_of_the_estimate(wrench_exact):
