@@ -10,7 +10,7 @@ from estimation.interface import Estimator
 #: are only needed when it is asked for.
 ESTIMATORS: dict[str, str] = {
     "tacgraph": "estimation.tacgraph:TacGraph",
-    "tacgraph-lm": "estimation.tacgraph:TacGraphLM",
+    "tacgraph-gn": "estimation.tacgraph:TacGraphGN",
     "icp": "estimation.icp:Icp",
     "chsel": "estimation.chsel_estimator:Chsel",
     "scope-v1": "estimation.scope:ScopeV1",

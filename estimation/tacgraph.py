@@ -106,7 +106,8 @@ class TacGraphConfig:
             particle's H above what it was at the previous estimate (with the new contact and
             force at their guesses), the step is redone from there by Levenberg-Marquardt on
             the particle's graph, and iSAM2 is pinned to LM's answer until the next step (see
-            ``_ParticleGraph.redo_step``).
+            ``_ParticleGraph.redo_step``). On by default; the estimator ``tacgraph-gn`` has
+            it off (the paper's plain iSAM2).
         lm_iterations: Most LM iterations of such a redone step.
         redo_cost_margin: The redos run in order of the particles' H before the step, and a
             particle whose H before the step already exceeds the best H after it (of the
@@ -115,12 +116,26 @@ class TacGraphConfig:
             whatever LM does (see ``TacGraph._redo_steps``). None redoes every one. With
             5 (weight < 0.7 %), the bench update at K = 16 took about a third of the
             time of redoing all, with the same accuracy on the six objects.
+        redo_max_particles: Once the particles are culled to K (see ``oversample``), at most
+            this many redos per step, in the same order (None: no limit). The estimate is
+            the lowest H, and guarding the particles behind it changed nothing measurable
+            (20 oracle episodes on the rectangles and the wrench: final ADD within 0.03 mm
+            of redoing all, with 1, 2 or 4), at about 5 ms a redo. The first contact step,
+            which decides which particles survive, redoes every one within the margin.
         relinearize: iSAM2's relinearisation thresholds per variable type.
         retire_cost_margin: A particle whose H exceeds the best one's by more than this is
-            no longer updated (None keeps all). Such particles have diverged (rest poses
-            tens of cm off) and cost as much as the others: retiring them took the bench
-            update from 20 to 14 ms of CPU with the same final ADD on every object (10
-            episodes each; a margin of 92, a weight of 1e-40, had hurt accuracy).
+            no longer updated (None keeps all). Such particles cost as much as the others,
+            and their weight is below exp(-margin). A margin of 10⁴ took the bench update
+            from 20 to 14 ms with the same final ADD on every object; 92 had hurt accuracy
+            then, when the particles were the K drawn at t = 0. With ``oversample`` the K
+            kept are the best at the first contact, and 100 left every object's final ADD
+            within noise (20 oracle episodes per object) and cut the update by a quarter.
+        duplicate_m: A particle closer than this to one with a lower H (translation plus
+            the rotation angle times 20 mm) is no longer updated (None keeps duplicates).
+            Particles that start in one basin end at one pose: on the bench's rectangle
+            the 16 were two clusters within 0.4 mm after a few pokes, each costing a full
+            update. Retiring them left every final ADD within 0.04 mm (20 oracle
+            episodes per object) and took the later updates from about 20 to 5-12 ms.
         marginalize_lag: Keep this many steps nonlinear and fold older ones into a Gaussian
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
@@ -151,11 +166,13 @@ class TacGraphConfig:
     object_samples: int = 400
     penetration_margin_m: float = 0.01
     isam_iterations: int = 1
-    step_control: bool = False
+    step_control: bool = True
     lm_iterations: int = 20
     redo_cost_margin: float | None = 5.0
+    redo_max_particles: int | None = 1
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
-    retire_cost_margin: float | None = 1e4
+    retire_cost_margin: float | None = 100.0
+    duplicate_m: float | None = 5e-4
     marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     environment_sdf: SdfConfig | None = None
@@ -174,6 +191,17 @@ class TacGraphConfig:
                 f"step_control needs lm_iterations >= 1, got {self.lm_iterations}; "
                 "or set step_control=False"
             )
+        if self.redo_max_particles is not None and (
+            isinstance(self.redo_max_particles, bool)
+            or not isinstance(self.redo_max_particles, int)
+            or self.redo_max_particles < 1
+        ):
+            raise ValueError(
+                "redo_max_particles must be an integer >= 1 or None, "
+                f"got {self.redo_max_particles!r}"
+            )
+        if self.duplicate_m is not None and not self.duplicate_m >= 0.0:
+            raise ValueError(f"duplicate_m must be >= 0 or None, got {self.duplicate_m}")
         if self.redo_cost_margin is not None and not self.redo_cost_margin >= 0.0:
             raise ValueError(f"redo_cost_margin must be >= 0 or None, got {self.redo_cost_margin}")
 
@@ -492,6 +520,7 @@ class TacGraph(Estimator):
                 redos.append((redo[0], redo[1], particle))
         self._redo_steps(redos)
         self._retire_hopeless()
+        self._retire_duplicates()
         if observation.in_contact and not self._culled:
             self._keep_best(cfg.particles)
         return self._estimate_from(observation)
@@ -514,12 +543,14 @@ class TacGraph(Estimator):
         redos (each a whole LM solve) where particles had diverged.
         """
         margin = self.config.redo_cost_margin
+        most = self.config.redo_max_particles if self._culled else None
         pending = {id(particle) for _, _, particle in redos}
         best = min(
             (p.cost for p in self._particles if p.alive and id(p) not in pending),
             default=np.inf,
         )
-        for previous_cost, start, particle in sorted(redos, key=lambda redo: redo[0]):
+        ordered = sorted(redos, key=lambda redo: redo[0])
+        for previous_cost, start, particle in ordered if most is None else ordered[:most]:
             if margin is not None and previous_cost > best + margin:
                 break  # sorted: every later one is further behind
             particle.redo_step(start)
@@ -535,6 +566,26 @@ class TacGraph(Estimator):
         for particle in self._particles:
             if particle.alive and particle.cost > min(costs) + margin:
                 particle.alive = False
+
+    def _retire_duplicates(self) -> None:
+        """Stops updating a particle that has converged onto one with a lower H: closer than
+        ``duplicate_m`` (translation plus the rotation angle times 20 mm, as the initial
+        particles are told apart). Such particles follow the same basin and add nothing but
+        cost; the lower-H one stands for both."""
+        limit_m = self.config.duplicate_m
+        alive = sorted((p for p in self._particles if p.alive), key=lambda p: p.cost)
+        if limit_m is None or len(alive) < 2:
+            return
+        rest = np.stack([p.rest_T for p in alive])
+        gap_m = np.linalg.norm(rest[:, None, :3, 3] - rest[None, :, :3, 3], axis=-1)
+        cos = (np.einsum("aji,bji->ab", rest[:, :3, :3], rest[:, :3, :3]) - 1.0) / 2.0
+        distance_m = gap_m + 0.02 * np.arccos(np.clip(cos, -1.0, 1.0))
+        kept: list[int] = []
+        for i, particle in enumerate(alive):
+            if any(distance_m[i, j] < limit_m for j in kept):
+                particle.alive = False
+            else:
+                kept.append(i)
 
     # ------------------------------------------------------------------------- helpers
     def _environment_query(self, rest_T, observation: Observation):
@@ -616,13 +667,13 @@ class TacGraph(Estimator):
         )
 
 
-class TacGraphLM(TacGraph):
-    """TacGraph with step control (``TacGraphConfig.step_control``): a contact step whose
-    Gauss-Newton result raised a particle's H is redone by Levenberg-Marquardt. More accurate
-    where a new contact leaves directions open (the rectangles), several times slower; see
-    the README's "Step control" for the figures."""
+class TacGraphGN(TacGraph):
+    """TacGraph without step control (``TacGraphConfig.step_control=False``): every step is
+    iSAM2's own Gauss-Newton step, as in the paper. Faster by the redos (about 5 ms an update
+    at K = 16), less accurate where a new contact leaves directions open (the rectangles);
+    see the README's "Step control" for the figures."""
 
-    name = "tacgraph-lm"
+    name = "tacgraph-gn"
 
-    def __init__(self, config: TacGraphConfig = TacGraphConfig(step_control=True)):
+    def __init__(self, config: TacGraphConfig = TacGraphConfig(step_control=False)):
         super().__init__(config)

@@ -139,11 +139,12 @@ def bench_estimator(
             start = time.perf_counter()
             estimate = estimator.reset(scene, observations[0], np.random.default_rng(0))
             init_ms.append(1e3 * (time.perf_counter() - start))
-            kept = count if count is not None else len(estimate.particles)
             for t, observation in enumerate(observations[1:], start=1):
                 start = time.perf_counter()
-                estimator.update(observation)
+                estimate = estimator.update(observation)
                 per_step[t].append(1e3 * (time.perf_counter() - start))
+            # After the updates: TacGraph draws more particles at t = 0 than it keeps.
+            kept = count if count is not None else len(estimate.particles)
         for t in steps:
             window = [ms for step in range(t - 2, t + 3) for ms in per_step.get(step, [])]
             rows.append(

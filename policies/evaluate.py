@@ -88,7 +88,7 @@ REGIMES = ("tactile", "vision+tactile")
 #: How the paper names each estimator (tables and ``paper_results.json``).
 PAPER_NAMES = {
     "tacgraph": "TacGraph",
-    "tacgraph-lm": "TacGraph (LM steps)",
+    "tacgraph-gn": "TacGraph (GN only)",
     "icp": "ICP",
     "chsel": "CHSEL",
     "scope-v1": "SCOPE (v1)",

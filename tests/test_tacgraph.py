@@ -12,6 +12,7 @@ from estimation.interface import Observation, Scene
 from estimation.metrics import add_m, surface_points, symmetry_group
 from estimation.particles import ParticleConfig
 from estimation.registry import make_estimator
+from estimation.se3 import invert_pose, rotation_angle_rad
 from estimation.tacgraph import TacGraph, TacGraphConfig
 from policies.evaluate import EvaluationConfig, episode_rngs
 from tacgraph_gym.tactile_source import OracleNoiseConfig, OracleTactileSource
@@ -140,6 +141,44 @@ def test_oversampling_finds_the_basin_that_the_paper_s_k_particles_miss():
     assert finals[0] > 20e-3 and finals[1] < 4e-3, [1e3 * add for add in finals]
 
 
+def test_particles_that_converge_onto_a_better_one_are_retired():
+    """Nine pokes of the rectangle: without the rule, particles end on top of each other;
+    with it, no two particles still updated are closer than ``duplicate_m``, and the
+    estimate is the same."""
+    with TactileWorld(WorldConfig(object="rectangle")) as world:
+        rng = np.random.default_rng(1)
+        source = OracleTactileSource()
+        frames = [world.reset(seed=1)] + [world.poke(poke) for poke in PAPER_POKES * 3]
+        observations = [source.observe(frame, rng) for frame in frames]
+        scene = Scene(world.object.mesh, world.environment.mesh)
+
+    def closest_pair_m(estimator):
+        rest = [p.rest_T for p in estimator._particles if p.alive]
+        return min(
+            np.linalg.norm(a[:3, 3] - b[:3, 3]) + 0.02 * rotation_angle_rad(invert_pose(a) @ b)
+            for i, a in enumerate(rest)
+            for b in rest[i + 1 :]
+        )
+
+    limit_m = TacGraphConfig().duplicate_m
+    finals = []
+    for duplicate_m in (None, limit_m):
+        estimator = TacGraph(TacGraphConfig(duplicate_m=duplicate_m))
+        estimates, _ = _run(estimator, scene, frames, observations)
+        finals.append(estimates[-1].gripper_T_object_rest)
+        alive = sum(p.alive for p in estimator._particles)
+        if duplicate_m is None:
+            assert closest_pair_m(estimator) < limit_m
+        else:
+            assert alive == 1 or closest_pair_m(estimator) >= limit_m
+    np.testing.assert_allclose(finals[0][:3, 3], finals[1][:3, 3], atol=2e-4)
+
+
+def test_a_negative_duplicate_distance_is_refused():
+    with pytest.raises(ValueError, match="duplicate_m"):
+        TacGraphConfig(duplicate_m=-1.0)
+
+
 def test_a_zero_oversample_is_refused():
     with pytest.raises(ValueError, match="oversample"):
         TacGraphConfig(oversample=0)
@@ -148,7 +187,10 @@ def test_a_zero_oversample_is_refused():
 def test_hopeless_particles_are_retired_and_stay_out_of_the_estimate(wrench_exact):
     scene, frames, observations = wrench_exact
     keep_all, _ = _run(
-        TacGraph(TacGraphConfig(particles=6, retire_cost_margin=None)), scene, frames, observations
+        TacGraph(TacGraphConfig(particles=6, retire_cost_margin=None, duplicate_m=None)),
+        scene,
+        frames,
+        observations,
     )
     assert all(np.isfinite(p.cost) for p in keep_all[-1].particles)
     # A margin of 0 retires every particle but the best at each update: later updates then
@@ -296,7 +338,9 @@ def test_step_control_redoes_only_the_particles_that_can_still_compete(monkeypat
 
     scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
     margin = 5.0
-    estimator = TacGraph(TacGraphConfig(step_control=True, redo_cost_margin=margin))
+    estimator = TacGraph(
+        TacGraphConfig(step_control=True, redo_cost_margin=margin, redo_max_particles=None)
+    )
     asked, redone = [], []
     original_redo = tacgraph._ParticleGraph.redo_step
     original_steps = TacGraph._redo_steps
@@ -333,10 +377,47 @@ def test_a_negative_redo_margin_is_refused():
         TacGraphConfig(step_control=True, redo_cost_margin=-1.0)
 
 
-def test_tacgraph_lm_is_registered_with_step_control():
-    estimator = make_estimator("tacgraph-lm")
-    assert estimator.name == "tacgraph-lm" and estimator.config.step_control
-    assert not make_estimator("tacgraph").config.step_control
+def test_tacgraph_has_step_control_and_tacgraph_gn_has_not():
+    assert make_estimator("tacgraph").config.step_control
+    estimator = make_estimator("tacgraph-gn")
+    assert estimator.name == "tacgraph-gn" and not estimator.config.step_control
+
+
+def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch):
+    """After the first contact's culling, at most ``redo_max_particles`` redos a step, the
+    lowest H before the step first; the first contact step itself redoes more."""
+    import estimation.tacgraph as tacgraph
+
+    scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
+    estimator = TacGraph(TacGraphConfig(redo_max_particles=1))
+    asked, redone = [], []
+    original_redo = tacgraph._ParticleGraph.redo_step
+    original_steps = TacGraph._redo_steps
+
+    def record_steps(self, redos):
+        asked.append(sorted(previous_cost for previous_cost, _, _ in redos))
+        original_steps(self, redos)
+
+    def record_redo(particle, start):
+        redone.append(particle.cost)
+        original_redo(particle, start)
+
+    monkeypatch.setattr(TacGraph, "_redo_steps", record_steps)
+    monkeypatch.setattr(tacgraph._ParticleGraph, "redo_step", record_redo)
+    estimator.reset(scene, observations[0], np.random.default_rng(0))
+    per_step = []
+    for observation in observations[1:]:
+        redone.clear()
+        estimator.update(observation)
+        per_step.append(len(redone))
+    assert per_step[0] > 1  # the first contact: every particle within the margin
+    assert all(count <= 1 for count in per_step[1:])
+    assert sum(per_step[1:]) >= 1  # and the guard did act on a later step
+
+
+def test_a_zero_redo_limit_is_refused():
+    with pytest.raises(ValueError, match="redo_max_particles"):
+        TacGraphConfig(redo_max_particles=0)
 
 
 def test_step_control_without_lm_iterations_is_refused():
