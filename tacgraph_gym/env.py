@@ -328,8 +328,9 @@ class PegInsertionEnv(gym.Env):
     (purple) drawn beside the true ones (green, red) as in the paper's figures; after the
     end, the image of the last step before the insertion.
 
-    TacGraph at its default K = 16 particles takes about 60 ms per update and 0.1-0.8 s to
-    reset; ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` is about 4x faster.
+    TacGraph at its default K = 16 particles takes 4-14 ms per update on one core (60-90 ms
+    at the first contact, which still updates the 48 drawn at t = 0) and 0.1-0.7 s to reset;
+    ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` is about 3x faster.
 
     ## Version History
 
