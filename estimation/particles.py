@@ -248,17 +248,21 @@ def initial_rest_poses(
     for pose, cost, _ in refined:
         if len(chosen) == count:
             break
-        if all(_pose_distance(pose, other) >= config.distinct_m for other, _ in chosen):
+        if not chosen or np.all(
+            pose_distances_m(pose[None], np.stack([other for other, _ in chosen]))
+            >= config.distinct_m
+        ):
             chosen.append((pose, cost))
     chosen.sort(key=lambda item: item[1])
     return chosen
 
 
-def _pose_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Distance between poses, m: translation plus rotation angle times 20 mm."""
-    delta = np.linalg.inv(a) @ b
-    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3]) + 0.02 * angle)
+def pose_distances_m(a_T: np.ndarray, b_T: np.ndarray) -> np.ndarray:
+    """(A, B) distances, m, between (A, 4, 4) and (B, 4, 4) poses: the translations' distance
+    plus the relative rotation's angle times 20 mm (how particles are told apart)."""
+    gap_m = np.linalg.norm(a_T[:, None, :3, 3] - b_T[None, :, :3, 3], axis=-1)
+    cos = (np.einsum("aji,bji->ab", a_T[:, :3, :3], b_T[:, :3, :3]) - 1.0) / 2.0
+    return gap_m + 0.02 * np.arccos(np.clip(cos, -1.0, 1.0))
 
 
 def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:

@@ -34,7 +34,7 @@ from estimation.factors import (
 )
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.metrics import surface_points
-from estimation.particles import ParticleConfig, initial_particles
+from estimation.particles import ParticleConfig, initial_particles, pose_distances_m
 from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
 from estimation.se3 import check_rigid_transform, transform_points
 
@@ -577,9 +577,7 @@ class TacGraph(Estimator):
         if limit_m is None or len(alive) < 2:
             return
         rest = np.stack([p.rest_T for p in alive])
-        gap_m = np.linalg.norm(rest[:, None, :3, 3] - rest[None, :, :3, 3], axis=-1)
-        cos = (np.einsum("aji,bji->ab", rest[:, :3, :3], rest[:, :3, :3]) - 1.0) / 2.0
-        distance_m = gap_m + 0.02 * np.arccos(np.clip(cos, -1.0, 1.0))
+        distance_m = pose_distances_m(rest, rest)
         kept: list[int] = []
         for i, particle in enumerate(alive):
             if any(distance_m[i, j] < limit_m for j in kept):

@@ -44,7 +44,7 @@ or None (insert) when that D is below ``stop_disagreement_m`` with at least
 the same poke.
 
 **Cost.** One batched ray cast over C candidates × K' particles (K' those above
-``min_weight``), culled to the rays that can touch first: about 2–20 ms for C = 21, K = 16
+``min_weight``), culled to the rays that can touch first: about 2–20 ms for C = 17, K = 16
 on one core (``tacgraph bench``), against 40–60 ms for the poke itself.
 """
 
@@ -71,10 +71,18 @@ __all__ = [
 
 def _grid_pokes() -> tuple[Poke, ...]:
     """Tilts of 15 and 30 deg onto the plate 15 mm in front of the step's wall, leaning away
-    from it or along it (azimuth 180, 90, -90 deg: leaning toward the wall, a wide object
-    meets its edge and the plate at once), and onto the step's top 15 mm behind the wall,
-    toward +x, +y, -x and -y (world frame, built-in environment)."""
-    plate = ((-0.015, 0.0), (math.pi, math.pi / 2, -math.pi / 2))
+    from it (azimuth 180 deg), and onto the step's top 15 mm behind the wall, toward +x, +y,
+    -x and -y (world frame, built-in environment).
+
+    Not on the plate, leaning toward the wall or along it (azimuth 0 and ±90 deg): there an
+    object can touch the plate and the wall at once, which breaks the estimator's one-contact
+    model. The ones along the wall were candidates until measured: without them info-gain
+    inserted 78 of 80 on the four insertion objects (20 episodes each, learned inputs)
+    against 73, the quarter cylinder 19 against 16, at 2.8 pokes either way, and 36 of 40 on
+    two other meshes either way. Its failures with them had the estimate get worse on such
+    a poke (0.3 to 1.3 mm).
+    """
+    plate = ((-0.015, 0.0), (math.pi,))
     step = ((0.015, 0.0), (0.0, math.pi / 2, math.pi, -math.pi / 2))
     return tuple(
         Poke(tilt_rad=math.radians(tilt_deg), azimuth_rad=azimuth, target_xy_m=target)
@@ -85,7 +93,7 @@ def _grid_pokes() -> tuple[Poke, ...]:
 
 
 #: The default candidates (world frame, the built-in environment's poke region): the
-#: discrete env's seven canonical pokes (the paper's three first), then a grid of 14.
+#: discrete env's seven canonical pokes (the paper's three first), then a grid of 10.
 CANDIDATE_POKES: tuple[Poke, ...] = tuple(named.poke for named in CANONICAL_POKES) + _grid_pokes()
 
 

@@ -75,3 +75,18 @@ def test_the_heuristic_puts_a_particle_near_a_curved_grasp():
     config = TacGraph().config
     assert len(adds) == config.particles * config.oversample
     assert min(adds) < 0.01
+
+
+def test_pose_distances_count_translation_and_rotation_at_20_mm_a_radian():
+    from estimation.particles import pose_distances_m
+    from estimation.se3 import make_pose
+
+    turned = pose_from_rotvec([0.0, 0.0, np.pi / 2], [0.0, 0.0, 0.0])
+    moved = make_pose(np.eye(3), [0.003, 0.004, 0.0])
+    both = make_pose(turned[:3, :3], [0.003, 0.004, 0.0])
+    distances = pose_distances_m(np.stack([np.eye(4), turned]), np.stack([moved, both]))
+    np.testing.assert_allclose(
+        distances,
+        [[0.005, 0.005 + 0.02 * np.pi / 2], [0.005 + 0.02 * np.pi / 2, 0.005]],
+        atol=1e-12,
+    )
