@@ -78,10 +78,11 @@ class TacGraphConfig:
         particles: K, the number of rest-pose particles.
         oversample: t = 0 draws ``oversample`` × K particles (K₀); the first contact step
             updates them all and keeps the K with the lowest H (see the module docstring).
-            Measured, oracle inputs, 20 episodes per object (the two rectangles; the other
-            four were as good or better): with 1 (the paper's K), final ADD 2.51 and 6.23
-            mm (the slanted one's failures half-turned twins, 28 mm off); with 3, 2.02 and
-            2.46 mm, none over 10 mm. The first contact's update costs about 3× a later one.
+            Measured, oracle inputs, 20 episodes per object, Gauss-Newton: with 1 (the
+            paper's K), final ADD 2.51 and 6.23 mm on the two rectangles (the slanted one's
+            failures half-turned twins, 28 mm off); with 3, 2.02 and 2.46 mm, none over
+            10 mm, and 0.43-0.72 mm on the other four. The first contact's update costs
+            about 3× a later one.
         particle: The heuristic's grid: twice the paper-like default's rotations and 50 %
             more offsets (96 candidates on a rectangle, from 32), as K₀ needs more
             distinct candidates than 32 (K₀ = 48 from the default grid: 4.05 mm).
