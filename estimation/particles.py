@@ -160,6 +160,8 @@ def initial_particles(
     object_sdf_config: SdfConfig,
     config: ParticleConfig = ParticleConfig(),
     extra: list[np.ndarray] | None = None,
+    tie_ratio: float | None = None,
+    max_count: int | None = None,
 ):
     """What every estimator starts from (TacGraph, and the baselines, as the paper did): the
     object's SDF, the t = 0 cloud (:func:`t0_points`) and ``count`` rest-pose particles
@@ -172,8 +174,9 @@ def initial_particles(
     object_sdf = signed_distance_field(scene.object_mesh, object_sdf_config)
     points = t0_points(observation, max_points, rng)
     seeds = initial_rest_poses(
-        scene.object_mesh, object_sdf, points, observation.gripper_gap_m, count, rng, config, extra
-    )
+        scene.object_mesh, object_sdf, points, observation.gripper_gap_m, count, rng, config, extra,
+        tie_ratio, max_count,
+    )  # fmt: skip
     return object_sdf, points, seeds
 
 
@@ -186,6 +189,8 @@ def initial_rest_poses(
     rng: np.random.Generator,
     config: ParticleConfig = ParticleConfig(),
     extra: list[np.ndarray] | None = None,
+    tie_ratio: float | None = None,
+    max_count: int | None = None,
 ) -> list[tuple[np.ndarray, float]]:
     """Draws, refines and selects ``count`` rest-pose particles.
 
@@ -198,10 +203,15 @@ def initial_rest_poses(
         rng: Draws the face samples.
         config: The heuristic's settings.
         extra: Rest poses to include as candidates (e.g. a known prior); always kept.
+        tie_ratio: Past ``count``, distinct candidates whose ICP cost is within this factor
+            of the best one's are kept too, up to ``max_count`` in all (None: exactly
+            ``count``). Where the touch leaves directions open, many candidates fit the
+            cloud equally well, and their order by cost is the noise's.
+        max_count: The most particles kept with ``tie_ratio``.
 
     Returns:
-        ``count`` (or fewer, if not enough distinct ones exist) (rest pose, ICP cost) pairs,
-        best first.
+        ``count`` (or fewer, if not enough distinct ones exist; or more, up to
+        ``max_count``, that tie with the best) (rest pose, ICP cost) pairs, best first.
     """
     left = points_gripper[points_gripper[:, 1] < 0]
     right = points_gripper[points_gripper[:, 1] >= 0]
@@ -244,9 +254,11 @@ def initial_rest_poses(
         for index, (pose, cost) in enumerate(zip(poses, costs, strict=True))
     ]
     refined.sort(key=lambda item: (not item[2], item[1]))
+    tied_cost = np.inf if tie_ratio is None else tie_ratio * float(np.min(costs))
+    limit = count if tie_ratio is None else max(count, max_count or count)
     chosen: list[tuple[np.ndarray, float]] = []
     for pose, cost, _ in refined:
-        if len(chosen) == count:
+        if len(chosen) >= count and (len(chosen) >= limit or cost > tied_cost):
             break
         if not chosen or np.all(
             pose_distances_m(pose[None], np.stack([other for other, _ in chosen]))

@@ -11,8 +11,8 @@ by ICP, each with its own iSAM2 updated incrementally at every step. Each partic
 its factor-graph cost H; the estimate is the argmin; weights ∝ exp(-H) (relative to the best).
 
 One change to the paper's scheme (``TacGraphConfig.oversample``): t = 0 draws K₀ = 3K particles
-from a finer grid of the heuristic, and the first contact step, the first one that can tell
-them apart, keeps the K with the lowest H. At t = 0 the touch leaves the rotation about the
+(more where many tie: ``TacGraphConfig.tie_ratio``) from a finer grid of the heuristic, and the
+first contact step, the first one that can tell them apart, keeps the K with the lowest H. At t = 0 the touch leaves the rotation about the
 closing axis and the position along the fingers open, every candidate fits the cloud equally
 well (their H differ by noise), and choosing K of them by that fit left the true basin out:
 the slanted rectangle's estimate then ended in its half-turned twin, 28 mm off.
@@ -83,6 +83,19 @@ class TacGraphConfig:
             failures half-turned twins, 28 mm off); with 3, 2.02 and 2.46 mm, none over
             10 mm, and 0.43-0.72 mm on the other four. The first contact's update costs
             about 3× a later one.
+        tie_ratio: Past K₀, t = 0 also keeps the distinct candidates whose ICP cost is within
+            this factor of the best one's, up to ``max_oversample`` × K in all (None: K₀
+            exactly). Where a flat face covers the whole pad, the cloud leaves the rotation
+            about the closing axis and the position along the face open, and on the
+            slanted rectangle 84 of its 96 candidates fit within 2× of the best: choosing
+            48 of them by cost was choosing by noise, and dropped the true basin (episode
+            0: the candidate 2.6 mm from the truth ranked 53rd; final ADD 5.6 mm, 1.6 with
+            it kept). On the curved objects few candidates tie (3-84 of 768), so their K₀
+            rarely grows. Measured, oracle inputs, 10 episodes: slanted rectangle 2.26 →
+            1.94 mm, the others unchanged; 20 episodes: 2.25 → 2.07 mm.
+        max_oversample: The most particles ``tie_ratio`` keeps, as a multiple of K. The
+            first contact step's update grows with them (the slanted rectangle's, from 86
+            to about 155 ms with 84).
         particle: The heuristic's grid: twice the paper-like default's rotations and 50 %
             more offsets (96 candidates on a rectangle, from 32), as K₀ needs more
             distinct candidates than 32 (K₀ = 48 from the default grid: 4.05 mm).
@@ -154,6 +167,8 @@ class TacGraphConfig:
 
     particles: int = 16
     oversample: int = 3
+    tie_ratio: float | None = 2.0
+    max_oversample: int = 6
     point_sigma_m: float = 1e-3
     point_huber_k: float = 1.345
     penetration_sigma_m: float = 5e-4
@@ -187,6 +202,17 @@ class TacGraphConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.tie_ratio is not None and not self.tie_ratio >= 1.0:
+            raise ValueError(f"tie_ratio must be >= 1 or None, got {self.tie_ratio}")
+        if (
+            isinstance(self.max_oversample, bool)
+            or not isinstance(self.max_oversample, int)
+            or self.max_oversample < self.oversample
+        ):
+            raise ValueError(
+                f"max_oversample must be an integer >= oversample ({self.oversample}), "
+                f"got {self.max_oversample!r}"
+            )
         if self.step_control and self.lm_iterations < 1:
             raise ValueError(
                 f"step_control needs lm_iterations >= 1, got {self.lm_iterations}; "
@@ -432,8 +458,10 @@ class TacGraph(Estimator):
         self._object_sdf, self._points, seeds = initial_particles(
             scene, observation, rng, cfg.particles * cfg.oversample, cfg.max_points,
             cfg.object_sdf, cfg.particle, self._extra,
+            cfg.tie_ratio, cfg.particles * cfg.max_oversample,
         )  # fmt: skip
-        self._culled = cfg.oversample == 1
+        # The paper's K, with no tied candidates past it: nothing to cull at the first contact.
+        self._culled = cfg.oversample == 1 and len(seeds) <= cfg.particles
         points = self._points
         self._particles = []
         for rest_T, _ in seeds:

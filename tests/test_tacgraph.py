@@ -91,7 +91,7 @@ def test_oversampled_particles_are_culled_to_the_k_lowest_costs_at_the_first_con
     monkeypatch,
 ):
     scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
-    estimator = TacGraph(TacGraphConfig(particles=4, oversample=3))
+    estimator = TacGraph(TacGraphConfig(particles=4, oversample=3, tie_ratio=None))
     first = estimator.reset(scene, observations[0], np.random.default_rng(0))
     assert len(first.particles) == 12
     before = []
@@ -109,12 +109,9 @@ def test_oversampled_particles_are_culled_to_the_k_lowest_costs_at_the_first_con
     assert all(len(estimate.particles) == 4 for estimate in estimates)
 
 
-def test_oversampling_finds_the_basin_that_the_paper_s_k_particles_miss():
-    """The slanted rectangle's evaluation episode 15 (oracle inputs): the paper's K = 16 from
-    the coarse grid all start in wrong basins and the estimate ends in the half-turned twin,
-    over 20 mm off; 48 from the finer grid, culled to 16 at the first contact, end near the
-    truth."""
-    name, seed = "slanted_rectangle", 15
+def _evaluation_episode_final_adds(name: str, seed: int, configs: list) -> list[float]:
+    """Final ADDs, m, of the evaluation's episode ``seed`` (oracle inputs, the paper's pokes)
+    with each of ``configs``, all from the same estimator random state."""
     config = EvaluationConfig(objects=(name,))
     sensor_rng, estimator_rng = episode_rngs(
         seed, name, "tacgraph", "tactile", "oracle", "scripted"
@@ -125,20 +122,59 @@ def test_oversampling_finds_the_basin_that_the_paper_s_k_particles_miss():
     source = OracleTactileSource(config.oracle_noise)
     observations = [source.observe(frame, sensor_rng) for frame in frames]
     state = estimator_rng.bit_generator.state
+    points, symmetries = surface_points(scene.object_mesh), symmetry_group(scene.object_mesh)
+    truth = frames[0].truth.gripper_T_object_rest
     finals = []
-    for paper in (True, False):
+    for tacgraph_config in configs:
         estimator_rng.bit_generator.state = state
-        config = (
-            TacGraphConfig(oversample=1, particle=ParticleConfig()) if paper else TacGraphConfig()
-        )
-        estimator = TacGraph(config)
+        estimator = TacGraph(tacgraph_config)
         estimator.reset(scene, observations[0], estimator_rng)
         for observation in observations[1:]:
             estimate = estimator.update(observation)
-        points, symmetries = surface_points(scene.object_mesh), symmetry_group(scene.object_mesh)
-        truth = frames[0].truth.gripper_T_object_rest
         finals.append(add_m(points, estimate.gripper_T_object_rest, truth, symmetries))
+    return finals
+
+
+def test_oversampling_finds_the_basin_that_the_paper_s_k_particles_miss():
+    """The slanted rectangle's evaluation episode 15 (oracle inputs): the paper's K = 16 from
+    the coarse grid all start in wrong basins and the estimate ends in the half-turned twin,
+    over 20 mm off; 48 from the finer grid, culled to 16 at the first contact, end near the
+    truth."""
+    paper = TacGraphConfig(oversample=1, tie_ratio=None, particle=ParticleConfig())
+    finals = _evaluation_episode_final_adds("slanted_rectangle", 15, [paper, TacGraphConfig()])
     assert finals[0] > 20e-3 and finals[1] < 4e-3, [1e3 * add for add in finals]
+
+
+def test_candidates_that_tie_at_t0_are_all_kept_until_the_first_contact():
+    """The slanted rectangle's evaluation episode 0: the flat face covers the pad, 84 of 96
+    candidates fit the cloud within 2x of the best, and 48 chosen by cost leave out the one
+    2.6 mm from the truth (final ADD over 4 mm); keeping every tied one, it ends under 2.5."""
+    cut = TacGraphConfig(tie_ratio=None)
+    finals = _evaluation_episode_final_adds("slanted_rectangle", 0, [cut, TacGraphConfig()])
+    assert finals[0] > 4e-3 and finals[1] < 2.5e-3, [1e3 * add for add in finals]
+
+
+def test_tied_particles_are_kept_up_to_the_limit_and_culled_to_k():
+    scene, _, observations = _episode("slanted_rectangle", 0, OracleNoiseConfig())
+    counts = {}
+    for tie_ratio, most in ((None, 6), (2.0, 6), (2.0, 4)):
+        estimator = TacGraph(
+            TacGraphConfig(particles=4, oversample=2, tie_ratio=tie_ratio, max_oversample=most)
+        )
+        estimate = estimator.reset(scene, observations[0], np.random.default_rng(0))
+        costs = [p.cost for p in estimate.particles]
+        counts[(tie_ratio, most)] = len(costs)
+        assert len(estimator.update(observations[1]).particles) == 4
+    assert counts == {(None, 6): 8, (2.0, 6): 24, (2.0, 4): 16}, counts
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [({"tie_ratio": 0.5}, "tie_ratio"), ({"max_oversample": 2}, "max_oversample")],
+)
+def test_bad_tie_settings_are_refused(changes, match):
+    with pytest.raises(ValueError, match=match):
+        TacGraphConfig(**changes)
 
 
 def test_particles_that_converge_onto_a_better_one_are_retired():
@@ -339,7 +375,9 @@ def test_step_control_redoes_only_the_particles_that_can_still_compete(monkeypat
     scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
     margin = 5.0
     estimator = TacGraph(
-        TacGraphConfig(step_control=True, redo_cost_margin=margin, redo_max_particles=None)
+        TacGraphConfig(
+            step_control=True, redo_cost_margin=margin, redo_max_particles=None, tie_ratio=None
+        )
     )
     asked, redone = [], []
     original_redo = tacgraph._ParticleGraph.redo_step
