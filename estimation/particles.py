@@ -41,6 +41,10 @@ class ParticleConfig:
         icp_damping: Levenberg damping, relative to the Gauss-Newton matrix's trace.
         icp_huber_m: Huber threshold of the ICP residuals (camera clouds have outliers).
         distinct_m: Particles closer than this (m, rotation counted at 20 mm) are duplicates.
+        icp_bounded: ICP takes the object SDF's cheap bound off its grid, not the exact
+            distance (see :func:`icp_refine_many`).
+        icp_prune_after: After this many ICP steps only the 2 × (particles asked for)
+            lowest-cost candidates go on (None: all go on; see :func:`icp_refine_many`).
     """
 
     directions: int = 16
@@ -52,6 +56,8 @@ class ParticleConfig:
     icp_damping: float = 1e-3
     icp_huber_m: float = 1.5e-3
     distinct_m: float = 0.002
+    icp_bounded: bool = False
+    icp_prune_after: int | None = None
 
 
 def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float, huber_m=0.0):
@@ -68,7 +74,15 @@ def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: flo
 
 
 def icp_refine_many(
-    rest_T: np.ndarray, points_gripper, object_sdf, iterations: int, damping: float, huber_m=0.0
+    rest_T: np.ndarray,
+    points_gripper,
+    object_sdf,
+    iterations: int,
+    damping: float,
+    huber_m=0.0,
+    bounded: bool = False,
+    prune_after: int | None = None,
+    prune_keep: int | None = None,
 ):
     """:func:`icp_refine` of C candidate poses at once: every candidate's points go to the SDF
     in one call, and the 6 x 6 systems are solved together (one candidate at a time spent
@@ -78,6 +92,16 @@ def icp_refine_many(
     Args:
         rest_T: (C, 4, 4) starting rest poses.
         points_gripper: (N, 3) observed points, gripper frame, m.
+        bounded: Off the object's grid, use the SDF's cheap upper bound
+            (:meth:`~estimation.sdf.SignedDistanceField.evaluate_bounded`), not the exact
+            distance: such points are 10 mm or more from the object, deep in the Huber
+            loss's linear part.
+        prune_after: After this many steps only the ``prune_keep`` lowest-cost candidates
+            go on; the others keep the pose and cost they reached (None: all go on). Four
+            steps sort them: on the curved objects, the 48 best at the end ranked in the
+            best 63 after four of twelve, and every one that ties the best at the end was
+            within 2× of the best after four (of 768 candidates).
+        prune_keep: How many go on after ``prune_after``.
 
     Returns:
         (C, 4, 4) refined poses and their (C,) mean (robust) squared residuals, m².
@@ -90,11 +114,13 @@ def icp_refine_many(
         # q = R^T (P - t) for every candidate: (B, N, 3).
         object_p = (points[None] - batch[:, None, :3, 3]) @ batch[:, :3, :3]
         flat = object_p.reshape(-1, 3)
-        if jacobian:
+        if bounded:
+            value, gradient = object_sdf.evaluate_bounded(flat, jacobian)
+        elif jacobian:
             value, gradient = object_sdf.value_and_gradient(flat)
-            jac = geometric_consistency_jacobian(gradient, flat)
         else:
-            value, jac = object_sdf.value(flat), None
+            value, gradient = object_sdf.value(flat), None
+        jac = None if gradient is None else geometric_consistency_jacobian(gradient, flat)
         value, jac = huber_residual(value, jac, huber_m)
         residual = value.reshape(len(batch), n_points)
         return residual, None if jac is None else jac.reshape(len(batch), n_points, 6)
@@ -102,7 +128,10 @@ def icp_refine_many(
     residual, _ = evaluate(poses, jacobian=False)
     costs = np.mean(residual**2, axis=1)
     active = np.arange(count)
-    for _ in range(iterations):
+    for iteration in range(iterations):
+        if prune_after is not None and iteration == prune_after and len(active) > prune_keep:
+            best = np.argsort(costs, kind="stable")[:prune_keep]
+            active = active[np.isin(active, best)]
         if len(active) == 0:
             break
         residual, jac = evaluate(poses[active], jacobian=True)
@@ -238,24 +267,26 @@ def initial_rest_poses(
                 t_z = tip - rotated[:, 2].max()
                 candidates.append(make_pose(gripper_R_object, [t_x, t_y, t_z]))
 
-    starts = candidates + [np.asarray(pose, float) for pose in extra or []]
-    if not starts:
+    extra = [np.asarray(pose, float) for pose in extra or []]
+    if not candidates and not extra:
         return []
-    poses, costs = icp_refine_many(
-        np.stack(starts),
-        points_gripper,
-        object_sdf,
-        config.icp_iterations,
-        config.icp_damping,
-        config.icp_huber_m,
-    )
+    limit = count if tie_ratio is None else max(count, max_count or count)
+    refined_poses, refined_costs = [], []
+    for starts, prune in ((candidates, config.icp_prune_after), (extra, None)):
+        if starts:  # the extra poses on their own: never pruned
+            poses, costs = icp_refine_many(
+                np.stack(starts), points_gripper, object_sdf, config.icp_iterations,
+                config.icp_damping, config.icp_huber_m, config.icp_bounded, prune, 2 * limit,
+            )  # fmt: skip
+            refined_poses += list(poses)
+            refined_costs += list(costs)
+    poses, costs = np.array(refined_poses), np.array(refined_costs)
     refined = [
         (pose, float(cost), index >= len(candidates))
         for index, (pose, cost) in enumerate(zip(poses, costs, strict=True))
     ]
     refined.sort(key=lambda item: (not item[2], item[1]))
     tied_cost = np.inf if tie_ratio is None else tie_ratio * float(np.min(costs))
-    limit = count if tie_ratio is None else max(count, max_count or count)
     chosen: list[tuple[np.ndarray, float]] = []
     for pose, cost, _ in refined:
         if len(chosen) >= count and (len(chosen) >= limit or cost > tied_cost):

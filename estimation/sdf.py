@@ -246,6 +246,26 @@ class SignedDistanceField(_TrustedEvaluation):
         """Signed distances, (N,) m, and their gradients, (N, 3), about unit length."""
         return self._evaluate(_check_points(points_m), with_gradient=True)
 
+    def evaluate_bounded(self, points_m: np.ndarray, with_gradient: bool = True):
+        """:meth:`evaluate_trusted` with a cheap bound off the grid in place of the exact
+        distance: the value at the nearest point of the grid's box plus the distance to it.
+        By the triangle inequality that is an upper bound, too large by at most twice the
+        distance beyond the box (whose faces are ``config.padding_m`` or more from the mesh);
+        the gradient is the bound's. For fits that treat such points as outliers anyway (ICP's
+        Huber loss): poor candidates put many points off the grid, and the exact fallback
+        then took a quarter of the t = 0 ICP's time.
+
+        Args:
+            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+        """
+        value_m = np.empty(len(points_m))
+        gradient = np.empty((len(points_m) if with_gradient else 0, 3))
+        sdf_kernels.trilinear_bounded(
+            self._flat_values_m, self._strides, self._last_cell, self._last_node,
+            self._origin_m, self._inv_voxel, points_m, value_m, gradient,
+        )  # fmt: skip
+        return value_m, gradient if with_gradient else None
+
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         value_m = np.empty(len(points_m))
         gradient = np.empty((len(points_m) if with_gradient else 0, 3))

@@ -71,33 +71,83 @@ def trilinear(
         if not inside:
             continue
         count += 1
-        # g >= 0, so truncation is floor; the last node belongs to the last cell.
-        ix = min(int(gx), last_cell[0])
-        iy = min(int(gy), last_cell[1])
-        iz = min(int(gz), last_cell[2])
-        tx, ty, tz = gx - ix, gy - iy, gz - iz
-        base = ix * strides[0] + iy * strides[1] + iz
-        c000 = np.float64(flat_values[base])
-        c001 = np.float64(flat_values[base + 1])
-        c010 = np.float64(flat_values[base + strides[1]])
-        c011 = np.float64(flat_values[base + strides[1] + 1])
-        c100 = np.float64(flat_values[base + strides[0]])
-        c101 = np.float64(flat_values[base + strides[0] + 1])
-        c110 = np.float64(flat_values[base + strides[0] + strides[1]])
-        c111 = np.float64(flat_values[base + strides[0] + strides[1] + 1])
-        # Along z, then y, then x (the same order as the numpy reference).
-        s00, s01, s10, s11 = c001 - c000, c011 - c010, c101 - c100, c111 - c110
-        z00, z01, z10, z11 = c000 + tz * s00, c010 + tz * s01, c100 + tz * s10, c110 + tz * s11
-        y0_step, y1_step = z01 - z00, z11 - z10
-        y0, y1 = z00 + ty * y0_step, z10 + ty * y1_step
-        out_value[n] = y0 + tx * (y1 - y0)
-        if with_gradient:
-            sz0 = s00 + ty * (s01 - s00)
-            sz1 = s10 + ty * (s11 - s10)
-            out_gradient[n, 0] = (y1 - y0) * inv_voxel
-            out_gradient[n, 1] = (y0_step + tx * (y1_step - y0_step)) * inv_voxel
-            out_gradient[n, 2] = (sz0 + tx * (sz1 - sz0)) * inv_voxel
+        _interpolate(flat_values, strides, last_cell, inv_voxel, gx, gy, gz, n, out_value,
+                     out_gradient, with_gradient)  # fmt: skip
     return count
+
+
+@numba.njit(cache=True, inline="always")
+def _interpolate(
+    flat_values, strides, last_cell, inv_voxel, gx, gy, gz, n, out_value, out_gradient,
+    with_gradient,
+):  # fmt: skip
+    """Writes the trilinear value (and gradient) at grid coordinates (gx, gy, gz), on the
+    grid, to ``out_value[n]`` (and ``out_gradient[n]``)."""
+    # g >= 0, so truncation is floor; the last node belongs to the last cell.
+    ix = min(int(gx), last_cell[0])
+    iy = min(int(gy), last_cell[1])
+    iz = min(int(gz), last_cell[2])
+    tx, ty, tz = gx - ix, gy - iy, gz - iz
+    base = ix * strides[0] + iy * strides[1] + iz
+    c000 = np.float64(flat_values[base])
+    c001 = np.float64(flat_values[base + 1])
+    c010 = np.float64(flat_values[base + strides[1]])
+    c011 = np.float64(flat_values[base + strides[1] + 1])
+    c100 = np.float64(flat_values[base + strides[0]])
+    c101 = np.float64(flat_values[base + strides[0] + 1])
+    c110 = np.float64(flat_values[base + strides[0] + strides[1]])
+    c111 = np.float64(flat_values[base + strides[0] + strides[1] + 1])
+    # Along z, then y, then x (the same order as the numpy reference).
+    s00, s01, s10, s11 = c001 - c000, c011 - c010, c101 - c100, c111 - c110
+    z00, z01, z10, z11 = c000 + tz * s00, c010 + tz * s01, c100 + tz * s10, c110 + tz * s11
+    y0_step, y1_step = z01 - z00, z11 - z10
+    y0, y1 = z00 + ty * y0_step, z10 + ty * y1_step
+    out_value[n] = y0 + tx * (y1 - y0)
+    if with_gradient:
+        sz0 = s00 + ty * (s01 - s00)
+        sz1 = s10 + ty * (s11 - s10)
+        out_gradient[n, 0] = (y1 - y0) * inv_voxel
+        out_gradient[n, 1] = (y0_step + tx * (y1_step - y0_step)) * inv_voxel
+        out_gradient[n, 2] = (sz0 + tx * (sz1 - sz0)) * inv_voxel
+
+
+@numba.njit(cache=True, fastmath=False)
+def trilinear_bounded(
+    flat_values, strides, last_cell, last_node, origin_m, inv_voxel, points_m, out_value,
+    out_gradient,
+):  # fmt: skip
+    """:func:`trilinear` with a bound off the grid: the value at the nearest point of the
+    grid's box plus the distance to it, and that bound's gradient (the box's along the faces
+    the point is beyond zeroed, plus the unit vector from the nearest point). Every point gets
+    a value. Arguments as :func:`trilinear`'s, without ``on_grid``."""
+    with_gradient = out_gradient.shape[0] > 0
+    voxel_m = 1.0 / inv_voxel
+    for n in range(points_m.shape[0]):
+        gx, bx = _clamp((points_m[n, 0] - origin_m[0]) * inv_voxel, last_node[0], voxel_m)
+        gy, by = _clamp((points_m[n, 1] - origin_m[1]) * inv_voxel, last_node[1], voxel_m)
+        gz, bz = _clamp((points_m[n, 2] - origin_m[2]) * inv_voxel, last_node[2], voxel_m)
+        _interpolate(flat_values, strides, last_cell, inv_voxel, gx, gy, gz, n, out_value,
+                     out_gradient, with_gradient)  # fmt: skip
+        distance = math.sqrt(bx * bx + by * by + bz * bz)
+        if distance > 0.0:
+            out_value[n] += distance
+            if with_gradient:
+                if bx != 0.0:
+                    out_gradient[n, 0] = bx / distance
+                if by != 0.0:
+                    out_gradient[n, 1] = by / distance
+                if bz != 0.0:
+                    out_gradient[n, 2] = bz / distance
+
+
+@numba.njit(cache=True, inline="always")
+def _clamp(g, last, voxel_m):
+    """A grid coordinate clamped to [0, last], and how far beyond that it was, m (signed)."""
+    if g < 0.0:
+        return 0.0, g * voxel_m
+    if g > last:
+        return last, (g - last) * voxel_m
+    return g, 0.0
 
 
 @numba.njit(cache=True, inline="always")

@@ -12,10 +12,11 @@ its factor-graph cost H; the estimate is the argmin; weights ∝ exp(-H) (relati
 
 One change to the paper's scheme (``TacGraphConfig.oversample``): t = 0 draws K₀ = 3K particles
 (more where many tie: ``TacGraphConfig.tie_ratio``) from a finer grid of the heuristic, and the
-first contact step, the first one that can tell them apart, keeps the K with the lowest H. At t = 0 the touch leaves the rotation about the
-closing axis and the position along the fingers open, every candidate fits the cloud equally
-well (their H differ by noise), and choosing K of them by that fit left the true basin out:
-the slanted rectangle's estimate then ended in its half-turned twin, 28 mm off.
+first contact step, the first one that can tell them apart, keeps the K with the lowest H. At
+t = 0 the touch leaves the rotation about the closing axis and the position along the fingers
+open, every candidate fits the cloud equally well (their H differ by noise), and choosing K of
+them by that fit left the true basin out: the slanted rectangle's estimate then ended in its
+half-turned twin, 28 mm off.
 """
 
 from __future__ import annotations
@@ -194,7 +195,9 @@ class TacGraphConfig:
     environment_sdf: SdfConfig | None = None
     environment_broad_phase_voxel_m: float = 2e-3
     particle: ParticleConfig = field(
-        default_factory=lambda: ParticleConfig(rotations=16, offsets=3)
+        default_factory=lambda: ParticleConfig(
+            rotations=16, offsets=3, icp_bounded=True, icp_prune_after=4
+        )
     )
 
     def __post_init__(self):

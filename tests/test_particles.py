@@ -30,8 +30,23 @@ def _cloud(mesh, rest_T, count=300, seed=0):
     return object_p @ rest_T[:3, :3].T + rest_T[:3, 3]
 
 
+TRUTH = pose_from_rotvec([0.3, -0.2, 0.1], [0.004, -0.002, 0.03])
+
+
+def _starts_about_truth(seed: int, count: int, rotation_rad: float, translation_m: float):
+    """(count, 4, 4) poses about TRUTH, Gaussian per axis."""
+    rng = np.random.default_rng(seed)
+    return np.stack(
+        [
+            TRUTH
+            @ pose_from_rotvec(rng.normal(0, rotation_rad, 3), rng.normal(0, translation_m, 3))
+            for _ in range(count)
+        ]
+    )
+
+
 def test_icp_recovers_a_known_pose_from_a_nearby_start(wrench):
-    mesh, sdf = wrench
+    truth = TRUTH
     truth = pose_from_rotvec([0.3, -0.2, 0.1], [0.004, -0.002, 0.03])
     start = truth @ pose_from_rotvec([0.04, -0.03, 0.02], [0.002, 0.001, -0.002])
     pose, cost = icp_refine(start, _cloud(mesh, truth), sdf, 30, 1e-3)
@@ -42,18 +57,47 @@ def test_icp_recovers_a_known_pose_from_a_nearby_start(wrench):
 
 def test_batched_icp_is_the_one_at_a_time_icp(wrench):
     mesh, sdf = wrench
-    truth = pose_from_rotvec([0.3, -0.2, 0.1], [0.004, -0.002, 0.03])
-    points = _cloud(mesh, truth)
-    rng = np.random.default_rng(1)
-    starts = np.stack(
-        [truth @ pose_from_rotvec(rng.normal(0, 0.1, 3), rng.normal(0, 0.004, 3)) for _ in range(6)]
-    )
+    points = _cloud(mesh, TRUTH)
+    starts = _starts_about_truth(1, 6, 0.1, 0.004)
     poses, costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3)
     for start, pose, cost in zip(starts, poses, costs, strict=True):
         alone, alone_cost = icp_refine(start, points, sdf, 12, 1e-3, 1.5e-3)
         np.testing.assert_allclose(pose, alone, atol=1e-12)
         assert cost == pytest.approx(alone_cost, rel=1e-12)
     assert len({round(float(c), 14) for c in costs}) > 1  # the starts did not all converge alike
+
+
+def test_pruned_icp_finishes_the_best_candidates_as_the_unpruned_one(wrench):
+    mesh, sdf = wrench
+    points = _cloud(mesh, TRUTH)
+    starts = _starts_about_truth(2, 40, 0.3, 0.01)
+    full_poses, full_costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3)
+    four_poses, four_costs = icp_refine_many(starts, points, sdf, 4, 1e-3, 1.5e-3)
+    poses, costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, False, 4, 10)
+    going_on = np.argsort(four_costs, kind="stable")[:10]
+    stopped = np.setdiff1d(np.arange(40), going_on)
+    np.testing.assert_array_equal(poses[going_on], full_poses[going_on])
+    np.testing.assert_array_equal(costs[going_on], full_costs[going_on])
+    np.testing.assert_array_equal(poses[stopped], four_poses[stopped])
+    assert np.any(full_costs[stopped] < four_costs[stopped])  # pruning did stop some
+    assert costs[going_on].max() <= costs[stopped].min()
+
+
+def test_bounded_icp_fits_as_often_from_far_starts(wrench):
+    """Starts up to a few cm off put points off the object's grid: with the grid's bound in
+    place of the exact distance there, ICP finds the true pose from as many of them."""
+    mesh, sdf = wrench
+    points = _cloud(mesh, TRUTH)
+    starts = _starts_about_truth(3, 60, 0.05, 0.02)
+    lower_m, upper_m = sdf.bounds_m
+    object_p = (points[None] - starts[:, None, :3, 3]) @ starts[:, :3, :3]
+    assert np.any((object_p < lower_m) | (object_p > upper_m))  # some points off the grid
+    samples = surface_points(mesh)
+    found = []
+    for bounded in (False, True):
+        poses, _ = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, bounded)
+        found.append(sum(add_m(samples, pose, TRUTH) < 2e-4 for pose in poses))
+    assert found[0] >= 10 and found[1] >= found[0] - 2, found
 
 
 def test_the_heuristic_puts_a_particle_near_a_curved_grasp():

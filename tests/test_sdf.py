@@ -224,6 +224,37 @@ def test_off_grid_points_fall_back_to_the_exact_distance(box_mesh, box_grid):
     np.testing.assert_array_equal(box_grid.value(off_grid_m), exact_value_m)
 
 
+def test_the_bounded_evaluation_is_the_grid_on_it_and_a_tight_upper_bound_off_it(box_grid):
+    """ICP's cheap off-grid distance: the grid's value on the grid; off it, at least the true
+    distance and at most twice the distance beyond the grid's box more; its gradient the
+    bound's own (finite differences)."""
+    rng = np.random.default_rng(8)
+    lower_m, upper_m = box_grid.bounds_m
+    on_m = rng.uniform(lower_m, upper_m, (200, 3))
+    off_m = np.vstack(
+        [
+            rng.uniform(upper_m + 1e-3, upper_m + 0.05, (50, 3)),  # beyond a corner
+            rng.uniform(lower_m - 0.05, lower_m - 1e-3, (50, 3)),
+            np.column_stack(  # beyond one face only
+                [rng.uniform(upper_m[0] + 1e-3, upper_m[0] + 0.05, 50)]
+                + [rng.uniform(lower_m[i] + 1e-3, upper_m[i] - 1e-3, 50) for i in (1, 2)]
+            ),
+        ]
+    )
+    value_m, gradient = box_grid.evaluate_bounded(on_m)
+    grid_value_m, grid_gradient = box_grid.value_and_gradient(on_m)
+    np.testing.assert_array_equal(value_m, grid_value_m)
+    np.testing.assert_array_equal(gradient, grid_gradient)
+    value_m, gradient = box_grid.evaluate_bounded(off_m)
+    beyond_m = np.linalg.norm(off_m - np.clip(off_m, lower_m, upper_m), axis=1)
+    excess_m = value_m - box_sdf_m(off_m)
+    assert np.all(excess_m >= -1e-7) and np.all(excess_m <= 2 * beyond_m + 1e-7)
+    assert np.any(excess_m > 1e-4)  # a bound, not the exact distance
+    bound = lambda p: box_grid.evaluate_bounded(np.ascontiguousarray(p), False)[0]  # noqa: E731
+    np.testing.assert_allclose(gradient, _central_differences(bound, off_m), atol=1e-5)
+    np.testing.assert_array_equal(box_grid.evaluate_bounded(off_m, False)[0], value_m)
+
+
 def test_value_is_the_same_with_and_without_the_gradient(box_mesh, sphere_grid):
     points_m = _near_sphere_points(np.random.default_rng(8), 500, 0.03)
     for evaluator in (sphere_grid, ExactSignedDistance(box_mesh)):
