@@ -46,8 +46,8 @@ def _starts_about_truth(seed: int, count: int, rotation_rad: float, translation_
 
 
 def test_icp_recovers_a_known_pose_from_a_nearby_start(wrench):
+    mesh, sdf = wrench
     truth = TRUTH
-    truth = pose_from_rotvec([0.3, -0.2, 0.1], [0.004, -0.002, 0.03])
     start = truth @ pose_from_rotvec([0.04, -0.03, 0.02], [0.002, 0.001, -0.002])
     pose, cost = icp_refine(start, _cloud(mesh, truth), sdf, 30, 1e-3)
     points = surface_points(mesh)
