@@ -309,20 +309,42 @@ def pose_distances_m(a_T: np.ndarray, b_T: np.ndarray) -> np.ndarray:
 
 
 def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:
-    """Distinct object-frame directions d (gripper +y) whose width matches the observed one."""
+    """Distinct object-frame directions d (gripper +y) whose width matches the observed one:
+    face normals (pads flat on faces); where none matches, directions perpendicular to the
+    insertion axis, the closest widths first (pads on edges or corners: a quarter cylinder
+    held across its two arc edges, 45 mm apart, had no face normal within 25° of its closing
+    axis, and the estimate ended 33-45 mm off). Face normals that do not match are the last
+    resort."""
     faces = rng.choice(len(mesh.faces), size=256, p=mesh.area_faces / mesh.area_faces.sum())
     normals = mesh.face_normals[faces]
     chosen: list[np.ndarray] = []
     fallback: list[np.ndarray] = []
-    for normal in np.vstack([normals, -normals]):
-        extent = vertices @ normal
-        matches = abs(extent.max() - extent.min() - width) <= config.width_tolerance_m
-        pool = chosen if matches else fallback
-        if all(np.dot(normal, other) < np.cos(np.deg2rad(5.0)) for other in pool):
-            pool.append(normal)
-        if len(chosen) >= config.directions:
-            break
+    for pool_normals, matched_only in ((np.vstack([normals, -normals]), False), (None, True)):
+        if pool_normals is None:
+            if chosen:
+                break
+            pool_normals = _PLANAR_DIRECTIONS
+        mismatch_m = np.abs(np.ptp(vertices @ pool_normals.T, axis=0) - width)
+        if matched_only:  # the closest widths first
+            pool_normals = pool_normals[np.argsort(mismatch_m, kind="stable")]
+            mismatch_m = np.sort(mismatch_m, kind="stable")
+        matches = mismatch_m <= config.width_tolerance_m
+        for normal, match in zip(pool_normals, matches, strict=True):
+            if matched_only and not match:
+                continue
+            pool = chosen if match else fallback
+            if all(np.dot(normal, other) < np.cos(np.deg2rad(5.0)) for other in pool):
+                pool.append(normal)
+            if len(chosen) >= config.directions:
+                break
     return chosen if chosen else fallback[: config.directions]
+
+
+# Directions perpendicular to the insertion axis, 1° apart: how a peg is held to be inserted
+# (and how the world grasps it: tacgraph_gym.grasp).
+_PLANAR_DIRECTIONS = np.column_stack(
+    [np.cos(np.deg2rad(np.arange(360.0))), np.sin(np.deg2rad(np.arange(360.0))), np.zeros(360)]
+)
 
 
 def _closing_frame(direction: np.ndarray) -> np.ndarray:

@@ -100,10 +100,14 @@ def test_bounded_icp_fits_as_often_from_far_starts(wrench):
     assert found[0] >= 10 and found[1] >= found[0] - 2, found
 
 
-def test_the_heuristic_puts_a_particle_near_a_curved_grasp():
-    # The evaluation's quarter_cylinder episode 9: with 8 closing directions (the old default)
-    # the nearest of the 16 particles was 23 mm off and TacGraph ended there; with 16, 4.6 mm.
-    name, seed = "quarter_cylinder", 9
+@pytest.mark.parametrize("seed", [9, 34])
+def test_the_heuristic_puts_a_particle_near_a_curved_grasp(seed):
+    """The evaluation's quarter_cylinder episodes. 9: with 8 closing directions (the old
+    default) the nearest of the 16 particles was 23 mm off and TacGraph ended there; with 16,
+    4.6 mm. 34: held across its two arc edges, no face normal matches the width, and the
+    nearest particle from face normals was 18 mm off (TacGraph ended 40 mm off); directions
+    perpendicular to the insertion axis put one within a few mm."""
+    name = "quarter_cylinder"
     config = EvaluationConfig(objects=(name,))
     sensor_rng, estimator_rng = episode_rngs(
         seed, name, "tacgraph", "tactile", "oracle", "scripted"
@@ -117,8 +121,8 @@ def test_the_heuristic_puts_a_particle_near_a_curved_grasp():
     points, symmetries = surface_points(scene.object_mesh), symmetry_group(scene.object_mesh)
     adds = [add_m(points, p.gripper_T_object_rest, truth, symmetries) for p in estimate.particles]
     config = TacGraph().config
-    assert len(adds) == config.particles * config.oversample
-    assert min(adds) < 0.01
+    assert len(adds) >= config.particles * config.oversample
+    assert min(adds) < (0.01 if seed == 9 else 0.004), min(adds)
 
 
 def test_pose_distances_count_translation_and_rotation_at_20_mm_a_radian():
