@@ -93,7 +93,7 @@ class TacGraphConfig:
             0: the candidate 2.6 mm from the truth ranked 53rd; final ADD 5.6 mm, 1.6 with
             it kept). On the curved objects few candidates tie (3-84 of 768), so their K₀
             rarely grows. Measured, oracle inputs, 10 episodes: slanted rectangle 2.26 →
-            1.94 mm, the others unchanged; 20 episodes: 2.25 → 2.07 mm.
+            1.94 mm, the others unchanged; 20 episodes: 2.25 → 2.03 mm.
         max_oversample: The most particles ``tie_ratio`` keeps, as a multiple of K. The
             first contact step's update grows with them (the slanted rectangle's, from 86
             to about 155 ms with 84).
@@ -106,9 +106,11 @@ class TacGraphConfig:
         penetration_sigma_m: h2, per penetrating object sample.
         contact_sigma_m: h3, both rows.
         force_sigma_n, torque_sigma_nm: h4 rows: twice the tactile wrench's noise per axis
-            (the learned models': 0.29 N, 6.4 N·mm), for the contact model's own error.
-            Measured on four objects, 10 episodes each: total final ADD 13.6 mm with sigmas
-            equal to the noise, 9.2 mm with twice, 10.4 mm with three times.
+            as it was (the first learned models': 0.29 N, 6.4 N·mm), for the contact model's
+            own error. Measured on four objects, 10 episodes each: total final ADD 13.6 mm
+            with sigmas equal to the noise, 9.2 mm with twice, 10.4 mm with three times.
+            Twice today's noise (0.3 N, 7.2 N·mm) lowered the contact error but lost
+            insertions (info-gain 73/80 against 77/80, 20 episodes; README).
         rest_prior_sigma: Weak prior on o_r about its initial value: (rad, m).
         contact_prior_sigma_m: Weak prior on c_t about its initial guess.
         force_prior_sigma_n: Weak prior on f_t about the measured force.
