@@ -188,7 +188,7 @@ def free_travel(
             onto the object (default: its vertices).
         cull: Cast only the rays that can matter: the object vertices whose travel to the
             environment's bounding box is within ``tie_m`` of the best travel found so
-            far, and the environment points whose ray meets the object's bounding sphere.
+            far, and the environment points whose ray meets the object's bounding box.
             The same result up to rounding, in several times fewer rays for a long object;
             off by default, so that one pose rounds as :meth:`TactileWorld.poke` always has.
     """
@@ -294,27 +294,28 @@ def _box_travel_m(origins: np.ndarray, directions: np.ndarray, bounds: np.ndarra
     before it enters the box ``bounds`` (inf if never): a lower bound on its travel to
     anything inside the box (a slab test, the box grown by a micrometre)."""
     low, high = bounds[0] - 1e-6, bounds[1] + 1e-6
+    near = np.zeros(origins.shape[:2])
+    far = np.full(origins.shape[:2], np.inf)
+    # One (P, N) slab at a time: numpy reduces a last axis of 3 slowly (a third of info-gain's
+    # prediction went here). fmin and fmax skip the NaN of 0 * inf (a ray parallel to a slab,
+    # starting on it); min and max round nothing, so the order changes no bit.
     with np.errstate(divide="ignore", invalid="ignore"):
-        inverse = 1.0 / directions[:, None, :]
-        to_low, to_high = (low - origins) * inverse, (high - origins) * inverse
-    # fmin and fmax skip the NaN of 0 * inf (a ray parallel to a slab, starting on it).
-    near = np.maximum(np.fmax.reduce(np.fmin(to_low, to_high), axis=2), 0.0)
-    far = np.fmin.reduce(np.fmax(to_low, to_high), axis=2)
+        for axis in range(3):
+            inverse = 1.0 / directions[:, axis, None]
+            to_low = (low[axis] - origins[..., axis]) * inverse
+            to_high = (high[axis] - origins[..., axis]) * inverse
+            np.fmax(near, np.fmin(to_low, to_high), out=near)
+            np.fmin(far, np.fmax(to_low, to_high), out=far)
     return np.where(far >= near, near, np.inf)
 
 
 def _rays_meeting_bounds(
     object_mesh: trimesh.Trimesh, points: np.ndarray, directions: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(pose, point) indices of the rays from the (P, M, 3) points along their pose's (P, 3)
-    direction that meet the object's bounding sphere (the others cannot hit it)."""
-    low, high = object_mesh.bounds
-    center, radius = (low + high) / 2, np.linalg.norm(high - low) / 2 + 1e-6
-    to_center = center - points
-    ahead = np.einsum("pmi,pi->pm", to_center, directions)
-    squared = np.einsum("pmi,pmi->pm", to_center, to_center)
-    meets = (squared - ahead**2 <= radius**2) & ((ahead >= 0) | (squared <= radius**2))
-    return np.nonzero(meets)
+    """(pose, point) indices of the rays from the (P, M, 3) points (object frame) along their
+    pose's (P, 3) direction that meet the object's bounding box (the others cannot hit it; a
+    long object's box passes a few times fewer rays than its bounding sphere did)."""
+    return np.nonzero(np.isfinite(_box_travel_m(points, directions, object_mesh.bounds)))
 
 
 def _first_touch(count: int, *casts: _Hits, tie_m: float) -> FreeTravel:

@@ -127,6 +127,37 @@ def test_culling_changes_no_result(step_mesh):
         np.testing.assert_allclose(getattr(culled, name), getattr(every, name), atol=1e-12)
 
 
+def test_box_travel_is_the_slab_test_ray_by_ray():
+    """The culling's lower bound: each ray's travel to enter a box (0 inside, inf if it
+    misses), against a scalar slab test, with rays parallel to a face among them."""
+    from tacgraph_gym.pokes import _box_travel_m
+
+    rng = np.random.default_rng(4)
+    bounds = np.array([[-0.01, -0.02, 0.0], [0.03, 0.02, 0.05]])
+    origins = rng.uniform(-0.06, 0.09, (5, 40, 3))
+    directions = rng.normal(size=(5, 3))
+    directions[0] = [0.0, 0.0, -1.0]  # parallel to four faces
+    directions[1] = [1.0, 0.0, 0.0]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    travel = _box_travel_m(origins, directions, bounds)
+    low, high = bounds[0] - 1e-6, bounds[1] + 1e-6
+    for p in range(5):
+        for n in range(40):
+            near, far = 0.0, np.inf
+            for axis in range(3):
+                o, d = origins[p, n, axis], directions[p, axis]
+                if d == 0.0:
+                    if not low[axis] <= o <= high[axis]:
+                        near, far = 1.0, 0.0  # misses
+                    continue
+                a, b = sorted(((low[axis] - o) / d, (high[axis] - o) / d))
+                near, far = max(near, a), min(far, b)
+            want = near if far >= near else np.inf
+            assert travel[p, n] == pytest.approx(want, abs=1e-15), (p, n)
+    assert np.isfinite(travel).any() and np.isinf(travel).any()
+    assert np.any(travel == 0.0)  # some start inside
+
+
 # ----------------------------------------------------------------------------- info-gain
 @pytest.fixture(scope="module")
 def rectangle_scene():
