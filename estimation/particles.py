@@ -316,28 +316,33 @@ def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:
     axis, and the estimate ended 33-45 mm off). Face normals that do not match are the last
     resort."""
     faces = rng.choice(len(mesh.faces), size=256, p=mesh.area_faces / mesh.area_faces.sum())
-    normals = mesh.face_normals[faces]
-    chosen: list[np.ndarray] = []
-    fallback: list[np.ndarray] = []
-    for pool_normals, matched_only in ((np.vstack([normals, -normals]), False), (None, True)):
-        if pool_normals is None:
-            if chosen:
-                break
-            pool_normals = _PLANAR_DIRECTIONS
-        mismatch_m = np.abs(np.ptp(vertices @ pool_normals.T, axis=0) - width)
-        if matched_only:  # the closest widths first
-            pool_normals = pool_normals[np.argsort(mismatch_m, kind="stable")]
-            mismatch_m = np.sort(mismatch_m, kind="stable")
-        matches = mismatch_m <= config.width_tolerance_m
-        for normal, match in zip(pool_normals, matches, strict=True):
-            if matched_only and not match:
-                continue
-            pool = chosen if match else fallback
-            if all(np.dot(normal, other) < np.cos(np.deg2rad(5.0)) for other in pool):
-                pool.append(normal)
-            if len(chosen) >= config.directions:
-                break
+    normals = np.vstack([mesh.face_normals[faces], -mesh.face_normals[faces]])
+    chosen, fallback = _distinct_matches(normals, vertices, width, config)
+    if not chosen:
+        mismatch_m = _width_mismatch_m(_PLANAR_DIRECTIONS, vertices, width)
+        closest_first = _PLANAR_DIRECTIONS[np.argsort(mismatch_m, kind="stable")]
+        chosen, _ = _distinct_matches(closest_first, vertices, width, config)
     return chosen if chosen else fallback[: config.directions]
+
+
+def _width_mismatch_m(directions: np.ndarray, vertices: np.ndarray, width: float) -> np.ndarray:
+    """(D,) m, |the object's extent along each of the (D, 3) directions - ``width``|."""
+    return np.abs(np.ptp(vertices @ directions.T, axis=0) - width)
+
+
+def _distinct_matches(directions, vertices, width, config):
+    """In order, the directions whose width matches and those whose width does not, each
+    list 5° apart, until ``config.directions`` match."""
+    matches = _width_mismatch_m(directions, vertices, width) <= config.width_tolerance_m
+    chosen: list[np.ndarray] = []
+    unmatched: list[np.ndarray] = []
+    for direction, match in zip(directions, matches, strict=True):
+        pool = chosen if match else unmatched
+        if all(np.dot(direction, other) < np.cos(np.deg2rad(5.0)) for other in pool):
+            pool.append(direction)
+        if len(chosen) >= config.directions:
+            break
+    return chosen, unmatched
 
 
 # Directions perpendicular to the insertion axis, 1° apart: how a peg is held to be inserted
