@@ -59,6 +59,13 @@ class ParticleConfig:
     icp_bounded: bool = False
     icp_prune_after: int | None = None
 
+    def __post_init__(self):
+        prune = self.icp_prune_after
+        if prune is not None and (
+            isinstance(prune, bool) or not isinstance(prune, int) or prune < 0
+        ):
+            raise ValueError(f"icp_prune_after must be an integer >= 0 or None, got {prune!r}")
+
 
 def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float, huber_m=0.0):
     """Point-to-surface ICP: damped Gauss-Newton on sum_i SDF(o_r⁻¹ P_i)² (Huber beyond

@@ -138,3 +138,11 @@ def test_pose_distances_count_translation_and_rotation_at_20_mm_a_radian():
         [[0.005, 0.005 + 0.02 * np.pi / 2], [0.005 + 0.02 * np.pi / 2, 0.005]],
         atol=1e-12,
     )
+
+
+@pytest.mark.parametrize("prune", [-1, 2.5, True])
+def test_a_bad_prune_step_is_refused(prune):
+    from estimation.particles import ParticleConfig
+
+    with pytest.raises(ValueError, match="icp_prune_after"):
+        ParticleConfig(icp_prune_after=prune)
