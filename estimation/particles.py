@@ -113,6 +113,8 @@ def icp_refine_many(
     Returns:
         (C, 4, 4) refined poses and their (C,) mean (robust) squared residuals, m².
     """
+    if prune_after is not None and (prune_keep is None or prune_keep < 1):
+        raise ValueError(f"prune_after needs prune_keep >= 1, got {prune_keep!r}")
     poses = np.array(rest_T, dtype=float)
     points = np.asarray(points_gripper, float)
     count, n_points = len(poses), len(points)

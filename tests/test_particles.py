@@ -81,6 +81,8 @@ def test_pruned_icp_finishes_the_best_candidates_as_the_unpruned_one(wrench):
     np.testing.assert_array_equal(poses[stopped], four_poses[stopped])
     assert np.any(full_costs[stopped] < four_costs[stopped])  # pruning did stop some
     assert costs[going_on].max() <= costs[stopped].min()
+    with pytest.raises(ValueError, match="prune_keep"):
+        icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, False, 4)
 
 
 def test_bounded_icp_fits_as_often_from_far_starts(wrench):
