@@ -126,6 +126,19 @@ class TacGraphConfig:
             ``_ParticleGraph.redo_step``). On by default; the estimator ``tacgraph-gn`` has
             it off (the paper's plain iSAM2).
         lm_iterations: Most LM iterations of such a redone step.
+        redo_rise: A contact step is also redone by LM, from the Gauss-Newton result,
+            when that result's H exceeds the previous H by more than this (None: only
+            overshoots are redone). One or two Gauss-Newton steps often stop short at a new
+            contact (the hinge of h2 and the SDFs of h3 are far from linear there): in the
+            slanted rectangle's episode 13, a particle 2.8 mm from the truth was left at
+            H = 4.5 after the second poke, 0.7 once converged, below the half-turned twin
+            that then won (1.4). A converged contact step adds about half a χ² of its ~10
+            rows to H, so a rise of 10 is a step that stopped short. Measured with the
+            holding of overshoots past ``redo_max_particles`` (``_ParticleGraph.hold``),
+            20 episodes each: oracle, slanted rectangle 2.03 → 1.46 mm (its contact error
+            3.32 → 2.70 mm), the other five within 0.06 mm; learned, info-gain's insertions
+            77/80 as before (with a limit of 3: 1.63 mm, but 74/80). The bench update at
+            K = 16, T = 3 went from 13.8 to 18.7 ms.
         redo_cost_margin: The redos run in order of the particles' H before the step, and a
             particle whose H before the step already exceeds the best H after it (of the
             particles done so far) by more than this is not redone: H only grows with
@@ -187,6 +200,7 @@ class TacGraphConfig:
     isam_iterations: int = 1
     step_control: bool = True
     lm_iterations: int = 20
+    redo_rise: float | None = 10.0
     redo_cost_margin: float | None = 5.0
     redo_max_particles: int | None = 1
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
@@ -234,6 +248,8 @@ class TacGraphConfig:
             )
         if self.duplicate_m is not None and not self.duplicate_m >= 0.0:
             raise ValueError(f"duplicate_m must be >= 0 or None, got {self.duplicate_m}")
+        if self.redo_rise is not None and not self.redo_rise >= 0.0:
+            raise ValueError(f"redo_rise must be >= 0 or None, got {self.redo_rise}")
         if self.redo_cost_margin is not None and not self.redo_cost_margin >= 0.0:
             raise ValueError(f"redo_cost_margin must be >= 0 or None, got {self.redo_cost_margin}")
 
@@ -280,6 +296,7 @@ class _ParticleGraph:
         iterations: int,
         marginalize_lag: int = 0,
         foldable: bool = True,
+        rise_limit: float | None = None,
     ):
         """Adds one step's factors; with ``marginalize_lag`` > 0, first folds the oldest
         step's nonlinear factors into a Gaussian factor on o_r once that many steps are kept
@@ -287,9 +304,12 @@ class _ParticleGraph:
         prior) keeps these factors nonlinear for good.
 
         Returns:
-            With step control, when the Gauss-Newton result raised H (see
-            :meth:`redo_step`): the (H before the step, start values) to redo it from;
-            else None.
+            With step control, when the Gauss-Newton result needs redoing (see
+            :meth:`redo_step`): (H before the step, the values to redo it from, H there).
+            Those are the previous estimate with the new variables at their guesses where
+            the result's H is above theirs (the step overshot), and the result itself where
+            its H rose by more than ``rise_limit`` over the previous H (it may not have
+            converged). Else None.
         """
         previous, previous_cost = self.values, self.cost
         try:
@@ -329,13 +349,17 @@ class _ParticleGraph:
                 for i in range(factors.size())
                 if not isinstance(factors.at(i), gtsam.LinearContainerFactor)
             )
-            if self.cost > previous_cost + added:
-                return previous_cost, start
+            if self.cost > previous_cost + added:  # overshot: from where it stood
+                return previous_cost, start, previous_cost + added
+            if rise_limit is not None and self.cost > previous_cost + rise_limit:
+                return previous_cost, gtsam.Values(self.values), self.cost  # from here
         return None
 
     def redo_step(self, start: gtsam.Values) -> None:
-        """Redoes a contact step whose Gauss-Newton result raised H, from ``start`` (the
-        previous estimate, the new variables at their guesses).
+        """Redoes a contact step by Levenberg-Marquardt from ``start``: the previous
+        estimate with the new variables at their guesses where the Gauss-Newton result
+        raised H above theirs, or that result where it may have stopped short
+        (``TacGraphConfig.redo_rise``).
 
         iSAM2 has no step control, and a new contact can make its undamped step overshoot
         along the directions the touch leaves open: started at the true rest pose, one
@@ -350,17 +374,28 @@ class _ParticleGraph:
             optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, self.lm_params)
             optimum = optimizer.optimize()
             cost = optimizer.error()  # H at LM's answer, as LM last evaluated it
-            if not cost < self.cost:
-                return
+        except RuntimeError:  # LM failed: keep the Gauss-Newton result
+            return
+        self.hold(optimum, float(cost))
+
+    def hold(self, values: gtsam.Values, cost: float) -> None:
+        """Moves the particle to ``values``, whose H is ``cost``, if that is below its H:
+        tight priors on every variable hold iSAM2 there until the next step removes them.
+        With the previous estimate (and the new variables' guesses) as ``values``, this
+        rejects an overshooting Gauss-Newton step, as LM rejects a step that raises its
+        cost, without LM's iterations."""
+        if not cost < self.cost:
+            return
+        try:
             pins = gtsam.NonlinearFactorGraph()
-            for key in optimum.keys():
+            for key in values.keys():
                 if key == REST:
-                    pins.add(gtsam.PriorFactorPose3(key, optimum.atPose3(key), _PIN_POSE))
+                    pins.add(gtsam.PriorFactorPose3(key, values.atPose3(key), _PIN_POSE))
                 else:
-                    pins.add(gtsam.PriorFactorPoint3(key, optimum.atPoint3(key), _PIN_POINT))
+                    pins.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), _PIN_POINT))
             self.pins = list(self.isam.update(pins, gtsam.Values()).getNewFactorsIndices())
             self.values = self.isam.calculateEstimate()
-        except RuntimeError:  # LM or the pinned solve failed: keep the Gauss-Newton result
+        except RuntimeError:  # the pinned solve failed: keep the Gauss-Newton result
             return
         self.rest_T = self.values.atPose3(REST).matrix()
         self.cost = float(cost)
@@ -549,9 +584,11 @@ class TacGraph(Estimator):
                 )
             if factors.size() == 0:
                 continue
-            redo = particle.add(factors, values, cfg.isam_iterations, cfg.marginalize_lag)
+            redo = particle.add(
+                factors, values, cfg.isam_iterations, cfg.marginalize_lag, rise_limit=cfg.redo_rise
+            )
             if redo is not None:
-                redos.append((redo[0], redo[1], particle))
+                redos.append((*redo, particle))
         self._redo_steps(redos)
         self._retire_hopeless()
         self._retire_duplicates()
@@ -568,7 +605,9 @@ class TacGraph(Estimator):
 
     def _redo_steps(self, redos: list) -> None:
         """Step control (``TacGraphConfig.step_control``): redoes the particles whose
-        Gauss-Newton step raised H, given as (H before the step, start values, particle).
+        Gauss-Newton step needs it, given as (H before the step, start values, H there,
+        particle); those past ``redo_max_particles`` are held at their start values where
+        those have the lower H (see ``_ParticleGraph.hold``).
 
         In order of H before the step, and only while that H is within
         ``redo_cost_margin`` of the best H after the step so far: the new factors add to H,
@@ -578,16 +617,19 @@ class TacGraph(Estimator):
         """
         margin = self.config.redo_cost_margin
         most = self.config.redo_max_particles if self._culled else None
-        pending = {id(particle) for _, _, particle in redos}
+        pending = {id(particle) for *_, particle in redos}
         best = min(
             (p.cost for p in self._particles if p.alive and id(p) not in pending),
             default=np.inf,
         )
         ordered = sorted(redos, key=lambda redo: redo[0])
-        for previous_cost, start, particle in ordered if most is None else ordered[:most]:
+        for rank, (previous_cost, start, start_cost, particle) in enumerate(ordered):
             if margin is not None and previous_cost > best + margin:
                 break  # sorted: every later one is further behind
-            particle.redo_step(start)
+            if most is None or rank < most:
+                particle.redo_step(start)
+            else:  # no LM to spare: at least not worse than staying put
+                particle.hold(start, start_cost)
             best = min(best, particle.cost)
 
     def _retire_hopeless(self) -> None:

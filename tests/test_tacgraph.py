@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
+import gtsam
 import numpy as np
 import pytest
 import trimesh
 
+from estimation import tacgraph
 from estimation.interface import Observation, Scene
 from estimation.metrics import add_m, surface_points, symmetry_group
 from estimation.particles import ParticleConfig
@@ -370,9 +372,8 @@ def test_step_control_redoes_only_the_particles_that_can_still_compete(monkeypat
     """A redo is skipped only for a particle whose H before the step was more than the
     margin above the best H after it; every particle within the margin is redone; and on
     the rectangle (16 particles, default noise) some are skipped, so the bound does work."""
-    import estimation.tacgraph as tacgraph
 
-    scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
+    scene, frames, observations = _episode("rectangle", 0, OracleNoiseConfig())
     margin = 5.0
     estimator = TacGraph(
         TacGraphConfig(
@@ -384,7 +385,7 @@ def test_step_control_redoes_only_the_particles_that_can_still_compete(monkeypat
     original_steps = TacGraph._redo_steps
 
     def record_steps(self, redos):
-        asked.append([(previous_cost, particle) for previous_cost, _, particle in redos])
+        asked.append([(previous_cost, particle) for previous_cost, *_, particle in redos])
         original_steps(self, redos)
 
     def record_redo(particle, start):
@@ -410,6 +411,81 @@ def test_step_control_redoes_only_the_particles_that_can_still_compete(monkeypat
     assert skipped > 0 and total_redone > 0
 
 
+def test_a_step_that_raised_h_past_redo_rise_is_redone_from_its_result(monkeypatch):
+    """Slanted rectangle, default noise: every particle whose Gauss-Newton step at a contact
+    raised H by more than ``redo_rise`` is handed to LM, from that step's result (its H the
+    result's), and LM never leaves it higher. Without ``redo_rise`` only overshoots are
+    redone: steps whose result is above staying put."""
+    scene, frames, observations = _episode("slanted_rectangle", 13, OracleNoiseConfig())
+    limit = 10.0
+    original_steps = TacGraph._redo_steps
+    for rise in (limit, None):
+        estimator = TacGraph(
+            TacGraphConfig(redo_rise=rise, redo_max_particles=None, redo_cost_margin=None)
+        )
+        records = []
+
+        def record_steps(self, redos, records=records):
+            after_gn = {id(p): p.cost for p in self._particles}
+            original_steps(self, redos)
+            records.append((after_gn, [(start_cost, p, p.cost) for _, _, start_cost, p in redos]))
+
+        monkeypatch.setattr(TacGraph, "_redo_steps", record_steps)
+        estimator.reset(scene, observations[0], np.random.default_rng(0))
+        rises = 0
+        for observation in observations[1:]:
+            before = {id(p): p.cost for p in estimator._particles if p.alive}
+            estimator.update(observation)
+            after_gn, redone = records[-1]
+            handed = {id(p) for _, p, _ in redone}
+            for start_cost, particle, final_cost in redone:
+                gn_cost = after_gn[id(particle)]
+                assert final_cost <= gn_cost
+                if start_cost == gn_cost:  # redone from its own result: a rise
+                    assert rise is not None and gn_cost > before[id(particle)] + limit
+                    rises += 1
+                else:
+                    assert start_cost < gn_cost  # an overshoot
+            if rise is not None and observation.in_contact:
+                for key, cost in before.items():
+                    if after_gn[key] > cost + limit:
+                        assert key in handed
+        assert (rises > 0) == (rise is not None)
+        monkeypatch.undo()
+
+
+def test_hold_moves_a_particle_only_to_a_lower_cost(wrench_exact):
+    """``hold`` (a rejected step) puts a particle at the given values only if their H is
+    below its own, and the next step removes the priors that held it there."""
+    scene, frames, observations = wrench_exact
+    estimator = TacGraph(TacGraphConfig(particles=1, oversample=1, tie_ratio=None))
+    estimator.reset(scene, observations[0], np.random.default_rng(0))
+    estimator.update(observations[1])
+    particle = estimator._particles[0]
+    here_T, here_cost = particle.rest_T.copy(), particle.cost
+    moved = gtsam.Values(particle.values)
+    moved_T = gtsam.Pose3(here_T).compose(gtsam.Pose3(gtsam.Rot3(), np.array([1e-3, 0, 0])))
+    moved.update(tacgraph.REST, moved_T)
+    moved_cost = particle.isam.getFactorsUnsafe().error(moved)
+    assert moved_cost > here_cost
+    particle.hold(moved, moved_cost)
+    np.testing.assert_array_equal(particle.rest_T, here_T)
+    assert particle.cost == here_cost and not particle.pins
+    particle.cost = moved_cost + 1.0  # as if a Gauss-Newton step had overshot past it
+    particle.hold(moved, moved_cost)
+    np.testing.assert_allclose(particle.rest_T, moved_T.matrix(), atol=1e-9)
+    assert particle.cost == moved_cost and particle.pins
+    pins = list(particle.pins)
+    estimator.update(observations[2])
+    graph = particle.isam.getFactorsUnsafe()
+    assert not any(graph.exists(index) for index in pins)
+
+
+def test_a_negative_redo_rise_is_refused():
+    with pytest.raises(ValueError, match="redo_rise"):
+        TacGraphConfig(redo_rise=-1.0)
+
+
 def test_a_negative_redo_margin_is_refused():
     with pytest.raises(ValueError, match="redo_cost_margin"):
         TacGraphConfig(step_control=True, redo_cost_margin=-1.0)
@@ -424,7 +500,6 @@ def test_tacgraph_has_step_control_and_tacgraph_gn_has_not():
 def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch):
     """After the first contact's culling, at most ``redo_max_particles`` redos a step, the
     lowest H before the step first; the first contact step itself redoes more."""
-    import estimation.tacgraph as tacgraph
 
     scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
     estimator = TacGraph(TacGraphConfig(redo_max_particles=1))
@@ -433,7 +508,7 @@ def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch):
     original_steps = TacGraph._redo_steps
 
     def record_steps(self, redos):
-        asked.append(sorted(previous_cost for previous_cost, _, _ in redos))
+        asked.append(sorted(previous_cost for previous_cost, *_ in redos))
         original_steps(self, redos)
 
     def record_redo(particle, start):
