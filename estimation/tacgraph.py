@@ -53,6 +53,32 @@ def _force_key(t: int) -> int:
     return gtsam.symbol("f", t)
 
 
+def penetration_samples(
+    mesh, area_count: int, max_vertices: int, seed: int = 0
+) -> tuple[np.ndarray, int]:
+    """h2's object samples: ``area_count`` points spread by area, then the mesh's vertices.
+
+    Args:
+        mesh: The object's watertight surface, object frame, m.
+        area_count: Points spread uniformly by area (``surface_points``).
+        max_vertices: The most vertices taken; a mesh with more gives a random subset drawn
+            with ``seed`` (0: none).
+        seed: Seed of both samplers (private generators: the global RNG is untouched).
+
+    Returns:
+        (N, 3) m, object frame: the area samples first, then the vertices; and the number
+        of area samples (the first rows).
+    """
+    if isinstance(max_vertices, bool) or not isinstance(max_vertices, int) or max_vertices < 0:
+        raise ValueError(f"max_vertices must be an integer >= 0, got {max_vertices!r}")
+    area = surface_points(mesh, area_count, seed)
+    vertices = np.asarray(mesh.vertices, dtype=float)
+    if len(vertices) > max_vertices:
+        chosen = np.random.default_rng(seed).choice(len(vertices), max_vertices, replace=False)
+        vertices = vertices[np.sort(chosen)]
+    return np.concatenate([area, vertices]), len(area)
+
+
 @dataclass(frozen=True)
 class RelinearizeThreshold:
     """iSAM2 relinearises a variable once its estimate moves further than this from its
@@ -115,7 +141,21 @@ class TacGraphConfig:
         contact_prior_sigma_m: Weak prior on c_t about its initial guess.
         force_prior_sigma_n: Weak prior on f_t about the measured force.
         max_points: h1 uses a random subset of this many observed points.
-        object_samples: Object surface samples for h2.
+        object_samples: Object surface samples for h2, spread by area (and the contact
+            guess's candidates).
+        vertex_samples: h2 also takes the mesh's vertices, at most this many (a seeded
+            random subset of a mesh with more; 0: area samples only). The deepest point of
+            a polyhedral surface in any direction is one of its vertices, so with them h2
+            sees every corner and rim: 400 area samples lie about 4 mm apart, and at the
+            cylinder's first contact wrong poses sank its rim between them (1.2 mm between
+            the rim's vertices) and won, 10-18 mm off in the contact point. The contact
+            guess keeps to the area samples: with the vertices in it too, the rectangles'
+            contact error was worse (20 oracle episodes, rectangle 3.32 against 2.92 mm).
+            Measured with ``redo_rise`` 3, oracle inputs, 40 episodes per object (seeds
+            0-39), final ADD / contact error from 0.39 / 2.62 (cylinder), 0.49 / 2.20
+            (quarter cylinder), 0.97 / 2.68 (rectangle), 1.50 / 2.78 (slanted
+            rectangle), 0.82 / 1.88 (wrench), 0.55 / 1.78 mm (screwdriver) to 0.25 / 2.05,
+            0.33 / 1.96, 0.58 / 2.74, 1.31 / 2.22, 0.35 / 1.73, 0.33 / 1.42 mm.
         penetration_margin_m: h2 keeps the samples within this distance of the environment at
             the step's initial estimate (the others cannot touch it).
         isam_iterations: Extra iSAM2 relinearise-and-solve passes per step.
@@ -133,12 +173,17 @@ class TacGraphConfig:
             slanted rectangle's episode 13, a particle 2.8 mm from the truth was left at
             H = 4.5 after the second poke, 0.7 once converged, below the half-turned twin
             that then won (1.4). A converged contact step adds about half a χ² of its ~10
-            rows to H, so a rise of 10 is a step that stopped short. Measured with the
+            rows to H, so a rise of a few is a step that stopped short. Measured with the
             holding of overshoots past ``redo_max_particles`` (``_ParticleGraph.hold``),
-            20 episodes each: oracle, slanted rectangle 2.03 → 1.46 mm (its contact error
-            3.32 → 2.70 mm), the other five within 0.06 mm; learned, info-gain's insertions
-            77/80 as before (with a limit of 3: 1.63 mm, but 74/80). The bench update at
-            K = 16, T = 3 went from 13.8 to 18.7 ms.
+            20 episodes each, area samples only: oracle, a limit of 10 took the slanted
+            rectangle from 2.03 to 1.46 mm (its contact error 3.32 → 2.70 mm), the other
+            five within 0.06 mm; learned, info-gain's insertions 77/80 as before. The
+            vertices of ``vertex_samples`` make h2's hinge denser and more steps stop
+            short: with them and a limit of 10, one slanted-rectangle episode in ten
+            ended in the half-turned twin (27.5 mm; a particle 0.9 mm off was left at
+            H = 1.97 and converges to 0.94, below the twin's 1.33), 3.90 mm on average;
+            with 3, 1.48 mm, and info-gain inserted 156/160 on learned inputs (seeds 0-39;
+            152/160 with 10 and no vertices). The bench update at K = 16, T = 3: 16.5 ms.
         redo_cost_margin: The redos run in order of the particles' H before the step, and a
             particle whose H before the step already exceeds the best H after it (of the
             particles done so far) by more than this is not redone: H only grows with
@@ -196,11 +241,12 @@ class TacGraphConfig:
     force_prior_sigma_n: float = 2.0
     max_points: int = 300
     object_samples: int = 400
+    vertex_samples: int = 500
     penetration_margin_m: float = 0.01
     isam_iterations: int = 1
     step_control: bool = True
     lm_iterations: int = 20
-    redo_rise: float | None = 10.0
+    redo_rise: float | None = 3.0
     redo_cost_margin: float | None = 5.0
     redo_max_particles: int | None = 1
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
@@ -246,6 +292,12 @@ class TacGraphConfig:
                 "redo_max_particles must be an integer >= 1 or None, "
                 f"got {self.redo_max_particles!r}"
             )
+        if (
+            isinstance(self.vertex_samples, bool)
+            or not isinstance(self.vertex_samples, int)
+            or self.vertex_samples < 0
+        ):
+            raise ValueError(f"vertex_samples must be an integer >= 0, got {self.vertex_samples!r}")
         if self.duplicate_m is not None and not self.duplicate_m >= 0.0:
             raise ValueError(f"duplicate_m must be >= 0 or None, got {self.duplicate_m}")
         if self.redo_rise is not None and not self.redo_rise >= 0.0:
@@ -493,7 +545,9 @@ class TacGraph(Estimator):
             scene.environment_mesh,
             SdfConfig(voxel_m=voxel_m, padding_m=cfg.penetration_margin_m + 2 * voxel_m),
         )
-        self._object_samples = surface_points(scene.object_mesh, cfg.object_samples)
+        self._object_samples, self._area_count = penetration_samples(
+            scene.object_mesh, cfg.object_samples, cfg.vertex_samples
+        )
         self._t = 0
         self._object_sdf, self._points, seeds = initial_particles(
             scene, observation, rng, cfg.particles * cfg.oversample, cfg.max_points,
@@ -694,8 +748,10 @@ class TacGraph(Estimator):
             )
 
     def _contact_guess(self, observation: Observation, world_p, value, gradient):
-        """c_t: the object sample deepest into (or closest to) the environment, projected onto
+        """c_t: the area sample deepest into (or closest to) the environment, projected onto
         it; f_t: the measured force in the world frame."""
+        area = self._area_count  # the vertices are left out (``vertex_samples``)
+        world_p, value, gradient = world_p[:area], value[:area], gradient[:area]
         if not np.isfinite(value).any():  # contact reported, but no sample near: ask exactly
             value, gradient = self._environment_sdf.value_and_gradient(world_p)
         index = int(np.argmin(value))

@@ -536,3 +536,91 @@ def test_a_zero_redo_limit_is_refused():
 def test_step_control_without_lm_iterations_is_refused():
     with pytest.raises(ValueError, match="lm_iterations"):
         TacGraphConfig(step_control=True, lm_iterations=0)
+
+
+def test_penetration_samples_are_the_area_samples_then_every_vertex():
+    mesh = trimesh.creation.cylinder(radius=0.0125, height=0.075, sections=64)
+    samples, area_count = tacgraph.penetration_samples(mesh, 400, 500)
+    assert area_count == 400
+    np.testing.assert_array_equal(samples[:400], surface_points(mesh, 400))
+    np.testing.assert_array_equal(samples[400:], mesh.vertices)
+    # The deepest point of a polyhedral surface in any direction is a vertex: the samples
+    # reach exactly as far as the mesh does, whatever the direction.
+    directions = np.random.default_rng(0).normal(size=(200, 3))
+    np.testing.assert_allclose(
+        (samples @ directions.T).max(axis=0), (mesh.vertices @ directions.T).max(axis=0)
+    )
+    assert not np.allclose(
+        (samples[:400] @ directions.T).max(axis=0), (mesh.vertices @ directions.T).max(axis=0)
+    )
+
+
+def test_penetration_samples_take_a_seeded_subset_of_a_fine_mesh_s_vertices():
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.02)  # 2562 vertices
+    samples, area_count = tacgraph.penetration_samples(mesh, 100, 300)
+    vertices = samples[area_count:]
+    assert vertices.shape == (300, 3)
+    assert len(np.unique(vertices, axis=0)) == 300
+    assert np.isin(vertices.view("V24"), np.asarray(mesh.vertices).view("V24")).all()
+    again, _ = tacgraph.penetration_samples(mesh, 100, 300)
+    np.testing.assert_array_equal(samples, again)
+    alone, count = tacgraph.penetration_samples(mesh, 100, 0)
+    assert count == 100 and alone.shape == (100, 3)
+    with pytest.raises(ValueError, match="max_vertices"):
+        tacgraph.penetration_samples(mesh, 100, -1)
+
+
+def test_h2_sees_a_rim_that_sinks_between_the_area_samples():
+    """The cylinder's first-contact failure: tilted, its rim dips into the plate where no
+    area sample lies. With the vertices, h2 pays for it; with area samples alone it cannot."""
+    mesh = trimesh.creation.cylinder(radius=0.0125, height=0.075, sections=64)
+    plate = trimesh.creation.box((0.2, 0.2, 0.02))
+    plate.apply_translation((0.0, 0.0, -0.01))  # top face at z = 0
+    sdf = tacgraph.ExactSignedDistance(plate)
+    samples, area_count = tacgraph.penetration_samples(mesh, 400, 500)
+    # Tilted 30 degrees, the turn about the axis whose lowest area sample stands highest
+    # above the lowest vertex (median 0.36 mm, at most 2.2); then that vertex sinks 0.5 mm.
+    best = None
+    for phase in np.linspace(0.0, 2 * np.pi, 256, endpoint=False):
+        rotation = trimesh.transformations.euler_matrix(np.radians(30), 0.0, phase, "rxyz")
+        z = samples @ rotation[:3, :3].T[:, 2]
+        gap = z[:area_count].min() - z[area_count:].min()
+        if best is None or gap > best[0]:
+            best = (gap, rotation, z[area_count:].min())
+    gap_m, world_T_object, lowest_m = best
+    assert gap_m > 1e-3  # the area samples miss the rim's lowest point by over 1 mm
+    world_T_object = world_T_object.copy()
+    world_T_object[2, 3] = -lowest_m - 5e-4
+    values = gtsam.Values()
+    values.insert(tacgraph.REST, gtsam.Pose3(world_T_object))
+    eye = np.eye(4)
+
+    def h2_cost(points):
+        world_z = points @ world_T_object[:3, :3].T[:, 2] + world_T_object[2, 3]
+        near = world_z < 0.01
+        factor = tacgraph.non_penetration_factor(tacgraph.REST, eye, eye, points[near], sdf, 5e-4)
+        return factor.error(values)
+
+    assert h2_cost(samples[:area_count]) == 0.0
+    # The plate's distance is the height: each sunk vertex pays (depth / sigma)² / 2, the
+    # deepest one 0.5 of it.
+    world_z = samples[area_count:] @ world_T_object[:3, :3].T[:, 2] + world_T_object[2, 3]
+    depth_m = np.maximum(-world_z, 0.0)
+    assert depth_m.max() == pytest.approx(5e-4)
+    expected = 0.5 * np.sum((depth_m / 5e-4) ** 2)
+    assert h2_cost(samples) == pytest.approx(expected, rel=1e-6)
+
+
+def test_a_negative_vertex_count_is_refused():
+    with pytest.raises(ValueError, match="vertex_samples"):
+        TacGraphConfig(vertex_samples=-1)
+
+
+@pytest.mark.parametrize("vertex_samples", [500, 0])
+def test_h2_of_tacgraph_takes_the_mesh_vertices(wrench_exact, vertex_samples):
+    scene, _, observations = wrench_exact
+    estimator = TacGraph(TacGraphConfig(vertex_samples=vertex_samples))
+    estimator.reset(scene, observations[0], np.random.default_rng(0))
+    expected, _ = tacgraph.penetration_samples(scene.object_mesh, 400, vertex_samples)
+    np.testing.assert_array_equal(estimator._object_samples, expected)
+    assert len(expected) == 400 + (len(scene.object_mesh.vertices) if vertex_samples else 0)
