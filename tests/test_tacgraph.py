@@ -624,3 +624,19 @@ def test_h2_of_tacgraph_takes_the_mesh_vertices(wrench_exact, vertex_samples):
     expected, _ = tacgraph.penetration_samples(scene.object_mesh, 400, vertex_samples)
     np.testing.assert_array_equal(estimator._object_samples, expected)
     assert len(expected) == 400 + (len(scene.object_mesh.vertices) if vertex_samples else 0)
+
+
+def test_the_contact_guess_keeps_to_the_area_samples(wrench_exact):
+    """The vertices are in h2 only: a vertex deeper than every area sample is not the guess."""
+    scene, _, observations = wrench_exact
+    estimator = TacGraph()
+    estimator.reset(scene, observations[0], np.random.default_rng(0))
+    count = len(estimator._object_samples)
+    area = estimator._area_count
+    world_p = np.random.default_rng(1).normal(size=(count, 3))
+    value = np.linspace(0.001, 0.002, count)
+    gradient = np.tile([0.0, 0.0, 1.0], (count, 1))
+    value[area + 3] = -0.005  # a vertex, deepest of all
+    value[7] = -0.001  # the deepest area sample
+    contact, _ = estimator._contact_guess(observations[1], world_p, value, gradient)
+    np.testing.assert_allclose(contact, world_p[7] + [0.0, 0.0, 0.001])
