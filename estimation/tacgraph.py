@@ -147,15 +147,17 @@ class TacGraphConfig:
             random subset of a mesh with more; 0: area samples only). The deepest point of
             a polyhedral surface in any direction is one of its vertices, so with them h2
             sees every corner and rim: 400 area samples lie about 4 mm apart, and at the
-            cylinder's first contact wrong poses sank its rim between them (1.2 mm between
-            the rim's vertices) and won, 10-18 mm off in the contact point. The contact
-            guess keeps to the area samples: with the vertices in it too, the rectangles'
-            contact error was worse (20 oracle episodes, rectangle 3.32 against 2.92 mm).
-            Measured with ``redo_rise`` 3, oracle inputs, 40 episodes per object (seeds
-            0-39), final ADD / contact error from 0.39 / 2.62 (cylinder), 0.49 / 2.20
-            (quarter cylinder), 0.97 / 2.68 (rectangle), 1.50 / 2.78 (slanted
-            rectangle), 0.82 / 1.88 (wrench), 0.55 / 1.78 mm (screwdriver) to 0.25 / 2.05,
-            0.33 / 1.96, 0.58 / 2.74, 1.31 / 2.22, 0.35 / 1.73, 0.33 / 1.42 mm.
+            contact steps of ten oracle episodes the estimate's deepest vertex was 0.18-0.26
+            mm inside the environment on average (cylinder, rectangle, wrench; at worst
+            1.8 mm), 0.015-0.05 mm with the vertices. The contact guess
+            keeps to the area samples: with the vertices in it too, the rectangles' contact
+            error was worse (20 oracle episodes, rectangle 3.32 against 2.92 mm). Measured
+            with ``redo_rise`` 3, oracle inputs, 40 episodes per object (seeds 0-39), final
+            ADD / contact error from 0.39 / 2.62 (cylinder), 0.49 / 2.20 (quarter
+            cylinder), 0.97 / 2.68 (rectangle), 1.50 / 2.78 (slanted rectangle), 0.81 /
+            1.88 (wrench), 0.55 / 1.77 mm (screwdriver) to 0.25 / 2.05, 0.32 / 1.95, 0.58 /
+            2.74, 1.31 / 2.22, 0.35 / 1.72, 0.33 / 1.42 mm; scripted insertions 209 → 228
+            of 240. ``redo_rise`` 3 alone moved no final ADD by more than 0.08 mm.
         penetration_margin_m: h2 keeps the samples within this distance of the environment at
             the step's initial estimate (the others cannot touch it).
         isam_iterations: Extra iSAM2 relinearise-and-solve passes per step.
