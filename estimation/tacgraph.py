@@ -149,9 +149,9 @@ class TacGraphConfig:
             sees every corner and rim: 400 area samples lie about 4 mm apart, and at the
             contact steps of ten oracle episodes the estimate's deepest vertex was 0.18-0.26
             mm inside the environment on average (cylinder, rectangle, wrench; at worst
-            1.8 mm), 0.015-0.05 mm with the vertices. The contact guess
-            keeps to the area samples: with the vertices in it too, the rectangles' contact
-            error was worse (20 oracle episodes, rectangle 3.32 against 2.92 mm). Measured
+            1.8 mm), 0.015-0.05 mm with the vertices. The contact guess keeps to the area
+            samples: with the vertices in it too, the rectangles' contact error was worse
+            (20 oracle episodes, rectangle 3.32 against 2.92 mm). Measured
             with ``redo_rise`` 3, oracle inputs, 40 episodes per object (seeds 0-39), final
             ADD / contact error from 0.39 / 2.62 (cylinder), 0.49 / 2.20 (quarter
             cylinder), 0.97 / 2.68 (rectangle), 1.50 / 2.78 (slanted rectangle), 0.81 /
@@ -185,7 +185,7 @@ class TacGraphConfig:
             ended in the half-turned twin (27.5 mm; a particle 0.9 mm off was left at
             H = 1.97 and converges to 0.94, below the twin's 1.33), 3.90 mm on average;
             with 3, 1.48 mm, and info-gain inserted 156/160 on learned inputs (seeds 0-39;
-            152/160 with 10 and no vertices). The bench update at K = 16, T = 3: 16.5 ms.
+            152/160 with 10 and no vertices). The bench update at K = 16, T = 3: 17.6 ms.
         redo_cost_margin: The redos run in order of the particles' H before the step, and a
             particle whose H before the step already exceeds the best H after it (of the
             particles done so far) by more than this is not redone: H only grows with
