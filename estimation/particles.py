@@ -3,8 +3,9 @@
 A parallel gripper holds an object between two flat gels, so at the touched points the pads'
 normals (gripper ±y) are anti-parallel to the object's surface normals, and the two touched
 sides are one object width apart along the closing axis (after Bauza et al., Tac2Pose). The
-candidates are: closing axes along object face normals whose width matches the observed width
-between the two pads' deepest points; rotations about the closing axis over the half circle in
+candidates are: closing axes along object face normals, and then along directions perpendicular
+to the insertion axis (pads across edges), whose width matches the observed width between the
+two pads' deepest points; rotations about the closing axis over the half circle in
 which the object's insertion axis (object -z) points out of the hand; and a few offsets along
 the fingers. Each is refined by point-to-surface ICP (Gauss-Newton on the object SDF of the
 observed points, damped so the directions the touch leaves open stay where they started), and
@@ -319,18 +320,26 @@ def pose_distances_m(a_T: np.ndarray, b_T: np.ndarray) -> np.ndarray:
 
 def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:
     """Distinct object-frame directions d (gripper +y) whose width matches the observed one:
-    face normals (pads flat on faces); where none matches, directions perpendicular to the
-    insertion axis, the closest widths first (pads on edges or corners: a quarter cylinder
-    held across its two arc edges, 45 mm apart, had no face normal within 25° of its closing
-    axis, and the estimate ended 33-45 mm off). Face normals that do not match are the last
-    resort."""
+    face normals first (pads flat on faces), then directions perpendicular to the insertion
+    axis, the closest widths first (pads on edges or corners). Face normals that do not
+    match are the last resort.
+
+    The perpendicular directions are tried even where a face normal matches: the width is
+    the gel's, within ``width_tolerance_m``, and an edge grasp can match a face by chance.
+    The rectangle (30 x 20 mm) held across two edges, its closing axis 17° off the 20 mm
+    side, is 27.9 mm wide, within 3 mm of its 30 mm side: from the face normals alone every
+    particle was 60-100° off, and TacGraph ended 13-18 mm off (seeds 88, 111, 132 and 182
+    of 200, on both rectangles). With them, 200 oracle episodes (seeds 0-199): rectangle
+    final ADD 1.01 → 0.73 mm, slanted rectangle 2.49 → 2.33 mm, both with none of those four
+    left. Without a matching face normal (a quarter cylinder held across its two arc edges,
+    45 mm apart, had none within 25° of its closing axis), they are the only candidates.
+    """
     faces = rng.choice(len(mesh.faces), size=256, p=mesh.area_faces / mesh.area_faces.sum())
     normals = np.vstack([mesh.face_normals[faces], -mesh.face_normals[faces]])
     chosen, fallback = _distinct_matches(normals, vertices, width, config)
-    if not chosen:
-        mismatch_m = _width_mismatch_m(_PLANAR_DIRECTIONS, vertices, width)
-        closest_first = _PLANAR_DIRECTIONS[np.argsort(mismatch_m, kind="stable")]
-        chosen, _ = _distinct_matches(closest_first, vertices, width, config)
+    mismatch_m = _width_mismatch_m(_PLANAR_DIRECTIONS, vertices, width)
+    closest_first = _PLANAR_DIRECTIONS[np.argsort(mismatch_m, kind="stable")]
+    chosen, _ = _distinct_matches(closest_first, vertices, width, config, chosen)
     return chosen if chosen else fallback[: config.directions]
 
 
@@ -339,11 +348,11 @@ def _width_mismatch_m(directions: np.ndarray, vertices: np.ndarray, width: float
     return np.abs(np.ptp(vertices @ directions.T, axis=0) - width)
 
 
-def _distinct_matches(directions, vertices, width, config):
-    """In order, the directions whose width matches and those whose width does not, each
-    list 5° apart, until ``config.directions`` match."""
+def _distinct_matches(directions, vertices, width, config, chosen=None):
+    """In order, the directions whose width matches (after those already ``chosen``) and
+    those whose width does not, each list 5° apart, until ``config.directions`` match."""
     matches = _width_mismatch_m(directions, vertices, width) <= config.width_tolerance_m
-    chosen: list[np.ndarray] = []
+    chosen = [] if chosen is None else list(chosen)
     unmatched: list[np.ndarray] = []
     for direction, match in zip(directions, matches, strict=True):
         pool = chosen if match else unmatched

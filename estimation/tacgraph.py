@@ -199,6 +199,18 @@ class TacGraphConfig:
             (20 oracle episodes on the rectangles and the wrench: final ADD within 0.03 mm
             of redoing all, with 1, 2 or 4), at about 5 ms a redo. The first contact step,
             which decides which particles survive, redoes every one within the margin.
+        contender_redos: Past ``redo_max_particles``, at most this many more redos a step,
+            each only for a particle whose H before the step is below the best H after it
+            so far: H only grows with a step's factors, so only such a particle can still
+            become the estimate, and a Gauss-Newton step that stopped short would drop it
+            (in the slanted rectangle's episode 98, a particle left at H = 8.5 converges
+            to 1.0, 0.5 mm from the truth, below the half-turned twin's 1.2 that won).
+            Measured with oracle inputs, 100 episodes per object (seeds 0-99): the
+            slanted rectangle's final ADD 2.48 → 1.66 mm, the rectangle's 0.86 → 0.78 mm
+            (contact 2.96 → 2.84 mm), the other four within 0.01 mm; scripted insertions
+            551 → 562 of 600; on seeds 100-199 the slanted rectangle 2.50 → 2.39 mm, the
+            others within 0.06 mm. The bench update at K = 16, T = 3: about 16 → 17 ms
+            (a second plain redo, without the condition, took it to 20-21 ms).
         relinearize: iSAM2's relinearisation thresholds per variable type.
         retire_cost_margin: A particle whose H exceeds the best one's by more than this is
             no longer updated (None keeps all). Such particles cost as much as the others,
@@ -251,6 +263,7 @@ class TacGraphConfig:
     redo_rise: float | None = 3.0
     redo_cost_margin: float | None = 5.0
     redo_max_particles: int | None = 1
+    contender_redos: int = 1
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
     retire_cost_margin: float | None = 100.0
     duplicate_m: float | None = 5e-4
@@ -293,6 +306,14 @@ class TacGraphConfig:
             raise ValueError(
                 "redo_max_particles must be an integer >= 1 or None, "
                 f"got {self.redo_max_particles!r}"
+            )
+        if (
+            isinstance(self.contender_redos, bool)
+            or not isinstance(self.contender_redos, int)
+            or self.contender_redos < 0
+        ):
+            raise ValueError(
+                f"contender_redos must be an integer >= 0, got {self.contender_redos!r}"
             )
         if (
             isinstance(self.vertex_samples, bool)
@@ -665,14 +686,16 @@ class TacGraph(Estimator):
         particle); those past ``redo_max_particles`` are held at their start values where
         those have the lower H (see ``_ParticleGraph.hold``).
 
-        In order of H before the step, and only while that H is within
-        ``redo_cost_margin`` of the best H after the step so far: the new factors add to H,
-        so a particle already that far behind before the step ends at least that far behind
-        however well LM does, and its weight is below exp(-margin). This skipped most of the
-        redos (each a whole LM solve) where particles had diverged.
+        Past that limit, ``contender_redos`` more for particles whose H before the step is
+        below the best H after it so far. In order of H before the step, and only while
+        that H is within ``redo_cost_margin`` of the best H after the step so far: the new
+        factors add to H, so a particle already that far behind before the step ends at
+        least that far behind however well LM does, and its weight is below exp(-margin).
+        This skipped most of the redos (each a whole LM solve) where particles had diverged.
         """
         margin = self.config.redo_cost_margin
         most = self.config.redo_max_particles if self._culled else None
+        contenders = self.config.contender_redos
         pending = {id(particle) for *_, particle in redos}
         best = min(
             (p.cost for p in self._particles if p.alive and id(p) not in pending),
@@ -684,6 +707,9 @@ class TacGraph(Estimator):
                 break  # sorted: every later one is further behind
             if most is None or rank < most:
                 particle.redo_step(start)
+            elif contenders and previous_cost < best:  # it could still be the estimate
+                particle.redo_step(start)
+                contenders -= 1
             else:  # no LM to spare: at least not worse than staying put
                 particle.hold(start, start_cost)
             best = min(best, particle.cost)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 
 from estimation.interface import Scene
 from estimation.metrics import add_m, surface_points, symmetry_group
@@ -102,14 +103,25 @@ def test_bounded_icp_fits_as_often_from_far_starts(wrench):
     assert found[0] >= 10 and found[1] >= found[0] - 2, found
 
 
-@pytest.mark.parametrize("seed", [9, 34])
-def test_the_heuristic_puts_a_particle_near_a_curved_grasp(seed):
-    """The evaluation's quarter_cylinder episodes. 9: with 8 closing directions (the old
+@pytest.mark.parametrize(
+    ("name", "seed", "within_m"),
+    [
+        ("quarter_cylinder", 9, 0.01),
+        ("quarter_cylinder", 34, 0.004),
+        ("rectangle", 88, 0.005),
+        ("rectangle", 111, 0.005),
+        ("slanted_rectangle", 132, 0.005),
+    ],
+)
+def test_the_heuristic_puts_a_particle_near_a_curved_or_edge_grasp(name, seed, within_m):
+    """The evaluation's episodes. Quarter cylinder 9: with 8 closing directions (the old
     default) the nearest of the 16 particles was 23 mm off and TacGraph ended there; with 16,
     4.6 mm. 34: held across its two arc edges, no face normal matches the width, and the
     nearest particle from face normals was 18 mm off (TacGraph ended 40 mm off); directions
-    perpendicular to the insertion axis put one within a few mm."""
-    name = "quarter_cylinder"
+    perpendicular to the insertion axis put one within a few mm. The rectangles held across
+    edges whose width matches a face's by chance: from the face normals alone the nearest
+    particle was 13-14 mm off (TacGraph ended 13-18 mm off); 1.8-3.3 mm with the
+    perpendicular directions tried too."""
     config = EvaluationConfig(objects=(name,))
     sensor_rng, estimator_rng = episode_rngs(
         seed, name, "tacgraph", "tactile", "oracle", "scripted"
@@ -124,7 +136,7 @@ def test_the_heuristic_puts_a_particle_near_a_curved_grasp(seed):
     adds = [add_m(points, p.gripper_T_object_rest, truth, symmetries) for p in estimate.particles]
     config = TacGraph().config
     assert len(adds) >= config.particles * config.oversample
-    assert min(adds) < (0.01 if seed == 9 else 0.004), min(adds)
+    assert min(adds) < within_m, min(adds)
 
 
 def test_pose_distances_count_translation_and_rotation_at_20_mm_a_radian():
@@ -148,3 +160,25 @@ def test_a_bad_prune_step_is_refused(prune):
 
     with pytest.raises(ValueError, match="icp_prune_after"):
         ParticleConfig(icp_prune_after=prune)
+
+
+def test_closing_directions_cover_an_edge_grasp_that_matches_a_face_by_chance():
+    """A 30 x 20 mm box held across two edges, its closing axis 17° off the 20 mm side's
+    normal, is 27.9 mm wide: within the tolerance of its 30 mm side. The face normal comes
+    first, and a direction perpendicular to the insertion axis within 5° of the true
+    closing axis (or a symmetric one) is a candidate too; from face normals alone there was
+    none, and TacGraph ended 13-18 mm off on such grasps."""
+    from estimation.particles import ParticleConfig, _closing_directions
+
+    mesh = trimesh.creation.box(extents=(0.030, 0.020, 0.075))
+    axis = np.array([np.sin(np.deg2rad(17.0)), np.cos(np.deg2rad(17.0)), 0.0])
+    width = float(np.ptp(mesh.vertices @ axis))
+    assert abs(width - 0.0279) < 1e-4
+    directions = np.array(
+        _closing_directions(mesh, mesh.vertices, width, np.random.default_rng(0), ParticleConfig())
+    )
+    assert abs(directions[0][0]) > 0.999  # the 30 mm side's normal, first
+    mirrored = axis * np.array([[1, 1, 1], [-1, 1, 1], [1, -1, 1], [-1, -1, 1]])
+    assert np.max(np.abs(directions @ mirrored.T)) > np.cos(np.deg2rad(5.0))
+    assert len(directions) <= ParticleConfig().directions
+    assert np.all(np.abs(directions[1:, 2]) < 1e-9)  # perpendicular to the insertion axis

@@ -497,12 +497,14 @@ def test_tacgraph_has_step_control_and_tacgraph_gn_has_not():
     assert estimator.name == "tacgraph-gn" and not estimator.config.step_control
 
 
-def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch):
-    """After the first contact's culling, at most ``redo_max_particles`` redos a step, the
-    lowest H before the step first; the first contact step itself redoes more."""
+@pytest.mark.parametrize("contenders", [0, 1])
+def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch, contenders):
+    """After the first contact's culling, at most ``redo_max_particles`` redos a step (and
+    ``contender_redos`` more), the lowest H before the step first; the first contact step
+    itself redoes more."""
 
     scene, frames, observations = _episode("rectangle", 3, OracleNoiseConfig())
-    estimator = TacGraph(TacGraphConfig(redo_max_particles=1))
+    estimator = TacGraph(TacGraphConfig(redo_max_particles=1, contender_redos=contenders))
     asked, redone = [], []
     original_redo = tacgraph._ParticleGraph.redo_step
     original_steps = TacGraph._redo_steps
@@ -524,8 +526,58 @@ def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch):
         estimator.update(observation)
         per_step.append(len(redone))
     assert per_step[0] > 1  # the first contact: every particle within the margin
-    assert all(count <= 1 for count in per_step[1:])
+    assert all(count <= 1 + contenders for count in per_step[1:])
     assert sum(per_step[1:]) >= 1  # and the guard did act on a later step
+
+
+class _FakeParticle:
+    """What ``TacGraph._redo_steps`` reads and calls: H, and a redo that reaches ``converged``."""
+
+    def __init__(self, cost: float, converged: float):
+        self.cost, self.converged, self.alive, self.calls = cost, converged, True, []
+
+    def redo_step(self, start) -> None:
+        self.calls.append("redo")
+        self.cost = min(self.cost, self.converged)
+
+    def hold(self, start, cost: float) -> None:
+        self.calls.append("hold")
+        self.cost = min(self.cost, cost)
+
+
+@pytest.mark.parametrize("contenders", [0, 1])
+def test_past_the_redo_limit_only_a_particle_that_could_still_win_is_redone(contenders):
+    """With one redo a step and one contender: the second-best particle before the step
+    (H 1.2) is redone, since the best H after the first redo (1.5) is above it; the third
+    (H 1.6, so at least 1.6 after the step) is held, as is every one once the contender is
+    spent; with no contender redos, both are held."""
+    estimator = TacGraph(
+        TacGraphConfig(redo_max_particles=1, contender_redos=contenders, redo_cost_margin=5.0)
+    )
+    first, second, third = _FakeParticle(5.0, 1.5), _FakeParticle(6.0, 1.3), _FakeParticle(9, 1.7)
+    estimator._particles, estimator._culled = [first, second, third], True
+    redos = [(1.2, None, 7.0, second), (1.0, None, 7.0, first), (1.6, None, 8.0, third)]
+    estimator._redo_steps(redos)
+    assert first.calls == ["redo"]
+    assert second.calls == (["redo"] if contenders else ["hold"])
+    assert third.calls == ["hold"]
+    assert second.cost == (1.3 if contenders else 6.0)
+
+
+def test_a_contender_behind_a_particle_that_needs_no_redo_is_not_redone():
+    """A particle outside the redos (its step converged) at H 1.1 is the best after the
+    step: a contender whose H before the step was 1.2 cannot pass it."""
+    estimator = TacGraph(TacGraphConfig(redo_max_particles=1, contender_redos=1))
+    settled, first, second = _FakeParticle(1.1, 1.1), _FakeParticle(5.0, 1.5), _FakeParticle(6, 1)
+    estimator._particles, estimator._culled = [settled, first, second], True
+    estimator._redo_steps([(1.0, None, 7.0, first), (1.2, None, 7.0, second)])
+    assert first.calls == ["redo"] and second.calls == ["hold"] and settled.calls == []
+
+
+@pytest.mark.parametrize("count", [-1, True, 1.0])
+def test_a_bad_contender_redo_count_is_refused(count):
+    with pytest.raises(ValueError, match="contender_redos"):
+        TacGraphConfig(contender_redos=count)
 
 
 def test_a_zero_redo_limit_is_refused():
