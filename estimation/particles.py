@@ -355,11 +355,11 @@ def _distinct_matches(directions, vertices, width, config, chosen=None):
     chosen = [] if chosen is None else list(chosen)
     unmatched: list[np.ndarray] = []
     for direction, match in zip(directions, matches, strict=True):
+        if len(chosen) >= config.directions:
+            break
         pool = chosen if match else unmatched
         if all(np.dot(direction, other) < np.cos(np.deg2rad(5.0)) for other in pool):
             pool.append(direction)
-        if len(chosen) >= config.directions:
-            break
     return chosen, unmatched
 
 

@@ -182,3 +182,19 @@ def test_closing_directions_cover_an_edge_grasp_that_matches_a_face_by_chance():
     assert np.max(np.abs(directions @ mirrored.T)) > np.cos(np.deg2rad(5.0))
     assert len(directions) <= ParticleConfig().directions
     assert np.all(np.abs(directions[1:, 2]) < 1e-9)  # perpendicular to the insertion axis
+
+
+def test_closing_directions_stop_at_the_limit_when_face_normals_fill_it():
+    """The cylinder's side normals match its diameter along every direction perpendicular to
+    its axis: the face normals fill the limit, and no perpendicular direction is added past
+    it (one was, in some draws of the face samples: 17 closing axes of 16, 6 % more ICP
+    candidates)."""
+    from estimation.particles import ParticleConfig, _closing_directions
+
+    mesh = load_object("cylinder").mesh
+    config = ParticleConfig()
+    counts = [
+        len(_closing_directions(mesh, mesh.vertices, 0.0252, np.random.default_rng(s), config))
+        for s in range(10)
+    ]
+    assert counts == [config.directions] * 10
