@@ -40,7 +40,7 @@ POLICY_PARTICLES = 16
 POLICY_EPISODES = 3
 #: Particle counts and step windows (updates T-2..T+2) of the estimator rows.
 ESTIMATOR_PARTICLES = (1, 4, 16, 64)
-ESTIMATOR_STEPS = (3, 10, 30)
+ESTIMATOR_STEPS = (1, 3, 10, 30)
 
 
 def machine_description() -> str:
@@ -117,6 +117,11 @@ def bench_estimator(
 
     TacGraph runs once per K in ``particles``; every other estimator runs once, with its own
     particle settings (its defaults), and its rows report the particle count it kept.
+
+    Each row also gives how many particles an update at that step works on (those with a
+    finite cost before it: TacGraph retires hopeless and duplicate ones) and the update
+    time divided by that count. iSAM2 promises an update whose cost does not grow with T;
+    where particles retire, the total falls, and the time per particle is what stays flat.
     """
     from estimation.registry import make_estimator
     from estimation.tacgraph import TacGraphConfig
@@ -132,6 +137,7 @@ def bench_estimator(
     rows = []
     for count in particles if name == "tacgraph" else [None]:
         per_step: dict[int, list[float]] = {t: [] for t in range(1, horizon + 1)}
+        live: dict[int, list[int]] = {t: [] for t in range(1, horizon + 1)}
         init_ms = []
         for scene, observations in inputs:
             kwargs = {"config": TacGraphConfig(particles=count)} if name == "tacgraph" else {}
@@ -140,13 +146,17 @@ def bench_estimator(
             estimate = estimator.reset(scene, observations[0], np.random.default_rng(0))
             init_ms.append(1e3 * (time.perf_counter() - start))
             for t, observation in enumerate(observations[1:], start=1):
+                live[t].append(max(1, sum(np.isfinite(p.cost) for p in estimate.particles)))
                 start = time.perf_counter()
                 estimate = estimator.update(observation)
                 per_step[t].append(1e3 * (time.perf_counter() - start))
             # After the updates: TacGraph draws more particles at t = 0 than it keeps.
             kept = count if count is not None else len(estimate.particles)
         for t in steps:
-            window = [ms for step in range(t - 2, t + 3) for ms in per_step.get(step, [])]
+            steps_in = range(t - 2, t + 3)
+            window = [ms for step in steps_in for ms in per_step.get(step, [])]
+            counts = [n for step in steps_in for n in live.get(step, [])]
+            per_particle = [ms / n for ms, n in zip(window, counts, strict=True)]
             rows.append(
                 {
                     "estimator": name,
@@ -155,6 +165,8 @@ def bench_estimator(
                     "update_ms_median": float(np.median(window)),
                     "update_ms_p95": float(np.percentile(window, 95)),
                     "init_ms_median": float(np.median(init_ms)),
+                    "particles_live_mean": float(np.mean(counts)),
+                    "update_ms_per_particle_median": float(np.median(per_particle)),
                 }
             )
     return rows
@@ -354,12 +366,16 @@ def run_benchmark(
                 f"{row['predict_ms_p95']:>9.1f}{row['observe_ms_median']:>12.1f}"
             )
     if estimator_rows:
-        print(f"\n{'estimator':<12}{'K':>4}{'T':>5}{'update ms':>11}{'p95 ms':>9}{'init ms':>9}")
+        print(
+            f"\n{'estimator':<12}{'K':>4}{'T':>5}{'update ms':>11}{'p95 ms':>9}{'init ms':>9}"
+            f"{'live K':>8}{'ms / particle':>15}"
+        )
         for row in estimator_rows:
             print(
                 f"{row['estimator']:<12}{row['particles']:>4}{row['steps']:>5}"
                 f"{row['update_ms_median']:>11.1f}{row['update_ms_p95']:>9.1f}"
-                f"{row['init_ms_median']:>9.0f}"
+                f"{row['init_ms_median']:>9.0f}{row['particles_live_mean']:>8.1f}"
+                f"{row['update_ms_per_particle_median']:>15.2f}"
             )
     if policy_rows:
         print(

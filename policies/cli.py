@@ -189,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--steps",
-        default="3,10,30",
+        default="1,3,10,30",
         help="steps T of the estimator rows (each the median over updates T-2..T+2)",
     )
     bench.set_defaults(func=_bench)

@@ -35,11 +35,14 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     assert "machine" in result and "date" in result
     rows = result["estimator"]
     assert {(row["particles"], row["steps"]) for row in rows} == {
-        (k, t) for k in (1, 2) for t in (3, 10, 30)
+        (k, t) for k in (1, 2) for t in (1, 3, 10, 30)
     }
     for row in rows:
         assert row["estimator"] == "tacgraph"
         assert 0 < row["update_ms_median"] <= row["update_ms_p95"]
+        # K = 1 and 2 draw 3K (more where candidates tie) until the first contact, K after.
+        assert 1 <= row["particles_live_mean"] <= 6 * row["particles"]
+        assert 0 < row["update_ms_per_particle_median"] <= row["update_ms_p95"]
     (models,) = result["tactile_models"]  # the shipped learned models, on the cylinder
     assert models["frames"] == 4  # a grasp and the paper's three pokes
     assert 0 < models["predict_ms_median"] <= models["predict_ms_p95"]
