@@ -121,7 +121,8 @@ def bench_estimator(
     Each row also gives how many particles an update at that step works on (those with a
     finite cost before it: TacGraph retires hopeless and duplicate ones) and the update
     time divided by that count. iSAM2 promises an update whose cost does not grow with T;
-    where particles retire, the total falls, and the time per particle is what stays flat.
+    where particles retire, the total falls, and the time per particle shows what iSAM2
+    itself costs (plus, with step control, the LM redos, which are per step).
     """
     from estimation.registry import make_estimator
     from estimation.tacgraph import TacGraphConfig
@@ -136,8 +137,8 @@ def bench_estimator(
     warm_up.update(observations[1])
     rows = []
     for count in particles if name == "tacgraph" else [None]:
-        per_step: dict[int, list[float]] = {t: [] for t in range(1, horizon + 1)}
-        live: dict[int, list[int]] = {t: [] for t in range(1, horizon + 1)}
+        # Step -> (update ms, particles it worked on) of each episode.
+        per_step: dict[int, list[tuple[float, int]]] = {t: [] for t in range(1, horizon + 1)}
         init_ms = []
         for scene, observations in inputs:
             kwargs = {"config": TacGraphConfig(particles=count)} if name == "tacgraph" else {}
@@ -146,17 +147,15 @@ def bench_estimator(
             estimate = estimator.reset(scene, observations[0], np.random.default_rng(0))
             init_ms.append(1e3 * (time.perf_counter() - start))
             for t, observation in enumerate(observations[1:], start=1):
-                live[t].append(max(1, sum(np.isfinite(p.cost) for p in estimate.particles)))
+                live = max(1, sum(np.isfinite(p.cost) for p in estimate.particles))
                 start = time.perf_counter()
                 estimate = estimator.update(observation)
-                per_step[t].append(1e3 * (time.perf_counter() - start))
+                per_step[t].append((1e3 * (time.perf_counter() - start), live))
             # After the updates: TacGraph draws more particles at t = 0 than it keeps.
             kept = count if count is not None else len(estimate.particles)
         for t in steps:
-            steps_in = range(t - 2, t + 3)
-            window = [ms for step in steps_in for ms in per_step.get(step, [])]
-            counts = [n for step in steps_in for n in live.get(step, [])]
-            per_particle = [ms / n for ms, n in zip(window, counts, strict=True)]
+            pairs = [pair for step in range(t - 2, t + 3) for pair in per_step.get(step, [])]
+            window, counts = (np.array(column) for column in zip(*pairs, strict=True))
             rows.append(
                 {
                     "estimator": name,
@@ -166,7 +165,7 @@ def bench_estimator(
                     "update_ms_p95": float(np.percentile(window, 95)),
                     "init_ms_median": float(np.median(init_ms)),
                     "particles_live_mean": float(np.mean(counts)),
-                    "update_ms_per_particle_median": float(np.median(per_particle)),
+                    "update_ms_per_particle_median": float(np.median(window / counts)),
                 }
             )
     return rows
