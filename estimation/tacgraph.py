@@ -53,6 +53,17 @@ def _force_key(t: int) -> int:
     return gtsam.symbol("f", t)
 
 
+def _subset(values: gtsam.Values, keys) -> gtsam.Values:
+    """The entries of ``values`` at ``keys`` (o_r a Pose3, the rest Point3)."""
+    subset = gtsam.Values()
+    for key in keys:
+        if key == REST:
+            subset.insert(key, values.atPose3(key))
+        else:
+            subset.insert(key, values.atPoint3(key))
+    return subset
+
+
 def penetration_samples(
     mesh, area_count: int, max_vertices: int, seed: int = 0
 ) -> tuple[np.ndarray, int]:
@@ -349,8 +360,12 @@ class _ParticleGraph:
         self.alive = True
         self.rest_threshold = np.repeat(threshold.rest, 3)
         self.scored_rest = None
+        self.fixed: list = []  # the t = 0 factors, nonlinear for good
         self.steps: list = []  # per kept nonlinear step: [(iSAM2 factor index, factor)]
         self.folded = None  # (iSAM2 index, LinearContainerFactor) of the folded steps
+        # The folded steps' priors on their c and f, left in iSAM2 (see _fold_oldest): no
+        # other factor touches those variables any more.
+        self.folded_priors: list = []
         self.pins: list[int] = []  # iSAM2 indices of the priors that hold an LM answer
         self.lm_params = None
         if lm_iterations:
@@ -402,7 +417,9 @@ class _ParticleGraph:
         except RuntimeError:  # indeterminant system, or a solver failure: this particle is out
             self.alive, self.cost = False, np.inf
             return None
-        if foldable:  # this step's nonlinear factors, for the fold that will take them
+        if not foldable:
+            self.fixed += [factors.at(i) for i in range(factors.size())]
+        else:  # this step's nonlinear factors, for the fold that will take them
             self.steps.append(
                 [
                     (index, factors.at(i))
@@ -443,27 +460,48 @@ class _ParticleGraph:
         force at their guesses), Levenberg-Marquardt solves the same graph from there, and
         tight priors on every variable hold iSAM2 at LM's answer until the next step removes
         them (a GN step from that answer, taken at once, overshot again).
+
+        LM solves the window (:meth:`window`): the folded steps' contact points and forces
+        have nothing but their priors left, so they cannot move o_r, and solving them too
+        made each redo grow with T (on the bench's rectangle, 1.5 ms an LM iteration at
+        step 2, 5 ms at step 8).
         """
-        graph = gtsam.NonlinearFactorGraph(self.isam.getFactorsUnsafe())
+        graph, keys = self.window()
+        window_start = _subset(start, keys)
         try:
-            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, self.lm_params)
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, window_start, self.lm_params)
             optimum = optimizer.optimize()
-            cost = optimizer.error()  # H at LM's answer, as LM last evaluated it
+            cost = optimizer.error()  # H of the window at LM's answer, as LM last evaluated it
         except RuntimeError:  # LM failed: keep the Gauss-Newton result
             return
-        self.hold(optimum, float(cost))
+        outside = sum(prior.error(self.values) for prior in self.folded_priors)
+        self.hold(optimum, float(cost + outside))
+
+    def window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int]]:
+        """The factors that still bear on o_r and their variables: the t = 0 factors, the
+        kept steps' factors and the folded steps' Gaussian. The rest of iSAM2's graph is
+        the folded steps' priors on their own c and f (and removed, empty slots)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in self.fixed:
+            graph.add(factor)
+        for step in self.steps:
+            for _, factor in step:
+                graph.add(factor)
+        if self.folded is not None:
+            graph.add(self.folded[1])
+        return graph, graph.keyVector()
 
     def hold(self, values: gtsam.Values, cost: float) -> None:
         """Moves the particle to ``values``, whose H is ``cost``, if that is below its H:
-        tight priors on every variable hold iSAM2 there until the next step removes them.
-        With the previous estimate (and the new variables' guesses) as ``values``, this
-        rejects an overshooting Gauss-Newton step, as LM rejects a step that raises its
-        cost, without LM's iterations."""
+        tight priors on every variable of the window (:meth:`window`) hold iSAM2 there until
+        the next step removes them. With the previous estimate (and the new variables'
+        guesses) as ``values``, this rejects an overshooting Gauss-Newton step, as LM
+        rejects a step that raises its cost, without LM's iterations."""
         if not cost < self.cost:
             return
         try:
             pins = gtsam.NonlinearFactorGraph()
-            for key in values.keys():
+            for key in self.window()[1]:
                 if key == REST:
                     pins.add(gtsam.PriorFactorPose3(key, values.atPose3(key), _PIN_POSE))
                 else:
@@ -495,7 +533,8 @@ class _ParticleGraph:
         oldest = self.steps.pop(0)
         for index, factor in oldest:
             if isinstance(factor, gtsam.PriorFactorPoint3):
-                continue  # kept: see the docstring
+                self.folded_priors.append(factor)  # kept: see the docstring
+                continue
             old.add(factor)
             removed.append(index)
             eliminate += [key for key in factor.keys() if key != REST and key not in eliminate]
