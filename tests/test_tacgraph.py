@@ -481,6 +481,43 @@ def test_hold_moves_a_particle_only_to_a_lower_cost(wrench_exact):
     assert not any(graph.exists(index) for index in pins)
 
 
+def test_a_redo_solves_the_window_and_scores_the_whole_graph(wrench_exact):
+    """Once steps are folded, LM solves only the factors that bear on o_r (the t = 0 ones,
+    the kept steps', the folded Gaussian): the folded steps' contact points and forces are
+    not in it. The particle's H after the redo is still the whole graph's H at its values
+    (the folded steps' priors included), so it compares with every other particle's."""
+    scene, frames, observations = wrench_exact
+    config = TacGraphConfig(particles=1, oversample=1, tie_ratio=None, marginalize_lag=2)
+    estimator = TacGraph(config)
+    estimator.reset(scene, observations[0], np.random.default_rng(0))
+    for observation in observations[1:] * 2:  # six pokes' worth of contact steps
+        estimator.update(observation)
+    particle = estimator._particles[0]
+    assert particle.folded is not None and particle.folded_priors
+    graph, keys = particle.window()
+    kept = {key for step in particle.steps for _, factor in step for key in factor.keys()}
+    assert set(keys) == kept | {tacgraph.REST}
+    assert tacgraph._contact_key(1) not in keys and tacgraph._force_key(1) not in keys
+    assert graph.size() == len(particle.fixed) + sum(map(len, particle.steps)) + 1
+
+    # Redo from a start 2 mm off: LM brings it back, and H is the whole graph's.
+    start = gtsam.Values(particle.values)
+    off = gtsam.Pose3(particle.rest_T).compose(gtsam.Pose3(gtsam.Rot3(), np.array([2e-3, 0, 0])))
+    start.update(tacgraph.REST, off)
+    particle.cost = np.inf  # let hold take LM's answer whatever it is
+    particle.redo_step(start)
+    whole = particle.isam.getFactorsUnsafe()
+    pins = set(particle.pins)
+    h = sum(
+        whole.at(i).error(particle.values)
+        for i in range(whole.size())
+        if whole.exists(i) and i not in pins
+    )
+    assert np.isfinite(particle.cost)
+    assert particle.cost == pytest.approx(h, rel=1e-6, abs=1e-6)
+    assert np.linalg.norm(particle.rest_T[:3, 3] - off.translation()) > 1e-3
+
+
 def test_a_negative_redo_rise_is_refused():
     with pytest.raises(ValueError, match="redo_rise"):
         TacGraphConfig(redo_rise=-1.0)
