@@ -85,8 +85,12 @@ def symmetry_group(mesh: trimesh.Trimesh, tolerance_m: float = 2e-4, max_order: 
     distance = ExactSignedDistance(mesh)
 
     def maps_onto_itself(rotation: np.ndarray) -> bool:
-        moved = (probe - center) @ rotation.T + center
-        return float(np.abs(distance.value(moved)).max()) < tolerance_m
+        # The first 32 probes reject most candidate orders at a tenth of the cost.
+        for points in (probe[:32], probe[32:]):
+            moved = (points - center) @ rotation.T + center
+            if float(np.abs(distance.value(moved)).max()) >= tolerance_m:
+                return False
+        return True
 
     generators = []
     for axis in np.asarray(mesh.principal_inertia_vectors):
@@ -97,11 +101,14 @@ def symmetry_group(mesh: trimesh.Trimesh, tolerance_m: float = 2e-4, max_order: 
                 generators.append(rotation)
                 break
     group = [np.eye(3)]
+    known = np.empty((4 * max_order + 1, 3, 3))  # the group so far, for one vectorised test
+    known[0] = np.eye(3)
     frontier = list(generators)
     while frontier and len(group) < 4 * max_order:
         rotation = frontier.pop()
-        if any(np.allclose(rotation, known, atol=1e-6) for known in group):
+        if np.any(np.abs(known[: len(group)] - rotation).max(axis=(1, 2)) <= 1e-6):
             continue
+        known[len(group)] = rotation
         group.append(rotation)
         frontier.extend(rotation @ generator for generator in generators)
     transforms = []

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from estimation.metrics import add_m, contact_error_m, force_error_n, surface_points
+from estimation.metrics import (
+    add_m,
+    contact_error_m,
+    force_error_n,
+    surface_points,
+    symmetry_group,
+)
 from estimation.se3 import invert_pose, make_pose, pose_from_rotvec
 
 
@@ -100,3 +106,34 @@ def test_force_error_is_the_norm_of_the_difference_or_none():
         force_error_n([np.nan, 0.0, 0.0], [0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="truth_force"):
         force_error_n([0.0, 0.0, 0.0], np.zeros((1, 3)))
+
+
+@pytest.mark.parametrize(
+    "mesh, order",
+    [
+        (trimesh.creation.box(extents=[0.03, 0.02, 0.075]), 4),  # D2: three half-turns
+        (trimesh.creation.cylinder(radius=0.01, height=0.05, sections=6), 12),  # D6
+        (  # a slanted tip: no proper rotation but the identity (a mirror is not one)
+            trimesh.creation.box(extents=[0.03, 0.02, 0.075]).slice_plane(
+                [0, 0, 0.03], [-1, 0, -1], cap=True
+            ),
+            1,
+        ),
+    ],
+)
+def test_symmetry_group_is_every_rotation_that_maps_the_mesh_onto_itself(mesh, order):
+    """Proper rotations only (a box has 4, not the 8 with reflections), each mapping the
+    surface onto itself, and closed under composition."""
+    assert mesh.is_watertight
+    group = symmetry_group(mesh)
+    assert len(group) == order
+    assert np.array_equal(group[0], np.eye(4))
+    for transform in group:
+        assert np.linalg.det(transform[:3, :3]) == pytest.approx(1.0)
+        moved = trimesh.transform_points(mesh.vertices, transform)
+        _, distance_m, _ = trimesh.proximity.closest_point(mesh, moved)
+        assert np.max(distance_m) < 1e-6
+    rotations = np.stack([t[:3, :3] for t in group])
+    for a in rotations:
+        for b in rotations[:4]:
+            assert np.min(np.abs(rotations - a @ b).max(axis=(1, 2))) < 1e-6
