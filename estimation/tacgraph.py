@@ -34,8 +34,8 @@ from estimation.factors import (
     non_penetration_factor,
 )
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
-from estimation.metrics import surface_points
-from estimation.particles import ParticleConfig, initial_particles, pose_distances_m
+from estimation.metrics import surface_points, symmetry_group
+from estimation.particles import ParticleConfig, close_up_to_symmetry, initial_particles
 from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
 from estimation.se3 import check_rigid_transform, transform_points
 
@@ -236,6 +236,12 @@ class TacGraphConfig:
             the 16 were two clusters within 0.4 mm after a few pokes, each costing a full
             update. Retiring them left every final ADD within 0.04 mm (20 oracle
             episodes per object) and took the later updates from about 20 to 5-12 ms.
+        duplicates_up_to_symmetry: Measure that distance up to the object's proper
+            symmetries (``estimation.metrics.symmetry_group``, as the ADD is): a rest
+            pose turned by one of them puts the same surface in the same place, so it is
+            the same hypothesis, with the same H up to the SDF grid's rounding. The
+            cylinder's 16 particles after the first contact were 3 poses up to its
+            256 symmetries, each costing a full update.
         marginalize_lag: Keep this many steps nonlinear and fold older ones into a Gaussian
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
@@ -278,6 +284,7 @@ class TacGraphConfig:
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
     retire_cost_margin: float | None = 100.0
     duplicate_m: float | None = 5e-4
+    duplicates_up_to_symmetry: bool = True
     marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     environment_sdf: SdfConfig | None = None
@@ -607,6 +614,11 @@ class TacGraph(Estimator):
             scene.environment_mesh,
             SdfConfig(voxel_m=voxel_m, padding_m=cfg.penetration_margin_m + 2 * voxel_m),
         )
+        self._symmetries = (
+            np.stack(symmetry_group(scene.object_mesh))
+            if cfg.duplicates_up_to_symmetry
+            else np.eye(4)[None]
+        )
         self._object_samples, self._area_count = penetration_samples(
             scene.object_mesh, cfg.object_samples, cfg.vertex_samples
         )
@@ -767,17 +779,17 @@ class TacGraph(Estimator):
     def _retire_duplicates(self) -> None:
         """Stops updating a particle that has converged onto one with a lower H: closer than
         ``duplicate_m`` (translation plus the rotation angle times 20 mm, as the initial
-        particles are told apart). Such particles follow the same basin and add nothing but
-        cost; the lower-H one stands for both."""
+        particles are told apart), up to the object's symmetries where
+        ``duplicates_up_to_symmetry``. Such particles follow the same basin and add nothing
+        but cost; the lower-H one stands for both."""
         limit_m = self.config.duplicate_m
         alive = sorted((p for p in self._particles if p.alive), key=lambda p: p.cost)
         if limit_m is None or len(alive) < 2:
             return
-        rest = np.stack([p.rest_T for p in alive])
-        distance_m = pose_distances_m(rest, rest)
+        close = close_up_to_symmetry(np.stack([p.rest_T for p in alive]), self._symmetries, limit_m)
         kept: list[int] = []
         for i, particle in enumerate(alive):
-            if any(distance_m[i, j] < limit_m for j in kept):
+            if close[i, kept].any():
                 particle.alive = False
             else:
                 kept.append(i)
