@@ -729,3 +729,25 @@ def test_the_contact_guess_keeps_to_the_area_samples(wrench_exact):
     value[7] = -0.001  # the deepest area sample
     contact, _ = estimator._contact_guess(observations[1], world_p, value, gradient)
     np.testing.assert_allclose(contact, world_p[7] + [0.0, 0.0, 0.001])
+
+
+def test_particles_that_are_one_pose_up_to_the_objects_symmetry_are_retired():
+    """The cylinder after its first contact: with ``duplicates_up_to_symmetry`` no two live
+    particles are within ``duplicate_m`` up to the cylinder's symmetries; without it, some
+    are (the same hypothesis updated twice)."""
+    from estimation.particles import close_up_to_symmetry
+
+    scene, _, observations = _episode("cylinder", seed=1, noise=OracleNoiseConfig())
+    group = np.stack(symmetry_group(scene.object_mesh))
+    live = {}
+    for up_to_symmetry in (True, False):
+        config = TacGraphConfig(duplicates_up_to_symmetry=up_to_symmetry)
+        estimator = TacGraph(config)
+        estimator.reset(scene, observations[0], np.random.default_rng(0))
+        estimator.update(observations[1])
+        rest_T = np.stack([p.rest_T for p in estimator._particles if p.alive])
+        close = close_up_to_symmetry(rest_T, group, config.duplicate_m)
+        np.fill_diagonal(close, False)
+        live[up_to_symmetry] = len(rest_T)
+        assert close.any() != up_to_symmetry
+    assert live[True] < live[False]
