@@ -238,10 +238,16 @@ class TacGraphConfig:
             episodes per object) and took the later updates from about 20 to 5-12 ms.
         duplicates_up_to_symmetry: Measure that distance up to the object's proper
             symmetries (``estimation.metrics.symmetry_group``, as the ADD is): a rest
-            pose turned by one of them puts the same surface in the same place, so it is
-            the same hypothesis, with the same H up to the SDF grid's rounding. The
-            cylinder's 16 particles after the first contact were 3 poses up to its
-            256 symmetries, each costing a full update.
+            pose turned by one of them puts the same surface in the same place, the same
+            hypothesis but for h2's samples and the SDF grid, which are not symmetric.
+            Off by default: it is faster but less accurate. The cylinder's 16 particles
+            after its first contact are about 3 poses up to its 256 symmetries, and
+            retiring the copies took two 12-poke episodes' updates from 658 and 479 ms to
+            326 and 308 ms (2026-12-18, one core); but the copies are
+            not redundant: 100 oracle episodes per object (seeds 0-99), final ADD
+            rectangle 0.61 -> 0.68 mm (8 episodes worse by more than 0.2 mm, 1 better;
+            insertions 88 -> 84 of 100), wrench 0.32 -> 0.34 (10 worse, 3 better),
+            screwdriver 0.29 -> 0.31 (5 worse, 2 better), cylinder 0.26 either way.
         marginalize_lag: Keep this many steps nonlinear and fold older ones into a Gaussian
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
@@ -284,7 +290,7 @@ class TacGraphConfig:
     relinearize: RelinearizeThreshold = field(default_factory=lambda: RelinearizeThreshold())
     retire_cost_margin: float | None = 100.0
     duplicate_m: float | None = 5e-4
-    duplicates_up_to_symmetry: bool = True
+    duplicates_up_to_symmetry: bool = False
     marginalize_lag: int = 4
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     environment_sdf: SdfConfig | None = None
