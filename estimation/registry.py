@@ -11,6 +11,7 @@ from estimation.interface import Estimator
 ESTIMATORS: dict[str, str] = {
     "tacgraph": "estimation.tacgraph:TacGraph",
     "tacgraph-gn": "estimation.tacgraph:TacGraphGN",
+    "tacgraph-ties": "estimation.tacgraph:TacGraphTies",
     "icp": "estimation.icp:Icp",
     "chsel": "estimation.chsel_estimator:Chsel",
     "scope-v1": "estimation.scope:ScopeV1",

@@ -131,6 +131,21 @@ class TacGraphConfig:
             it kept). On the curved objects few candidates tie (3-84 of 768), so their K₀
             rarely grows. Measured, oracle inputs, 10 episodes: slanted rectangle 2.26 →
             1.94 mm, the others unchanged; 20 episodes: 2.25 → 2.03 mm.
+        cull_tie_margin: The first contact step also keeps, past the K, the particles whose
+            H is within this of the K-th lowest (up to ``max_oversample`` × K), and the next
+            contact step, which updates them all as the first did, keeps K of them (None: K
+            at the first contact). One poke often tells the candidates apart by noise only:
+            in the rectangle's seed 57 the 73 particles' H after it ran from 0.40 to 1.9,
+            the K = 16 kept were all 4.1 mm or more off and the episode ended 5.2 mm off;
+            the nearest (2.0 mm) was 24th, at H 0.87. The estimator ``tacgraph-ties`` sets
+            0.5; off by default, as the second contact then costs about as much as the
+            first. Measured, 100 oracle episodes per object (seeds 0-99), 0.5 against
+            None: final ADD slanted rectangle 1.82 -> 1.32 mm (its half-turned twins of
+            seeds 44 and 59 end 2.1 and 6.7 mm off), rectangle 0.61 -> 0.63, contact
+            error 2.81 -> 2.63 mm, the others within 0.02 mm; insertions 384 -> 387 of 400;
+            every 20-seed window of the 100 meets the issue's goals (seeds 40-59 did not:
+            slanted 4.01 mm, rectangle contact 3.22 mm). 0.25: slanted 1.43 mm, the rest
+            as with 0.5. The median update of those episodes: 42 -> 88 ms (two workers).
         max_oversample: The most particles ``tie_ratio`` keeps, as a multiple of K. The
             first contact step's update grows with them (the slanted rectangle's, from 86
             to about 155 ms with 84).
@@ -267,6 +282,7 @@ class TacGraphConfig:
     oversample: int = 3
     tie_ratio: float | None = 2.0
     max_oversample: int = 6
+    cull_tie_margin: float | None = None
     point_sigma_m: float = 1e-3
     point_huber_k: float = 1.345
     penetration_sigma_m: float = 5e-4
@@ -349,6 +365,8 @@ class TacGraphConfig:
             raise ValueError(f"duplicate_m must be >= 0 or None, got {self.duplicate_m}")
         if self.redo_rise is not None and not self.redo_rise >= 0.0:
             raise ValueError(f"redo_rise must be >= 0 or None, got {self.redo_rise}")
+        if self.cull_tie_margin is not None and not self.cull_tie_margin >= 0.0:
+            raise ValueError(f"cull_tie_margin must be >= 0 or None, got {self.cull_tie_margin}")
         if self.redo_cost_margin is not None and not self.redo_cost_margin >= 0.0:
             raise ValueError(f"redo_cost_margin must be >= 0 or None, got {self.redo_cost_margin}")
 
@@ -636,6 +654,7 @@ class TacGraph(Estimator):
         )  # fmt: skip
         # The paper's K, with no tied candidates past it: nothing to cull at the first contact.
         self._culled = cfg.oversample == 1 and len(seeds) <= cfg.particles
+        self._culled_once = self._culled
         points = self._points
         self._particles = []
         for rest_T, _ in seeds:
@@ -732,10 +751,20 @@ class TacGraph(Estimator):
 
     def _keep_best(self, count: int) -> None:
         """At the first contact step: keeps the ``count`` particles with the lowest H (the
-        K of ``TacGraphConfig.oversample``), dropped ones for good."""
+        K of ``TacGraphConfig.oversample``), dropped ones for good; with ``cull_tie_margin``,
+        those tied with the K-th too, and K of them at the next contact step."""
         self._particles.sort(key=lambda p: p.cost if p.alive else np.inf)
-        del self._particles[count:]
-        self._culled = True
+        margin = self.config.cull_tie_margin
+        keep = count
+        if margin is not None and not self._culled_once and len(self._particles) > count:
+            limit = self._particles[count - 1].cost + margin
+            limit = limit if np.isfinite(limit) else -np.inf
+            most = self.config.max_oversample * count
+            while keep < min(most, len(self._particles)) and self._particles[keep].cost <= limit:
+                keep += 1  # (an infinite limit keeps none: dead particles are +inf, last)
+        del self._particles[keep:]
+        self._culled_once = True
+        self._culled = keep <= count
 
     def _redo_steps(self, redos: list) -> None:
         """Step control (``TacGraphConfig.step_control``): redoes the particles whose
@@ -891,4 +920,16 @@ class TacGraphGN(TacGraph):
     name = "tacgraph-gn"
 
     def __init__(self, config: TacGraphConfig = TacGraphConfig(step_control=False)):
+        super().__init__(config)
+
+
+class TacGraphTies(TacGraph):
+    """TacGraph that keeps the particles tied with the K-th at the first contact and culls
+    to K at the second (``TacGraphConfig.cull_tie_margin=0.5``): more accurate where the
+    first poke does not tell the candidates apart (the rectangles), slower at the second
+    contact, which updates them all as the first did."""
+
+    name = "tacgraph-ties"
+
+    def __init__(self, config: TacGraphConfig = TacGraphConfig(cull_tie_margin=0.5)):
         super().__init__(config)

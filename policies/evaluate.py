@@ -89,6 +89,7 @@ REGIMES = ("tactile", "vision+tactile")
 PAPER_NAMES = {
     "tacgraph": "TacGraph",
     "tacgraph-gn": "TacGraph (GN only)",
+    "tacgraph-ties": "TacGraph (ties kept)",
     "icp": "ICP",
     "chsel": "CHSEL",
     "scope-v1": "SCOPE (v1)",

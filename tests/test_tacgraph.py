@@ -534,6 +534,13 @@ def test_tacgraph_has_step_control_and_tacgraph_gn_has_not():
     assert estimator.name == "tacgraph-gn" and not estimator.config.step_control
 
 
+def test_tacgraph_ties_keeps_first_contact_ties_and_tacgraph_does_not():
+    assert make_estimator("tacgraph").config.cull_tie_margin is None
+    estimator = make_estimator("tacgraph-ties")
+    assert estimator.name == "tacgraph-ties" and estimator.config.cull_tie_margin == 0.5
+    assert estimator.config.step_control
+
+
 @pytest.mark.parametrize("contenders", [0, 1])
 def test_once_culled_only_the_lowest_cost_particles_are_redone(monkeypatch, contenders):
     """After the first contact's culling, at most ``redo_max_particles`` redos a step (and
@@ -751,3 +758,40 @@ def test_particles_that_are_one_pose_up_to_the_objects_symmetry_are_retired():
         live[up_to_symmetry] = len(rest_T)
         assert close.any() != up_to_symmetry
     assert live[True] < live[False]
+
+
+def test_the_first_contact_keeps_the_particles_tied_with_the_kth_and_the_next_keeps_k(
+    monkeypatch,
+):
+    """With ``cull_tie_margin`` the first contact keeps the K lowest H and every particle
+    within the margin of the K-th (at most ``max_oversample`` × K); the second contact keeps
+    K. Without it, K from the first contact on."""
+    scene, _, observations = _episode("rectangle", seed=57, noise=OracleNoiseConfig())
+    kept = []
+    original = TacGraph._keep_best
+
+    def record(self, count):
+        costs = sorted(p.cost for p in self._particles if p.alive)
+        original(self, count)
+        kept.append((costs, len(self._particles)))
+
+    monkeypatch.setattr(TacGraph, "_keep_best", record)
+    margin, k = 0.5, 8
+    for tie in (margin, None):
+        kept.clear()
+        config = TacGraphConfig(particles=k, cull_tie_margin=tie)
+        estimator = TacGraph(config)
+        estimator.reset(scene, observations[0], np.random.default_rng(0))
+        sizes = []
+        for observation in observations[1:]:
+            estimator.update(observation)
+            sizes.append(len(estimator._particles))
+        costs, first = kept[0]
+        if tie is None:
+            assert len(kept) == 1 and sizes == [k] * 3
+            continue
+        tied = sum(cost <= costs[k - 1] + margin for cost in costs)
+        assert first == min(tied, config.max_oversample * k) > k
+        assert len(kept) == 2 and sizes[0] == first and sizes[1:] == [k, k]
+    with pytest.raises(ValueError, match="cull_tie_margin"):
+        TacGraphConfig(cull_tie_margin=-1.0)
