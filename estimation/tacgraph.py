@@ -139,13 +139,16 @@ class TacGraphConfig:
             the K = 16 kept were all 4.1 mm or more off and the episode ended 5.2 mm off;
             the nearest (2.0 mm) was 24th, at H 0.87. The estimator ``tacgraph-ties`` sets
             0.5; off by default, as the second contact then costs about as much as the
-            first. Measured, 100 oracle episodes per object (seeds 0-99), 0.5 against
-            None: final ADD slanted rectangle 1.82 -> 1.32 mm (its half-turned twins of
-            seeds 44 and 59 end 2.1 and 6.7 mm off), rectangle 0.61 -> 0.63, contact
-            error 2.81 -> 2.63 mm, the others within 0.02 mm; insertions 384 -> 387 of 400;
-            every 20-seed window of the 100 meets the issue's goals (seeds 40-59 did not:
-            slanted 4.01 mm, rectangle contact 3.22 mm). 0.25: slanted 1.43 mm, the rest
-            as with 0.5. The median update of those episodes: 42 -> 88 ms (two workers).
+            first (the median update of the evaluation's episodes: 42 -> 96 ms, two
+            workers). Measured, ``tacgraph-ties`` against ``tacgraph``, 100 oracle
+            episodes per object (seeds 0-99): final ADD rectangle 0.61 -> 0.56 mm (seed 57
+            5.17 -> 0.29, seed 4 3.14 -> 0.61), its contact error 2.81 -> 2.67 mm; slanted
+            rectangle 1.82 -> 1.55 mm (still two half-turned twins, seeds 13 and 44, of
+            the two estimators' own particle draws); wrench 0.32 -> 0.37; the others
+            within 0.01 mm; contact error over all six 2.06 -> 2.10 mm (the curved
+            objects' 0.1 mm worse); insertions 384 -> 383 of 400. Under ``tacgraph``'s generator
+            (the same particles) 0.5 gave slanted 1.32 and rectangle 0.63 mm, 0.25 gave
+            1.43 and 0.63 mm.
         max_oversample: The most particles ``tie_ratio`` keeps, as a multiple of K. The
             first contact step's update grows with them (the slanted rectangle's, from 86
             to about 155 ms with 84).
