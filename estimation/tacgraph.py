@@ -146,9 +146,9 @@ class TacGraphConfig:
             rectangle 1.82 -> 1.55 mm (still two half-turned twins, seeds 13 and 44, of
             the two estimators' own particle draws); wrench 0.32 -> 0.37; the others
             within 0.01 mm; contact error over all six 2.06 -> 2.10 mm (the curved
-            objects' 0.1 mm worse); insertions 384 -> 383 of 400. Under ``tacgraph``'s generator
-            (the same particles) 0.5 gave slanted 1.32 and rectangle 0.63 mm, 0.25 gave
-            1.43 and 0.63 mm.
+            objects' 0.1 mm worse); insertions 384 -> 383 of 400. Under ``tacgraph``'s
+            generator (the same particles) 0.5 gave slanted 1.32 and rectangle 0.63 mm,
+            0.25 gave 1.43 and 0.63 mm.
         max_oversample: The most particles ``tie_ratio`` keeps, as a multiple of K. The
             first contact step's update grows with them (the slanted rectangle's, from 86
             to about 155 ms with 84).
@@ -261,11 +261,11 @@ class TacGraphConfig:
             Off by default: it is faster but less accurate. The cylinder's 16 particles
             after its first contact are about 3 poses up to its 256 symmetries, and
             retiring the copies took two 12-poke episodes' updates from 658 and 479 ms to
-            326 and 308 ms (2026-12-18, one core); but the copies are
-            not redundant: 100 oracle episodes per object (seeds 0-99), final ADD
-            rectangle 0.61 -> 0.68 mm (8 episodes worse by more than 0.2 mm, 1 better;
-            insertions 88 -> 84 of 100), wrench 0.32 -> 0.34 (10 worse, 3 better),
-            screwdriver 0.29 -> 0.31 (5 worse, 2 better), cylinder 0.26 either way.
+            326 and 308 ms (2026-12-18, one core); but the copies are not redundant: 100
+            oracle episodes per object (seeds 0-99), final ADD rectangle 0.61 -> 0.68 mm
+            (8 episodes worse by more than 0.2 mm, 1 better; insertions 88 -> 84 of 100),
+            wrench 0.32 -> 0.34 (10 worse, 3 better), screwdriver 0.29 -> 0.31 (5 worse,
+            2 better), cylinder 0.26 either way.
         marginalize_lag: Keep this many steps nonlinear and fold older ones into a Gaussian
             factor on o_r (flat update time in T; see ``_ParticleGraph._fold_oldest``);
             0 keeps every step nonlinear.
