@@ -311,12 +311,21 @@ def initial_rest_poses(
     return chosen
 
 
+#: How particles are told apart: a radian of relative rotation counts as this many metres.
+ROTATION_M_PER_RAD = 0.02
+
+
+def _rotation_m(cos: np.ndarray) -> np.ndarray:
+    """A relative rotation's angle, from its cosine, in :data:`ROTATION_M_PER_RAD` metres."""
+    return ROTATION_M_PER_RAD * np.arccos(np.clip(cos, -1.0, 1.0))
+
+
 def pose_distances_m(a_T: np.ndarray, b_T: np.ndarray) -> np.ndarray:
     """(A, B) distances, m, between (A, 4, 4) and (B, 4, 4) poses: the translations' distance
     plus the relative rotation's angle times 20 mm (how particles are told apart)."""
     gap_m = np.linalg.norm(a_T[:, None, :3, 3] - b_T[None, :, :3, 3], axis=-1)
     cos = (np.einsum("aji,bji->ab", a_T[:, :3, :3], b_T[:, :3, :3]) - 1.0) / 2.0
-    return gap_m + 0.02 * np.arccos(np.clip(cos, -1.0, 1.0))
+    return gap_m + _rotation_m(cos)
 
 
 def close_up_to_symmetry(rest_T: np.ndarray, symmetries: np.ndarray, limit_m: float) -> np.ndarray:
@@ -337,18 +346,20 @@ def close_up_to_symmetry(rest_T: np.ndarray, symmetries: np.ndarray, limit_m: fl
     Returns:
         (A, A) bool.
     """
+    if len(symmetries) == 1:  # the identity alone: the plain distances (4x cheaper)
+        return pose_distances_m(rest_T, rest_T @ symmetries[0]) < limit_m
     count = len(rest_T)
     # A point every symmetry fixes: (I - R_S) c = t_S (least squares: the nearest to the
     # origin where they share an axis).
     lhs = (np.eye(3) - symmetries[:, :3, :3]).reshape(-1, 3)
     fixed_m = np.linalg.lstsq(lhs, symmetries[:, :3, 3].reshape(-1), rcond=None)[0]
-    reach_m = limit_m * (1.0 + np.linalg.norm(fixed_m) / 0.02)
+    reach_m = limit_m * (1.0 + np.linalg.norm(fixed_m) / ROTATION_M_PER_RAD)
     anchor_m = rest_T[:, :3, :3] @ fixed_m + rest_T[:, :3, 3]
     i, j = np.nonzero(cdist(anchor_m, anchor_m) < reach_m)
     turned = rest_T[j][:, None] @ symmetries[None]  # (P, S, 4, 4)
     gap_m = np.linalg.norm(rest_T[i][:, None, :3, 3] - turned[..., :3, 3], axis=-1)
     cos = (np.einsum("pji,psji->ps", rest_T[i, :3, :3], turned[..., :3, :3]) - 1.0) / 2.0
-    near = (gap_m + 0.02 * np.arccos(np.clip(cos, -1.0, 1.0)) < limit_m).any(axis=1)
+    near = (gap_m + _rotation_m(cos) < limit_m).any(axis=1)
     close = np.zeros((count, count), dtype=bool)
     close[i[near], j[near]] = True
     return close

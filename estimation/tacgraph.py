@@ -509,7 +509,7 @@ class _ParticleGraph:
         except RuntimeError:  # LM failed: keep the Gauss-Newton result
             return
         outside = sum(prior.error(self.values) for prior in self.folded_priors)
-        self.hold(optimum, float(cost + outside))
+        self.hold(optimum, float(cost + outside), keys)
 
     def window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int]]:
         """The factors that still bear on o_r and their variables: the t = 0 factors, the
@@ -525,17 +525,18 @@ class _ParticleGraph:
             graph.add(self.folded[1])
         return graph, graph.keyVector()
 
-    def hold(self, values: gtsam.Values, cost: float) -> None:
+    def hold(self, values: gtsam.Values, cost: float, keys: list[int] | None = None) -> None:
         """Moves the particle to ``values``, whose H is ``cost``, if that is below its H:
         tight priors on every variable of the window (:meth:`window`) hold iSAM2 there until
         the next step removes them. With the previous estimate (and the new variables'
         guesses) as ``values``, this rejects an overshooting Gauss-Newton step, as LM
-        rejects a step that raises its cost, without LM's iterations."""
+        rejects a step that raises its cost, without LM's iterations. ``keys``: the
+        window's, where the caller has them."""
         if not cost < self.cost:
             return
         try:
             pins = gtsam.NonlinearFactorGraph()
-            for key in self.window()[1]:
+            for key in keys if keys is not None else self.window()[1]:
                 if key == REST:
                     pins.add(gtsam.PriorFactorPose3(key, values.atPose3(key), _PIN_POSE))
                 else:
