@@ -11,6 +11,9 @@ in the outer frame as ``R (P + ω × P + v)``; the Jacobians below follow from t
 h3 and h4 see three-vectors, where numpy's per-call overhead was most of their cost (and they
 are linearised a dozen times per particle and step): their arithmetic is in small compiled
 (numba) functions, ``_h3_jacobians`` and ``_force_balance``, written out like the numpy.
+With the SDFs TacGraph uses (the object's grid, the environment's exact brute force), the
+GTSAM glue evaluates h1-h3 each in one compiled call (:mod:`estimation.factor_kernels`), and
+these functions are the reference it is tested against and the path for any other SDF.
 
 Variables: the rest pose ``o_r`` (gripper_T_object_rest), and per contact step the contact point
 ``c_t`` (world, m) and force ``f_t`` (world, N, on the object). Observations: the gripper pose
@@ -25,6 +28,9 @@ from functools import partial
 import gtsam
 import numba
 import numpy as np
+
+from estimation.sdf import ExactSignedDistance, SignedDistanceField
+from estimation.sdf_kernels import mesh_closest_faces
 
 
 def _sdf(sdf, points_m: np.ndarray, with_gradient: bool):
@@ -341,6 +347,55 @@ def _h4(world_T_gripper, wrench, this, values, H):
     return residual
 
 
+def _h1_compiled(kernel, points, grid, huber_m, reference, this, values, H):
+    residual, jac, ok = kernel(_pose(values, this.keys()[0]), points, *grid, huber_m, H is not None)
+    if not ok:  # a point off the grid: the reference path's exact fallback
+        return reference(this, values, H)
+    if H is not None:
+        H[0] = jac
+    return residual
+
+
+def _h2_compiled(kernel, world_T_hand, samples, first_faces, mesh, this, values, H):
+    residual, jac = kernel(
+        _pose(values, this.keys()[0]), world_T_hand, samples, first_faces, *mesh, H is not None
+    )
+    if H is not None:
+        H[0] = jac
+    return residual
+
+
+def _h3_compiled(kernel, world_T_hand, mesh, grid, reference, this, values, H):
+    keys = this.keys()
+    residual, jac_rest, jac_contact, ok = kernel(
+        _pose(values, keys[0]), values.atPoint3(keys[1]), world_T_hand, *mesh, *grid
+    )
+    if not ok:  # the contact off the object's grid
+        return reference(this, values, H)
+    if H is not None:
+        H[0], H[1] = jac_rest, jac_contact
+    return residual
+
+
+def _kernels():
+    """:mod:`estimation.factor_kernels`, imported where a factor is made (it builds on this
+    module's kernels) and bound into the factor, so a call pays no import."""
+    from estimation import factor_kernels
+
+    return factor_kernels
+
+
+def _grid(sdf) -> tuple | None:
+    """The object SDF's arrays for :mod:`estimation.factor_kernels`, or None (any other SDF
+    takes the reference path)."""
+    return sdf.kernel_arrays() if type(sdf) is SignedDistanceField else None
+
+
+def _mesh(sdf, point_count: int) -> tuple | None:
+    """The environment SDF's arrays for brute force on ``point_count`` points, or None."""
+    return sdf.kernel_arrays(point_count) if type(sdf) is ExactSignedDistance else None
+
+
 def geometric_consistency_factor(
     rest_key, gripper_p_points, object_sdf, sigma_m: float, huber_k: float = 0.0
 ):
@@ -348,17 +403,44 @@ def geometric_consistency_factor(
     sigmas). GTSAM's robust noise models reweight a factor's whole stacked error, so the
     per-point kernel is applied in the residual instead (see :func:`huber_residual`)."""
     noise = gtsam.noiseModel.Isotropic.Sigma(len(gripper_p_points), sigma_m)
-    error = partial(_h1, gripper_p_points, object_sdf, huber_k * sigma_m)
+    points = np.ascontiguousarray(gripper_p_points, dtype=float)
+    error = partial(_h1, points, object_sdf, huber_k * sigma_m)
+    grid = _grid(object_sdf)
+    if grid is not None:
+        error = partial(
+            _h1_compiled, _kernels().geometric_consistency, points, grid, huber_k * sigma_m, error
+        )
     return gtsam.CustomFactor(noise, [rest_key], error)
 
 
 def non_penetration_factor(
-    rest_key, world_T_gripper, in_hand_T, object_p_samples, environment_sdf, sigma_m: float
+    rest_key,
+    world_T_gripper,
+    in_hand_T,
+    object_p_samples,
+    environment_sdf,
+    sigma_m: float,
+    rest_T_guess: np.ndarray | None = None,
 ):
+    """h2 as a CustomFactor. ``rest_T_guess``: the rest pose near which it will be evaluated
+    (the step's initial estimate); with the environment's compiled brute force, each
+    sample's search then starts at the face closest to it there, which makes most other
+    faces quick to rule out (a speed hint: the residuals are the same)."""
     noise = gtsam.noiseModel.Isotropic.Sigma(len(object_p_samples), sigma_m)
     world_T_hand = np.asarray(world_T_gripper, float) @ np.asarray(in_hand_T, float)
     samples = np.ascontiguousarray(object_p_samples, dtype=float)
-    error = partial(_h2, world_T_hand, samples, environment_sdf)
+    mesh = _mesh(environment_sdf, len(samples))
+    if mesh is None:
+        error = partial(_h2, world_T_hand, samples, environment_sdf)
+        return gtsam.CustomFactor(noise, [rest_key], error)
+    first_faces = np.zeros(len(samples), dtype=np.int64)
+    if rest_T_guess is not None:
+        world_T_object = world_T_hand @ np.asarray(rest_T_guess, float)
+        world_p = samples @ world_T_object[:3, :3].T + world_T_object[:3, 3]
+        first_faces = mesh_closest_faces(*mesh[:3], np.ascontiguousarray(world_p))
+    error = partial(
+        _h2_compiled, _kernels().non_penetration, world_T_hand, samples, first_faces, mesh
+    )
     return gtsam.CustomFactor(noise, [rest_key], error)
 
 
@@ -368,6 +450,11 @@ def contact_kinematics_factor(
     noise = gtsam.noiseModel.Isotropic.Sigma(2, sigma_m)
     world_T_hand = np.asarray(world_T_gripper, float) @ np.asarray(in_hand_T, float)
     error = partial(_h3, world_T_hand, environment_sdf, object_sdf)
+    mesh, grid = _mesh(environment_sdf, 1), _grid(object_sdf)
+    if mesh is not None and grid is not None:
+        error = partial(
+            _h3_compiled, _kernels().contact_kinematics, world_T_hand, mesh, grid, error
+        )
     return gtsam.CustomFactor(noise, [rest_key, contact_key], error)
 
 

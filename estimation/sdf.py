@@ -127,6 +127,14 @@ class ExactSignedDistance(_TrustedEvaluation):
         points_m = _check_points(points_m)
         return self._evaluate(points_m, with_gradient=False)[0]
 
+    def kernel_arrays(self, point_count: int) -> tuple | None:
+        """``(vertices_m, faces, face_normals, on_surface_m)`` for the compiled brute force
+        (:func:`estimation.sdf_kernels.mesh_signed_distance`, as :meth:`value` uses it) on
+        queries of ``point_count`` points, or None where :meth:`value` would take libigl."""
+        if point_count * len(self._faces) > _BRUTE_FORCE_PAIRS:
+            return None
+        return self._vertices_m, self._faces, self._face_normals, _ON_SURFACE_M
+
     def value_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances, (N,) m, and their unit gradients, (N, 3), mesh frame."""
         points_m = _check_points(points_m)
@@ -232,6 +240,14 @@ class SignedDistanceField(_TrustedEvaluation):
         Node (i, j, k) is at ``bounds_m[0] + config.voxel_m * (i, j, k)``.
         """
         return self._values_m
+
+    def kernel_arrays(self) -> tuple:
+        """``(flat_values, strides, last_cell, last_node, origin_m, inv_voxel)``: the grid as
+        :func:`estimation.sdf_kernels.trilinear` takes it (read-only arrays)."""
+        return (
+            self._flat_values_m, self._strides, self._last_cell, self._last_node,
+            self._origin_m, self._inv_voxel,
+        )  # fmt: skip
 
     @property
     def nbytes(self) -> int:

@@ -226,61 +226,109 @@ def mesh_signed_distance(
         out_value: (N,) written: signed distances, m.
         out_gradient: (N, 3) written: unit gradients, or a (0, 3) array to skip.
     """
-    with_gradient = out_gradient.shape[0] > 0
     for n in range(points_m.shape[0]):
-        px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
-        best = np.inf
-        best_face = 0
-        best_inside_face = False
-        qx = qy = qz = 0.0
+        _point_signed_distance(vertices_m, faces, face_normals, on_surface_m, points_m, n, 0,
+                               out_value, out_gradient)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def mesh_signed_distance_from(
+    vertices_m, faces, face_normals, on_surface_m, points_m, first_faces, out_value,
+    out_gradient,
+):  # fmt: skip
+    """:func:`mesh_signed_distance`, trying face ``first_faces[n]`` first for point n (the
+    one closest to it a moment before, say): the distance to the first face tried bounds
+    the search, and the plane test then skips most of the others. The same distances (a
+    tie between faces goes to the one tried first); ``first_faces`` is (N,) int64."""
+    for n in range(points_m.shape[0]):
+        _point_signed_distance(vertices_m, faces, face_normals, on_surface_m, points_m, n,
+                               first_faces[n], out_value, out_gradient)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def mesh_closest_faces(vertices_m, faces, face_normals, points_m):
+    """The index of the face closest to each (N, 3) point: (N,) int64 (the first of ties)."""
+    closest = np.empty(points_m.shape[0], dtype=np.int64)
+    for n in range(points_m.shape[0]):
+        closest[n] = _closest_face(vertices_m, faces, face_normals, points_m, n, 0)[1]
+    return closest
+
+
+@numba.njit(cache=True, inline="always")
+def _face_distance(vertices_m, faces, f, px, py, pz):
+    """Squared distance from p to face f, its closest point and whether that lies inside."""
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    x, y, z, inside_face = _closest_on_triangle(
+        px, py, pz,
+        vertices_m[a, 0], vertices_m[a, 1], vertices_m[a, 2],
+        vertices_m[b, 0], vertices_m[b, 1], vertices_m[b, 2],
+        vertices_m[c, 0], vertices_m[c, 1], vertices_m[c, 2],
+    )  # fmt: skip
+    return (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2, x, y, z, inside_face
+
+
+@numba.njit(cache=True, inline="always")
+def _closest_face(vertices_m, faces, face_normals, points_m, n, first_face):
+    """(squared distance, face, inside the face, closest point) of point n, the search
+    started at ``first_face``."""
+    px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
+    best, qx, qy, qz, best_inside_face = _face_distance(vertices_m, faces, first_face, px, py, pz)
+    best_face = first_face
+    for f in range(faces.shape[0]):
+        # The distance to a face is at least that to its plane: skip faces that cannot be
+        # closer than the best so far (most of them, near a large flat face).
+        a = faces[f, 0]
+        plane = (
+            (px - vertices_m[a, 0]) * face_normals[f, 0]
+            + (py - vertices_m[a, 1]) * face_normals[f, 1]
+            + (pz - vertices_m[a, 2]) * face_normals[f, 2]
+        )
+        if plane * plane >= best:
+            continue
+        squared, x, y, z, inside_face = _face_distance(vertices_m, faces, f, px, py, pz)
+        if squared < best:
+            best, best_face, best_inside_face, qx, qy, qz = squared, f, inside_face, x, y, z
+    return best, best_face, best_inside_face, qx, qy, qz
+
+
+@numba.njit(cache=True, inline="always")
+def _point_signed_distance(
+    vertices_m, faces, face_normals, on_surface_m, points_m, n, first_face, out_value,
+    out_gradient,
+):  # fmt: skip
+    """Writes point n's signed distance (and gradient) for the two kernels above."""
+    px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
+    best, best_face, best_inside_face, qx, qy, qz = _closest_face(
+        vertices_m, faces, face_normals, points_m, n, first_face
+    )
+    distance = math.sqrt(best)
+    if best_inside_face and distance >= on_surface_m:
+        # Closest to a face's interior: p - q is along that face's normal, so its side of
+        # the face is its side of the surface (no winding number needed).
+        side = (
+            (px - qx) * face_normals[best_face, 0]
+            + (py - qy) * face_normals[best_face, 1]
+            + (pz - qz) * face_normals[best_face, 2]
+        )
+        sign = -1.0 if side < 0.0 else 1.0
+    else:  # an edge or a vertex (or on the surface): the generalised winding number
+        winding = 0.0
         for f in range(faces.shape[0]):
             a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-            # The distance to a face is at least that to its plane: skip faces that cannot
-            # be closer than the best so far (most of them, near a large flat face).
-            plane = (
-                (px - vertices_m[a, 0]) * face_normals[f, 0]
-                + (py - vertices_m[a, 1]) * face_normals[f, 1]
-                + (pz - vertices_m[a, 2]) * face_normals[f, 2]
-            )
-            if plane * plane >= best:
-                continue
-            x, y, z, inside_face = _closest_on_triangle(
+            winding += _solid_angle(
                 px, py, pz,
                 vertices_m[a, 0], vertices_m[a, 1], vertices_m[a, 2],
                 vertices_m[b, 0], vertices_m[b, 1], vertices_m[b, 2],
                 vertices_m[c, 0], vertices_m[c, 1], vertices_m[c, 2],
             )  # fmt: skip
-            squared = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
-            if squared < best:
-                best, best_face, best_inside_face, qx, qy, qz = squared, f, inside_face, x, y, z
-        distance = math.sqrt(best)
-        if best_inside_face and distance >= on_surface_m:
-            # Closest to a face's interior: p - q is along that face's normal, so its side of
-            # the face is its side of the surface (no winding number needed).
-            side = (
-                (px - qx) * face_normals[best_face, 0]
-                + (py - qy) * face_normals[best_face, 1]
-                + (pz - qz) * face_normals[best_face, 2]
-            )
-            sign = -1.0 if side < 0.0 else 1.0
-        else:  # an edge or a vertex (or on the surface): the generalised winding number
-            winding = 0.0
-            for f in range(faces.shape[0]):
-                a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-                winding += _solid_angle(
-                    px, py, pz,
-                    vertices_m[a, 0], vertices_m[a, 1], vertices_m[a, 2],
-                    vertices_m[b, 0], vertices_m[b, 1], vertices_m[b, 2],
-                    vertices_m[c, 0], vertices_m[c, 1], vertices_m[c, 2],
-                )  # fmt: skip
-            sign = -1.0 if winding / _FOUR_PI > 0.5 else 1.0
-        out_value[n] = sign * distance
-        if with_gradient:
-            if distance < on_surface_m:
-                for k in range(3):
-                    out_gradient[n, k] = face_normals[best_face, k]
-            else:
-                scale = sign / distance
-                out_gradient[n, 0] = (px - qx) * scale
-                out_gradient[n, 1] = (py - qy) * scale
-                out_gradient[n, 2] = (pz - qz) * scale
+        sign = -1.0 if winding / _FOUR_PI > 0.5 else 1.0
+    out_value[n] = sign * distance
+    if out_gradient.shape[0] > 0:
+        if distance < on_surface_m:
+            for k in range(3):
+                out_gradient[n, k] = face_normals[best_face, k]
+        else:
+            scale = sign / distance
+            out_gradient[n, 0] = (px - qx) * scale
+            out_gradient[n, 1] = (py - qy) * scale
+            out_gradient[n, 2] = (pz - qz) * scale

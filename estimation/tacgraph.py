@@ -677,7 +677,7 @@ class TacGraph(Estimator):
                 )
             )
             _, env_value, _ = self._environment_query(rest_T, observation)
-            self._add_penetration(factors, observation, env_value)
+            self._add_penetration(factors, observation, env_value, rest_T)
             values = gtsam.Values()
             values.insert(REST, gtsam.Pose3(rest_T))
             particle.add(factors, values, cfg.isam_iterations, foldable=False)
@@ -697,7 +697,7 @@ class TacGraph(Estimator):
             factors = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             world_p, env_value, env_gradient = self._environment_query(particle.rest_T, observation)
-            self._add_penetration(factors, observation, env_value)
+            self._add_penetration(factors, observation, env_value, particle.rest_T)
             if observation.in_contact:
                 contact0, force0 = self._contact_guess(
                     observation, world_p, env_value, env_gradient
@@ -850,8 +850,9 @@ class TacGraph(Estimator):
             )
         return world_p, value, gradient
 
-    def _add_penetration(self, factors, observation: Observation, env_value) -> None:
-        """h2 on the object samples that are near the environment at this step."""
+    def _add_penetration(self, factors, observation: Observation, env_value, rest_T) -> None:
+        """h2 on the object samples that are near the environment at this step, with the
+        particle's ``rest_T`` before it."""
         near = env_value < self.config.penetration_margin_m
         if near.any():
             factors.add(
@@ -862,6 +863,7 @@ class TacGraph(Estimator):
                     self._object_samples[near],
                     self._environment_sdf,
                     self.config.penetration_sigma_m,
+                    rest_T_guess=rest_T,
                 )
             )
 

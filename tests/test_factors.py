@@ -248,3 +248,116 @@ def test_factors_on_the_real_object_sdf_match_numerical():
     value, gradient = env.value_and_gradient(np.array([[0.0, 0.0, 0.004], [0.01, 0.0, -0.002]]))
     np.testing.assert_allclose(value, [0.004, -0.002], atol=1e-9)
     np.testing.assert_allclose(gradient[:, 2], [1.0, 1.0], atol=1e-6)
+
+
+class _Opaque:
+    """An SDF the factors do not recognise, so they take the reference path."""
+
+    def __init__(self, sdf):
+        self.value, self.value_and_gradient = sdf.value, sdf.value_and_gradient
+
+
+def _linearized(factor, values):
+    jacobian, rhs = factor.linearize(values).jacobian()
+    return jacobian, rhs, factor.error(values)
+
+
+def test_the_compiled_factors_match_the_reference_path(monkeypatch):
+    """With a grid object SDF and an exact environment, h1-h3 run as one compiled call each
+    (``estimation.factor_kernels``): the same residuals and Jacobians as the reference
+    functions, for points on the grid and off it (where they fall back), with the h2 search
+    hint or without, and the Jacobians against numerical derivatives of the compiled error."""
+    from estimation import factor_kernels
+    from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
+
+    calls = {}
+
+    def counting(name):
+        kernel = getattr(factor_kernels, name)
+
+        def counted(*args):
+            calls[name] = calls.get(name, 0) + 1
+            return kernel(*args)
+
+        return counted
+
+    for name in ("geometric_consistency", "non_penetration", "contact_kinematics"):
+        monkeypatch.setattr(factor_kernels, name, counting(name))
+    mesh = trimesh.creation.box((0.03, 0.02, 0.05))
+    object_sdf = signed_distance_field(mesh, SdfConfig(voxel_m=1e-3, padding_m=0.005))
+    environment = ExactSignedDistance(
+        trimesh.creation.box(bounds=[[-0.1, -0.1, -0.02], [0.1, 0.1, 0.0]])
+    )
+    rng = np.random.default_rng(11)
+    rest_key, contact_key, force_key = (
+        gtsam.symbol(s, i) for s, i in (("o", 0), ("c", 1), ("f", 1))
+    )
+    for trial in range(4):
+        rest = _random_pose(rng, 0.002)
+        # The object's lowest point about 1 mm into the floor, so that h2 has rows to fit.
+        world_T_gripper = make_pose(translation_m=[0.0, 0.0, 0.03])
+        samples = mesh.sample(60, seed=trial)
+        world_z = (samples @ rest[:3, :3].T + rest[:3, 3] + world_T_gripper[:3, 3])[:, 2]
+        world_T_gripper[2, 3] -= world_z.min() + 1e-3
+        points = mesh.sample(40, seed=10 + trial) + rng.normal(0, 5e-4, (40, 3))
+        points = points @ rest[:3, :3].T + rest[:3, 3]
+        if trial % 2:  # a few points off the grid: the compiled h1 falls back
+            points[:3] += 0.05
+        contact = (world_T_gripper @ rest @ np.append(samples[np.argmin(world_z)], 1.0))[:3]
+        contact = contact + rng.normal(0, 3e-4, 3) + (0.1 if trial == 3 else 0.0)
+        values = gtsam.Values()
+        values.insert(rest_key, gtsam.Pose3(rest))
+        values.insert(contact_key, contact)
+        values.insert(force_key, np.array([0.0, 0.0, 2.0]))
+        pairs = [
+            (
+                geometric_consistency_factor(rest_key, points, object_sdf, 1e-3, 1.345),
+                geometric_consistency_factor(rest_key, points, _Opaque(object_sdf), 1e-3, 1.345),
+            ),
+            (
+                non_penetration_factor(
+                    rest_key, world_T_gripper, np.eye(4), samples, environment, 5e-4,
+                    rest_T_guess=rest @ pose_from_rotvec([0.02, 0, 0], [0.001, 0, 0]),
+                ),
+                non_penetration_factor(
+                    rest_key, world_T_gripper, np.eye(4), samples, _Opaque(environment), 5e-4
+                ),
+            ),
+            (
+                contact_kinematics_factor(
+                    rest_key, contact_key, world_T_gripper, np.eye(4), environment, object_sdf, 1e-3
+                ),
+                contact_kinematics_factor(
+                    rest_key, contact_key, world_T_gripper, np.eye(4), _Opaque(environment),
+                    _Opaque(object_sdf), 1e-3,
+                ),
+            ),
+        ]  # fmt: skip
+        for compiled, reference in pairs:
+            for got, want in zip(
+                _linearized(compiled, values), _linearized(reference, values), strict=True
+            ):
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        penetrating = pairs[1][0].unwhitenedError(values)
+        assert (penetrating < 0).sum() >= 1
+        # Jacobians of the compiled errors against numerical derivatives (h3 in o_r and c).
+        h3 = pairs[2][0]
+
+        def h3_error(pose, point, factor=h3):
+            local = gtsam.Values()
+            local.insert(rest_key, pose)
+            local.insert(contact_key, point)
+            return factor.unwhitenedError(local)
+
+        jacobian, _ = h3.linearize(values).jacobian()
+        np.testing.assert_allclose(
+            jacobian[:, :6] * 1e-3,
+            numericalDerivative21(h3_error, gtsam.Pose3(rest), contact, 1e-7),
+            atol=2e-5,
+        )
+        np.testing.assert_allclose(
+            jacobian[:, 6:] * 1e-3,
+            numericalDerivative22(h3_error, gtsam.Pose3(rest), contact, 1e-7),
+            atol=2e-5,
+        )
+    assert min(calls.values()) >= 4 and len(calls) == 3  # the compiled path did run

@@ -430,3 +430,34 @@ def test_a_corrupt_cache_file_is_recomputed(box_mesh, _private_cache, damage):
     with np.load(path) as data:
         np.testing.assert_array_equal(data["values_m"], first.values_m)
     assert not list((_private_cache / "sdf").glob("*.tmp"))
+
+
+def test_a_search_started_at_any_face_finds_the_same_distance():
+    # The compiled brute force tried from a hint (h2's samples start at the face closest to
+    # them a moment before) must give what the plain search gives, whatever the hint.
+    from estimation import sdf_kernels
+    from tacgraph_gym.objects import load_object
+
+    mesh = load_object("rectangle").mesh
+    exact = ExactSignedDistance(mesh)
+    vertices_m, faces, normals, on_surface_m = exact.kernel_arrays(1)
+    rng = np.random.default_rng(5)
+    surface_m = np.asarray(mesh.sample(300, seed=2))
+    points_m = np.vstack([surface_m + rng.normal(0, s, surface_m.shape) for s in (1e-5, 2e-3)])
+    value_m, gradient = exact.value_and_gradient(points_m)
+    closest = sdf_kernels.mesh_closest_faces(vertices_m, faces, normals, points_m)
+    for first_faces in (closest, rng.integers(0, len(faces), len(points_m))):
+        hinted_m, hinted_gradient = np.empty(len(points_m)), np.empty((len(points_m), 3))
+        sdf_kernels.mesh_signed_distance_from(
+            vertices_m, faces, normals, on_surface_m, points_m, first_faces, hinted_m,
+            hinted_gradient,
+        )  # fmt: skip
+        np.testing.assert_allclose(hinted_m, value_m, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(hinted_gradient, gradient, rtol=0, atol=1e-9)
+    # The closest face is the one at the distance found.
+    triangles = mesh.triangles[closest]
+    face_distance_m = np.linalg.norm(
+        trimesh.triangles.closest_point(triangles, points_m) - points_m, axis=1
+    )
+    np.testing.assert_allclose(face_distance_m, np.abs(value_m), rtol=0, atol=1e-12)
+    assert exact.kernel_arrays(10**6) is None  # libigl's territory: no brute-force arrays
