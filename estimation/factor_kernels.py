@@ -1,4 +1,4 @@
-"""h1-h3 each as one compiled call, for the SDFs TacGraph uses by default.
+"""h1-h3, and a contact step's h2-h4, each as one compiled call, for TacGraph's default SDFs.
 
 iSAM2 and Levenberg-Marquardt call a factor's Python error function every time they
 linearise or score it: tens of thousands of times an episode, a few points each. Through
@@ -28,6 +28,7 @@ import numba
 import numpy as np
 
 from estimation.factors import (
+    _force_balance,
     _h2_residual_and_jacobian,
     _h3_jacobians,
     _huber,
@@ -139,3 +140,52 @@ def contact_kinematics(
         env_gradient[0], obj_gradient[0], object_p[0], world_T_hand, rest_T
     )
     return residual, jac_rest, jac_contact, True
+
+
+@numba.njit(cache=True)
+def stack_contact_step(r2, j2, r3, j3_rest, j3_contact, r4, j4_contact, j4_force, with_jacobian):
+    """One contact step's residuals stacked [h2 (N); h3 (2); h4 (6)] and their Jacobians in
+    o_r (N + 8, 6), c (N + 8, 3) and f (N + 8, 3), zero where a factor does not see the
+    variable (or (0, k) arrays without ``with_jacobian``)."""
+    n = r2.shape[0]
+    residual = np.empty(n + 8)
+    residual[:n] = r2
+    residual[n : n + 2] = r3
+    residual[n + 2 :] = r4
+    if not with_jacobian:
+        return residual, np.zeros((0, 6)), np.zeros((0, 3)), np.zeros((0, 3))
+    jac_rest = np.zeros((n + 8, 6))
+    jac_rest[:n] = j2
+    jac_rest[n : n + 2] = j3_rest
+    jac_contact = np.zeros((n + 8, 3))
+    jac_contact[n : n + 2] = j3_contact
+    jac_contact[n + 2 :] = j4_contact
+    jac_force = np.zeros((n + 8, 3))
+    jac_force[n + 2 :] = j4_force
+    return residual, jac_rest, jac_contact, jac_force
+
+
+@numba.njit(cache=True)
+def contact_step(
+    rest_T, world_p_contact, world_f_contact, world_T_hand, world_T_gripper, grasp_wrench,
+    object_p_samples, first_faces, vertices_m, faces, face_normals, on_surface_m,
+    flat_values, strides, last_cell, last_node, origin_m, inv_voxel, with_jacobian,
+):  # fmt: skip
+    """h2, h3 and h4 of one contact step, stacked as :func:`stack_contact_step` does.
+
+    Returns:
+        (residual (N + 8,), Jacobians in o_r, c and f, ok).
+    """
+    r2, j2 = non_penetration(rest_T, world_T_hand, object_p_samples, first_faces, vertices_m,
+                             faces, face_normals, on_surface_m, with_jacobian)  # fmt: skip
+    r3, j3_rest, j3_contact, ok = contact_kinematics(
+        rest_T, world_p_contact, world_T_hand, vertices_m, faces, face_normals, on_surface_m,
+        flat_values, strides, last_cell, last_node, origin_m, inv_voxel,
+    )  # fmt: skip
+    r4, j4_contact, j4_force = _force_balance(
+        world_T_gripper, world_p_contact, world_f_contact, grasp_wrench
+    )
+    residual, jac_rest, jac_contact, jac_force = stack_contact_step(
+        r2, j2, r3, j3_rest, j3_contact, r4, j4_contact, j4_force, with_jacobian
+    )
+    return residual, jac_rest, jac_contact, jac_force, ok

@@ -413,6 +413,16 @@ def geometric_consistency_factor(
     return gtsam.CustomFactor(noise, [rest_key], error)
 
 
+def _first_faces(mesh, world_T_hand, samples, rest_T_guess) -> np.ndarray:
+    """Each sample's closest environment face with o_r at ``rest_T_guess`` (None: face 0),
+    where the compiled brute force starts its search."""
+    if rest_T_guess is None:
+        return np.zeros(len(samples), dtype=np.int64)
+    world_T_object = world_T_hand @ np.asarray(rest_T_guess, float)
+    world_p = samples @ world_T_object[:3, :3].T + world_T_object[:3, 3]
+    return mesh_closest_faces(*mesh[:3], np.ascontiguousarray(world_p))
+
+
 def non_penetration_factor(
     rest_key,
     world_T_gripper,
@@ -433,11 +443,7 @@ def non_penetration_factor(
     if mesh is None:
         error = partial(_h2, world_T_hand, samples, environment_sdf)
         return gtsam.CustomFactor(noise, [rest_key], error)
-    first_faces = np.zeros(len(samples), dtype=np.int64)
-    if rest_T_guess is not None:
-        world_T_object = world_T_hand @ np.asarray(rest_T_guess, float)
-        world_p = samples @ world_T_object[:3, :3].T + world_T_object[:3, 3]
-        first_faces = mesh_closest_faces(*mesh[:3], np.ascontiguousarray(world_p))
+    first_faces = _first_faces(mesh, world_T_hand, samples, rest_T_guess)
     error = partial(
         _h2_compiled, _kernels().non_penetration, world_T_hand, samples, first_faces, mesh
     )
@@ -468,3 +474,95 @@ def force_balance_factor(
         np.ascontiguousarray(grasp_wrench, dtype=float),
     )
     return gtsam.CustomFactor(noise, [contact_key, force_key], error)
+
+
+def _contact_step(
+    world_T_hand, world_T_gripper, wrench, samples, env_sdf, obj_sdf, this, values, H
+):
+    keys = this.keys()
+    rest_T, want = _pose(values, keys[0]), H is not None
+    contact, force = values.atPoint3(keys[1]), values.atPoint3(keys[2])
+    r2, j2 = _non_penetration(rest_T, world_T_hand, samples, env_sdf, want)
+    r3, j3_rest, j3_contact = _contact_kinematics(
+        rest_T, contact, world_T_hand, env_sdf, obj_sdf, want
+    )
+    r4, j4_contact, j4_force = _force_balance(world_T_gripper, contact, force, wrench)
+    if not want:
+        j2, j3_rest, j3_contact = np.zeros((0, 6)), np.zeros((2, 6)), np.zeros((2, 3))
+    residual, *jacobians = _kernels().stack_contact_step(
+        r2, j2, r3, j3_rest, j3_contact, r4, j4_contact, j4_force, want
+    )
+    if want:
+        H[0], H[1], H[2] = jacobians
+    return residual
+
+
+def _contact_step_compiled(
+    kernel, world_T_hand, world_T_gripper, wrench, samples, first_faces, mesh, grid, reference,
+    this, values, H,
+):  # fmt: skip
+    keys = this.keys()
+    residual, jac_rest, jac_contact, jac_force, ok = kernel(
+        _pose(values, keys[0]), values.atPoint3(keys[1]), values.atPoint3(keys[2]),
+        world_T_hand, world_T_gripper, wrench, samples, first_faces, *mesh, *grid,
+        H is not None,
+    )  # fmt: skip
+    if not ok:  # the contact off the object's grid
+        return reference(this, values, H)
+    if H is not None:
+        H[0], H[1], H[2] = jac_rest, jac_contact, jac_force
+    return residual
+
+
+def contact_step_factor(
+    rest_key,
+    contact_key,
+    force_key,
+    world_T_gripper,
+    in_hand_T,
+    object_p_samples,
+    environment_sdf,
+    object_sdf,
+    grasp_wrench,
+    sigmas: tuple[float, float, float, float],
+    rest_T_guess: np.ndarray | None = None,
+):
+    """h2, h3 and h4 of one contact step as one CustomFactor on (o_r, c_t, f_t).
+
+    The residuals are the three factors' own, stacked [h2 (N rows); h3 (2); h4 (6)], each
+    row with its factor's sigma, so the error is the sum of theirs and the Gaussian the same.
+    One factor, not three, because every CustomFactor evaluation pays GTSAM's Python round
+    trip (about 8 us to linearise, 2 us to score: h3 and h4 cost little more than that) and
+    iSAM2 and LM evaluate a step's factors together, a dozen times per particle and step.
+
+    Args:
+        rest_key, contact_key, force_key: o_r's, c_t's and f_t's keys.
+        world_T_gripper, in_hand_T, grasp_wrench: The step's g_t, δ_t and w_t.
+        object_p_samples: (N, 3) h2's object samples near the environment, object frame, m
+            (N may be 0).
+        environment_sdf, object_sdf: The SDFs (world and object frames).
+        sigmas: (h2's m, h3's m, h4's force rows N, h4's torque rows N·m).
+        rest_T_guess: As :func:`non_penetration_factor`'s.
+    """
+    penetration_m, contact_m, force_n, torque_nm = sigmas
+    samples = np.ascontiguousarray(object_p_samples, dtype=float).reshape(-1, 3)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(
+        np.concatenate(
+            [np.full(len(samples), penetration_m), [contact_m] * 2, [force_n] * 3, [torque_nm] * 3]
+        )
+    )
+    world_T_gripper = np.ascontiguousarray(world_T_gripper, dtype=float)
+    world_T_hand = world_T_gripper @ np.asarray(in_hand_T, float)
+    wrench = np.ascontiguousarray(grasp_wrench, dtype=float)
+    keys = [rest_key, contact_key, force_key]
+    error = partial(
+        _contact_step, world_T_hand, world_T_gripper, wrench, samples, environment_sdf, object_sdf
+    )
+    mesh, grid = _mesh(environment_sdf, max(len(samples), 1)), _grid(object_sdf)
+    if mesh is not None and grid is not None:
+        first_faces = _first_faces(mesh, world_T_hand, samples, rest_T_guess)
+        error = partial(
+            _contact_step_compiled, _kernels().contact_step, world_T_hand, world_T_gripper,
+            wrench, samples, first_faces, mesh, grid, error,
+        )  # fmt: skip
+    return gtsam.CustomFactor(noise, keys, error)

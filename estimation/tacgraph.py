@@ -28,8 +28,7 @@ import gtsam
 import numpy as np
 
 from estimation.factors import (
-    contact_kinematics_factor,
-    force_balance_factor,
+    contact_step_factor,
     geometric_consistency_factor,
     non_penetration_factor,
 )
@@ -650,6 +649,8 @@ class TacGraph(Estimator):
         self._object_samples, self._area_count = penetration_samples(
             scene.object_mesh, cfg.object_samples, cfg.vertex_samples
         )
+        self._contact_prior_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.contact_prior_sigma_m)
+        self._force_prior_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.force_prior_sigma_n)
         self._t = 0
         self._object_sdf, self._points, seeds = initial_particles(
             scene, observation, rng, cfg.particles * cfg.oversample, cfg.max_points,
@@ -697,46 +698,37 @@ class TacGraph(Estimator):
             factors = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             world_p, env_value, env_gradient = self._environment_query(particle.rest_T, observation)
-            self._add_penetration(factors, observation, env_value, particle.rest_T)
-            if observation.in_contact:
+            if not observation.in_contact:
+                self._add_penetration(factors, observation, env_value, particle.rest_T)
+            else:
                 contact0, force0 = self._contact_guess(
                     observation, world_p, env_value, env_gradient
                 )
                 values.insert(_contact_key(t), contact0)
                 values.insert(_force_key(t), force0)
                 factors.add(
-                    gtsam.PriorFactorPoint3(
-                        _contact_key(t),
-                        contact0,
-                        gtsam.noiseModel.Isotropic.Sigma(3, cfg.contact_prior_sigma_m),
-                    )
+                    gtsam.PriorFactorPoint3(_contact_key(t), contact0, self._contact_prior_noise)
                 )
+                factors.add(gtsam.PriorFactorPoint3(_force_key(t), force0, self._force_prior_noise))
+                # h2, h3 and h4 as one factor (see contact_step_factor).
                 factors.add(
-                    gtsam.PriorFactorPoint3(
-                        _force_key(t),
-                        force0,
-                        gtsam.noiseModel.Isotropic.Sigma(3, cfg.force_prior_sigma_n),
-                    )
-                )
-                factors.add(
-                    contact_kinematics_factor(
+                    contact_step_factor(
                         REST,
                         _contact_key(t),
-                        observation.world_T_gripper,
-                        observation.in_hand_T,
-                        self._environment_sdf,
-                        self._object_sdf,
-                        cfg.contact_sigma_m,
-                    )
-                )
-                factors.add(
-                    force_balance_factor(
-                        _contact_key(t),
                         _force_key(t),
                         observation.world_T_gripper,
+                        observation.in_hand_T,
+                        self._object_samples[env_value < cfg.penetration_margin_m],
+                        self._environment_sdf,
+                        self._object_sdf,
                         observation.grasp_wrench,
-                        cfg.force_sigma_n,
-                        cfg.torque_sigma_nm,
+                        (
+                            cfg.penetration_sigma_m,
+                            cfg.contact_sigma_m,
+                            cfg.force_sigma_n,
+                            cfg.torque_sigma_nm,
+                        ),
+                        rest_T_guess=particle.rest_T,
                     )
                 )
             if factors.size() == 0:

@@ -10,11 +10,15 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative11,
     numericalDerivative21,
     numericalDerivative22,
+    numericalDerivative31,
+    numericalDerivative32,
+    numericalDerivative33,
 )
 
 from estimation.factors import (
     contact_kinematics_error,
     contact_kinematics_factor,
+    contact_step_factor,
     force_balance_error,
     force_balance_factor,
     geometric_consistency_error,
@@ -361,3 +365,82 @@ def test_the_compiled_factors_match_the_reference_path(monkeypatch):
             atol=2e-5,
         )
     assert min(calls.values()) >= 4 and len(calls) == 3  # the compiled path did run
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_contact_step_factor_is_its_three_factors_stacked(compiled):
+    """h2, h3 and h4 as one factor: its error is the three factors' sum and its Jacobian
+    their blocks (zero where a factor does not see a variable), compiled or not; and its
+    Jacobian matches numerical derivatives in o_r, c and f."""
+    from estimation.sdf import ExactSignedDistance, SdfConfig, signed_distance_field
+
+    mesh = trimesh.creation.box((0.03, 0.02, 0.05))
+    object_sdf = signed_distance_field(mesh, SdfConfig(voxel_m=1e-3, padding_m=0.005))
+    environment = ExactSignedDistance(
+        trimesh.creation.box(bounds=[[-0.1, -0.1, -0.02], [0.1, 0.1, 0.0]])
+    )
+    if not compiled:
+        object_sdf, environment = _Opaque(object_sdf), _Opaque(environment)
+    rng = np.random.default_rng(13)
+    keys = [gtsam.symbol("o", 0), gtsam.symbol("c", 2), gtsam.symbol("f", 2)]
+    rest = _random_pose(rng, 0.002)
+    world_T_gripper = pose_from_rotvec(rng.normal(0, 0.2, 3), [0.01, -0.02, 0.03])
+    samples = mesh.sample(50, seed=4)
+    world_z = (samples @ (world_T_gripper @ rest)[:3, :3].T)[:, 2]
+    world_T_gripper[2, 3] -= (world_T_gripper @ rest)[2, 3] + world_z.min() + 8e-4
+    lowest = (world_T_gripper @ rest @ np.append(samples[np.argmin(world_z)], 1.0))[:3]
+    contact, force = lowest + rng.normal(0, 3e-4, 3), np.array([0.3, -0.2, 2.5])
+    wrench = rng.normal(0, [0.5, 0.5, 0.5, 0.01, 0.01, 0.01])
+    values = gtsam.Values()
+    values.insert(keys[0], gtsam.Pose3(rest))
+    values.insert(keys[1], contact)
+    values.insert(keys[2], force)
+    sigmas = (5e-4, 1e-3, 0.6, 0.012)
+    step = contact_step_factor(
+        *keys, world_T_gripper, np.eye(4), samples, environment, object_sdf, wrench, sigmas,
+        rest_T_guess=rest,
+    )  # fmt: skip
+    parts = [
+        non_penetration_factor(keys[0], world_T_gripper, np.eye(4), samples, environment, 5e-4),
+        contact_kinematics_factor(
+            keys[0], keys[1], world_T_gripper, np.eye(4), environment, object_sdf, 1e-3
+        ),
+        force_balance_factor(keys[1], keys[2], world_T_gripper, wrench, 0.6, 0.012),
+    ]
+    assert (parts[0].unwhitenedError(values) < 0).sum() >= 1  # h2 has rows that bite
+    assert step.error(values) == pytest.approx(sum(p.error(values) for p in parts), rel=1e-12)
+    np.testing.assert_allclose(
+        step.unwhitenedError(values),
+        np.concatenate([p.unwhitenedError(values) for p in parts]),
+        rtol=0,
+        atol=1e-15,
+    )
+    jacobian, _ = step.linearize(values).jacobian()  # whitened; columns o_r, c, f
+    n = len(samples)
+    h2_jac, _ = parts[0].linearize(values).jacobian()
+    h3_jac, _ = parts[1].linearize(values).jacobian()
+    h4_jac, _ = parts[2].linearize(values).jacobian()
+    np.testing.assert_allclose(jacobian[:n, :6], h2_jac, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jacobian[n : n + 2, :9], h3_jac, rtol=1e-12, atol=1e-12)
+    assert not jacobian[n : n + 2, 9:].any()
+    np.testing.assert_allclose(jacobian[n + 2 :, 6:], h4_jac, rtol=1e-12, atol=1e-12)
+    assert not jacobian[:n, 6:].any() and not jacobian[n + 2 :, :6].any()
+
+    def unwhitened(pose, point, vector):
+        local = gtsam.Values()
+        local.insert(keys[0], pose)
+        local.insert(keys[1], point)
+        local.insert(keys[2], vector)
+        return step.unwhitenedError(local)
+
+    whitening = np.concatenate([np.full(n, 5e-4), [1e-3] * 2, [0.6] * 3, [0.012] * 3])
+    analytic = jacobian * whitening[:, None]
+    pose = gtsam.Pose3(rest)
+    numeric = np.hstack(
+        [
+            numericalDerivative31(unwhitened, pose, contact, force, 1e-7),
+            numericalDerivative32(unwhitened, pose, contact, force, 1e-7),
+            numericalDerivative33(unwhitened, pose, contact, force, 1e-7),
+        ]
+    )
+    np.testing.assert_allclose(analytic, numeric, atol=2e-5)
