@@ -282,6 +282,29 @@ class SignedDistanceField(_TrustedEvaluation):
         )  # fmt: skip
         return value_m, gradient if with_gradient else None
 
+    def evaluate_on_grid(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate_trusted` with +inf (and a zero gradient) off the grid in place of
+        the exact distance: for a broad phase that only asks which points are near the mesh
+        (one compiled call; a point off a grid padded by ``config.padding_m`` is at least
+        that far from the mesh).
+
+        Args:
+            points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+
+        Returns:
+            (N,) values, m, and (N, 3) gradients.
+        """
+        value_m = np.empty(len(points_m))
+        gradient = np.empty((len(points_m), 3))
+        on_grid = np.empty(len(points_m), dtype=bool)
+        sdf_kernels.trilinear(
+            self._flat_values_m, self._strides, self._last_cell, self._last_node,
+            self._origin_m, self._inv_voxel, points_m, value_m, gradient, on_grid,
+        )  # fmt: skip
+        value_m[~on_grid] = np.inf
+        gradient[~on_grid] = 0.0
+        return value_m, gradient
+
     def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
         value_m = np.empty(len(points_m))
         gradient = np.empty((len(points_m) if with_gradient else 0, 3))

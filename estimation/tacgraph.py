@@ -5,6 +5,9 @@ the t = 0 point cloud; at every later step a non-penetration factor h2; at conta
 contact point c_t and force f_t with the contact-kinematics factor h3 and the force-balance
 factor h4. Weak priors on o_r, c_t and f_t keep every linear system determined (iSAM2 has no
 damping; an unobserved direction would otherwise be singular); they add a negligible cost.
+A contact step's h2, h3 and h4 go into the graph as one factor with their residuals stacked
+(``estimation.factors.contact_step_factor``): the same cost, one Python call where there were
+three (each costs GTSAM's round trip, about as much as h3's arithmetic).
 
 Inference (paper IV-D): K rest-pose particles from the grasp-direction heuristic, each refined
 by ICP, each with its own iSAM2 updated incrementally at every step. Each particle is scored by
@@ -831,16 +834,8 @@ class TacGraph(Estimator):
         gradients from the broad-phase grid (+inf off it: those samples are further than the
         margin from the environment): what h2's sample selection and the contact guess need."""
         world_T_object = observation.world_T_gripper @ observation.in_hand_T @ rest_T
-        world_p = transform_points(world_T_object, self._object_samples)
-        lower_m, upper_m = self._environment_broad_phase.bounds_m
-        on_grid = np.all((world_p >= lower_m) & (world_p <= upper_m), axis=1)
-        value = np.full(len(world_p), np.inf)
-        gradient = np.zeros((len(world_p), 3))
-        if on_grid.any():
-            value[on_grid], gradient[on_grid] = self._environment_broad_phase.value_and_gradient(
-                world_p[on_grid]
-            )
-        return world_p, value, gradient
+        world_p = np.ascontiguousarray(transform_points(world_T_object, self._object_samples))
+        return world_p, *self._environment_broad_phase.evaluate_on_grid(world_p)
 
     def _add_penetration(self, factors, observation: Observation, env_value, rest_T) -> None:
         """h2 on the object samples that are near the environment at this step, with the

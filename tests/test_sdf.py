@@ -461,3 +461,16 @@ def test_a_search_started_at_any_face_finds_the_same_distance():
     )
     np.testing.assert_allclose(face_distance_m, np.abs(value_m), rtol=0, atol=1e-12)
     assert exact.kernel_arrays(10**6) is None  # libigl's territory: no brute-force arrays
+
+
+def test_the_on_grid_evaluation_is_the_grid_on_it_and_infinite_off_it(box_grid):
+    rng = np.random.default_rng(8)
+    lower_m, upper_m = box_grid.bounds_m
+    points_m = rng.uniform(lower_m - 0.01, upper_m + 0.01, (400, 3))
+    on = np.all((points_m >= lower_m) & (points_m <= upper_m), axis=1)
+    assert 50 < on.sum() < 350
+    value_m, gradient = box_grid.evaluate_on_grid(points_m)
+    want_m, want_gradient = box_grid.value_and_gradient(points_m[on])
+    np.testing.assert_array_equal(value_m[on], want_m)
+    np.testing.assert_array_equal(gradient[on], want_gradient)
+    assert np.all(value_m[~on] == np.inf) and not gradient[~on].any()
