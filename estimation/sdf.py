@@ -119,6 +119,7 @@ class ExactSignedDistance(_TrustedEvaluation):
         self._vertices_m = _read_only(np.array(mesh.vertices, dtype=np.float64, order="C"))
         self._faces = _read_only(np.array(mesh.faces, dtype=np.int64, order="C"))
         self._face_normals = _read_only(np.array(mesh.face_normals, dtype=np.float64))
+        self._feature_normals = _read_only(feature_normals(mesh))
         self._tree = igl.AABB()
         self._tree.init(self._vertices_m, self._faces)
 
@@ -128,12 +129,12 @@ class ExactSignedDistance(_TrustedEvaluation):
         return self._evaluate(points_m, with_gradient=False)[0]
 
     def kernel_arrays(self, point_count: int) -> tuple | None:
-        """``(vertices_m, faces, face_normals, on_surface_m)`` for the compiled brute force
+        """``(vertices_m, faces, feature_normals, on_surface_m)`` for the compiled brute force
         (:func:`estimation.sdf_kernels.mesh_signed_distance`, as :meth:`value` uses it) on
         queries of ``point_count`` points, or None where :meth:`value` would take libigl."""
         if point_count * len(self._faces) > _BRUTE_FORCE_PAIRS:
             return None
-        return self._vertices_m, self._faces, self._face_normals, _ON_SURFACE_M
+        return self._vertices_m, self._faces, self._feature_normals, _ON_SURFACE_M
 
     def value_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances, (N,) m, and their unit gradients, (N, 3), mesh frame."""
@@ -147,7 +148,7 @@ class ExactSignedDistance(_TrustedEvaluation):
             value_m = np.empty(len(points_m))
             gradient = np.empty((len(points_m) if with_gradient else 0, 3))
             sdf_kernels.mesh_signed_distance(
-                self._vertices_m, self._faces, self._face_normals, _ON_SURFACE_M,
+                self._vertices_m, self._faces, self._feature_normals, _ON_SURFACE_M,
                 points_m, value_m, gradient,
             )  # fmt: skip
             return value_m, gradient if with_gradient else None
@@ -346,6 +347,34 @@ def signed_distance_field(
         _save_cached(cache_path, field)
     with _MEMORY_CACHE_LOCK:
         return _MEMORY_CACHE.setdefault(key, field)
+
+
+def feature_normals(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Each face's vertex, edge and face normals, for the brute force's sign test
+    (:func:`estimation.sdf_kernels.mesh_signed_distance`).
+
+    A vertex's is the angle-weighted pseudonormal (its faces' normals weighted by their
+    angles at it), an edge's the sum of its two faces' normals (Bærentzen and Aanæs, 2005);
+    each unit length (zero for a degenerate one, which the sign test then passes to the
+    winding number).
+
+    Returns:
+        (F, 7, 3) float64: per face, its vertices a, b, c, its edges ab, bc, ca, its face.
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)
+    weighted = np.asarray(mesh.face_angles)[:, :, None] * normals[:, None, :]
+    vertex = np.zeros((len(mesh.vertices), 3))
+    np.add.at(vertex, faces.ravel(), weighted.reshape(-1, 3))
+    edges = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=2), axis=2).reshape(-1, 2)
+    _, edge_index = np.unique(edges, axis=0, return_inverse=True)
+    edge = np.zeros((edge_index.max() + 1, 3))
+    np.add.at(edge, edge_index.ravel(), np.repeat(normals, 3, axis=0))
+    out = np.concatenate(
+        [vertex[faces], edge[edge_index].reshape(-1, 3, 3), normals[:, None, :]], axis=1
+    )
+    length = np.linalg.norm(out, axis=2, keepdims=True)
+    return np.ascontiguousarray(np.divide(out, length, out=np.zeros_like(out), where=length > 0))
 
 
 def clear_memory_cache() -> None:

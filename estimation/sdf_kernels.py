@@ -20,6 +20,8 @@ import numba
 import numpy as np
 
 _FOUR_PI = 4.0 * math.pi
+#: The feature index of a face's interior (0-2 its vertices, 3-5 its edges ab, bc, ca).
+FACE_INTERIOR = 6
 
 
 @numba.njit(cache=True, fastmath=False)
@@ -153,40 +155,41 @@ def _clamp(g, last, voxel_m):
 @numba.njit(cache=True, inline="always")
 def _closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     """Closest point on triangle abc to p (Ericson, Real-Time Collision Detection, 5.1.5),
-    and whether it lies inside the face (not on an edge or a vertex)."""
+    and the feature it lies on: 0, 1, 2 the vertices a, b, c; 3, 4, 5 the edges ab, bc, ca;
+    6 the face's interior (``FACE_INTERIOR``)."""
     abx, aby, abz = bx - ax, by - ay, bz - az
     acx, acy, acz = cx - ax, cy - ay, cz - az
     apx, apy, apz = px - ax, py - ay, pz - az
     d1 = abx * apx + aby * apy + abz * apz
     d2 = acx * apx + acy * apy + acz * apz
     if d1 <= 0.0 and d2 <= 0.0:
-        return ax, ay, az, False
+        return ax, ay, az, 0
     bpx, bpy, bpz = px - bx, py - by, pz - bz
     d3 = abx * bpx + aby * bpy + abz * bpz
     d4 = acx * bpx + acy * bpy + acz * bpz
     if d3 >= 0.0 and d4 <= d3:
-        return bx, by, bz, False
+        return bx, by, bz, 1
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
         v = d1 / (d1 - d3)
-        return ax + v * abx, ay + v * aby, az + v * abz, False
+        return ax + v * abx, ay + v * aby, az + v * abz, 3
     cpx, cpy, cpz = px - cx, py - cy, pz - cz
     d5 = abx * cpx + aby * cpy + abz * cpz
     d6 = acx * cpx + acy * cpy + acz * cpz
     if d6 >= 0.0 and d5 <= d6:
-        return cx, cy, cz, False
+        return cx, cy, cz, 2
     vb = d5 * d2 - d1 * d6
     if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
         w = d2 / (d2 - d6)
-        return ax + w * acx, ay + w * acy, az + w * acz, False
+        return ax + w * acx, ay + w * acy, az + w * acz, 5
     va = d3 * d6 - d5 * d4
     if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
         w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return bx + w * (cx - bx), by + w * (cy - by), bz + w * (cz - bz), False
+        return bx + w * (cx - bx), by + w * (cy - by), bz + w * (cz - bz), 4
     denominator = 1.0 / (va + vb + vc)
     v = vb * denominator
     w = vc * denominator
-    return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, True
+    return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, FACE_INTERIOR
 
 
 @numba.njit(cache=True, inline="always")
@@ -207,33 +210,39 @@ def _solid_angle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
 
 @numba.njit(cache=True)
 def mesh_signed_distance(
-    vertices_m, faces, face_normals, on_surface_m, points_m, out_value, out_gradient
+    vertices_m, faces, feature_normals, on_surface_m, points_m, out_value, out_gradient
 ):
     """Exact signed distance to a watertight mesh by brute force over its faces.
 
-    The sign is the generalised winding number's (inside where it exceeds 1/2), as in
-    :class:`estimation.sdf.ExactSignedDistance`, except where the closest point is inside a
-    face, whose normal then gives it exactly (and twice as fast); the gradient is
+    The sign is that of (x - closest) along the closest feature's normal: the face's, or the
+    angle-weighted pseudonormal of an edge or a vertex (Bærentzen and Aanæs, "Signed distance
+    computation using the angle weighted pseudonormal", 2005: exact for a closed manifold).
+    Where that projection is under half the distance (a sharp feature, or rounding) or the
+    point is on the surface, the generalised winding number decides (inside above 1/2), as
+    in :class:`estimation.sdf.ExactSignedDistance`: exact too, but a pass over every face
+    (0.9 us a point on the 28-face environment, 5x the rest). The gradient is
     ``sign (x - closest) / |x - closest|``, or the closest face's normal within
     ``on_surface_m`` of the surface. O(N F): for meshes of a few dozen faces.
 
     Args:
         vertices_m: (V, 3) float64.
         faces: (F, 3) int64, outward winding.
-        face_normals: (F, 3) float64 unit outward normals.
+        feature_normals: (F, 7, 3) float64 unit normals per face: the pseudonormals of its
+            vertices a, b, c and of its edges ab, bc, ca, then its own outward normal
+            (:func:`estimation.sdf.feature_normals`).
         on_surface_m: Distance under which the face normal is the gradient.
         points_m: (N, 3) query points.
         out_value: (N,) written: signed distances, m.
         out_gradient: (N, 3) written: unit gradients, or a (0, 3) array to skip.
     """
     for n in range(points_m.shape[0]):
-        _point_signed_distance(vertices_m, faces, face_normals, on_surface_m, points_m, n, 0,
+        _point_signed_distance(vertices_m, faces, feature_normals, on_surface_m, points_m, n, 0,
                                out_value, out_gradient)  # fmt: skip
 
 
 @numba.njit(cache=True)
 def mesh_signed_distance_from(
-    vertices_m, faces, face_normals, on_surface_m, points_m, first_faces, out_value,
+    vertices_m, faces, feature_normals, on_surface_m, points_m, first_faces, out_value,
     out_gradient,
 ):  # fmt: skip
     """:func:`mesh_signed_distance`, trying face ``first_faces[n]`` first for point n (the
@@ -241,77 +250,77 @@ def mesh_signed_distance_from(
     the search, and the plane test then skips most of the others. The same distances (a
     tie between faces goes to the one tried first); ``first_faces`` is (N,) int64."""
     for n in range(points_m.shape[0]):
-        _point_signed_distance(vertices_m, faces, face_normals, on_surface_m, points_m, n,
+        _point_signed_distance(vertices_m, faces, feature_normals, on_surface_m, points_m, n,
                                first_faces[n], out_value, out_gradient)  # fmt: skip
 
 
 @numba.njit(cache=True)
-def mesh_closest_faces(vertices_m, faces, face_normals, points_m):
+def mesh_closest_faces(vertices_m, faces, feature_normals, points_m):
     """The index of the face closest to each (N, 3) point: (N,) int64 (the first of ties)."""
     closest = np.empty(points_m.shape[0], dtype=np.int64)
     for n in range(points_m.shape[0]):
-        closest[n] = _closest_face(vertices_m, faces, face_normals, points_m, n, 0)[1]
+        closest[n] = _closest_face(vertices_m, faces, feature_normals, points_m, n, 0)[1]
     return closest
 
 
 @numba.njit(cache=True, inline="always")
 def _face_distance(vertices_m, faces, f, px, py, pz):
-    """Squared distance from p to face f, its closest point and whether that lies inside."""
+    """Squared distance from p to face f, its closest point and the feature it lies on."""
     a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-    x, y, z, inside_face = _closest_on_triangle(
+    x, y, z, feature = _closest_on_triangle(
         px, py, pz,
         vertices_m[a, 0], vertices_m[a, 1], vertices_m[a, 2],
         vertices_m[b, 0], vertices_m[b, 1], vertices_m[b, 2],
         vertices_m[c, 0], vertices_m[c, 1], vertices_m[c, 2],
     )  # fmt: skip
-    return (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2, x, y, z, inside_face
+    return (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2, x, y, z, feature
 
 
 @numba.njit(cache=True, inline="always")
-def _closest_face(vertices_m, faces, face_normals, points_m, n, first_face):
-    """(squared distance, face, inside the face, closest point) of point n, the search
-    started at ``first_face``."""
+def _closest_face(vertices_m, faces, feature_normals, points_m, n, first_face):
+    """(squared distance, face, feature, closest point) of point n, the search started at
+    ``first_face``."""
     px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
-    best, qx, qy, qz, best_inside_face = _face_distance(vertices_m, faces, first_face, px, py, pz)
+    best, qx, qy, qz, best_feature = _face_distance(vertices_m, faces, first_face, px, py, pz)
     best_face = first_face
     for f in range(faces.shape[0]):
         # The distance to a face is at least that to its plane: skip faces that cannot be
         # closer than the best so far (most of them, near a large flat face).
         a = faces[f, 0]
         plane = (
-            (px - vertices_m[a, 0]) * face_normals[f, 0]
-            + (py - vertices_m[a, 1]) * face_normals[f, 1]
-            + (pz - vertices_m[a, 2]) * face_normals[f, 2]
+            (px - vertices_m[a, 0]) * feature_normals[f, FACE_INTERIOR, 0]
+            + (py - vertices_m[a, 1]) * feature_normals[f, FACE_INTERIOR, 1]
+            + (pz - vertices_m[a, 2]) * feature_normals[f, FACE_INTERIOR, 2]
         )
         if plane * plane >= best:
             continue
-        squared, x, y, z, inside_face = _face_distance(vertices_m, faces, f, px, py, pz)
+        squared, x, y, z, feature = _face_distance(vertices_m, faces, f, px, py, pz)
         if squared < best:
-            best, best_face, best_inside_face, qx, qy, qz = squared, f, inside_face, x, y, z
-    return best, best_face, best_inside_face, qx, qy, qz
+            best, best_face, best_feature, qx, qy, qz = squared, f, feature, x, y, z
+    return best, best_face, best_feature, qx, qy, qz
 
 
 @numba.njit(cache=True, inline="always")
 def _point_signed_distance(
-    vertices_m, faces, face_normals, on_surface_m, points_m, n, first_face, out_value,
+    vertices_m, faces, feature_normals, on_surface_m, points_m, n, first_face, out_value,
     out_gradient,
 ):  # fmt: skip
     """Writes point n's signed distance (and gradient) for the two kernels above."""
     px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
-    best, best_face, best_inside_face, qx, qy, qz = _closest_face(
-        vertices_m, faces, face_normals, points_m, n, first_face
+    best, best_face, feature, qx, qy, qz = _closest_face(
+        vertices_m, faces, feature_normals, points_m, n, first_face
     )
     distance = math.sqrt(best)
-    if best_inside_face and distance >= on_surface_m:
-        # Closest to a face's interior: p - q is along that face's normal, so its side of
-        # the face is its side of the surface (no winding number needed).
-        side = (
-            (px - qx) * face_normals[best_face, 0]
-            + (py - qy) * face_normals[best_face, 1]
-            + (pz - qz) * face_normals[best_face, 2]
-        )
+    # Along the closest feature's normal (for a face's interior p - q is that normal times
+    # the distance, so this always decides there).
+    side = (
+        (px - qx) * feature_normals[best_face, feature, 0]
+        + (py - qy) * feature_normals[best_face, feature, 1]
+        + (pz - qz) * feature_normals[best_face, feature, 2]
+    )
+    if distance >= on_surface_m and abs(side) >= 0.5 * distance:
         sign = -1.0 if side < 0.0 else 1.0
-    else:  # an edge or a vertex (or on the surface): the generalised winding number
+    else:  # a sharp feature, or on the surface: the generalised winding number
         winding = 0.0
         for f in range(faces.shape[0]):
             a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
@@ -326,7 +335,7 @@ def _point_signed_distance(
     if out_gradient.shape[0] > 0:
         if distance < on_surface_m:
             for k in range(3):
-                out_gradient[n, k] = face_normals[best_face, k]
+                out_gradient[n, k] = feature_normals[best_face, FACE_INTERIOR, k]
         else:
             scale = sign / distance
             out_gradient[n, 0] = (px - qx) * scale

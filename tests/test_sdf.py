@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from estimation import sdf
+from estimation import sdf, sdf_kernels
 from estimation.sdf import (
     ExactSignedDistance,
     SdfConfig,
@@ -435,12 +435,11 @@ def test_a_corrupt_cache_file_is_recomputed(box_mesh, _private_cache, damage):
 def test_a_search_started_at_any_face_finds_the_same_distance():
     # The compiled brute force tried from a hint (h2's samples start at the face closest to
     # them a moment before) must give what the plain search gives, whatever the hint.
-    from estimation import sdf_kernels
     from tacgraph_gym.objects import load_object
 
     mesh = load_object("rectangle").mesh
     exact = ExactSignedDistance(mesh)
-    vertices_m, faces, normals, on_surface_m = exact.kernel_arrays(1)
+    vertices_m, faces, normals, on_surface_m = exact.kernel_arrays(1)  # (F, 7, 3) normals
     rng = np.random.default_rng(5)
     surface_m = np.asarray(mesh.sample(300, seed=2))
     points_m = np.vstack([surface_m + rng.normal(0, s, surface_m.shape) for s in (1e-5, 2e-3)])
@@ -474,3 +473,38 @@ def test_the_on_grid_evaluation_is_the_grid_on_it_and_infinite_off_it(box_grid):
     np.testing.assert_array_equal(value_m[on], want_m)
     np.testing.assert_array_equal(gradient[on], want_gradient)
     assert np.all(value_m[~on] == np.inf) and not gradient[~on].any()
+
+
+@pytest.mark.parametrize("name", ["environment", "rectangle", "wrench", "screwdriver"])
+def test_the_pseudonormal_sign_agrees_with_the_winding_number_at_edges_and_corners(name):
+    # Points near vertices and edge midpoints, where the closest feature is an edge or a
+    # vertex and the brute force takes its sign from their pseudonormals.
+    import igl
+
+    from tacgraph_gym.objects import load_object
+    from tacgraph_gym.world import TactileWorld, WorldConfig
+
+    if name == "environment":
+        with TactileWorld(WorldConfig(object="rectangle")) as world:
+            mesh = world.environment.mesh
+    else:
+        mesh = load_object(name).mesh
+    rng = np.random.default_rng(21)
+    edges = mesh.vertices[mesh.edges_unique].mean(axis=1)
+    anchors = np.vstack([mesh.vertices, edges])
+    anchors = anchors[rng.choice(len(anchors), min(len(anchors), 600), replace=False)]
+    points_m = np.vstack(
+        [anchors + rng.normal(0, scale, anchors.shape) for scale in (2e-4, 1e-3, 3e-3)]
+    )
+    exact = ExactSignedDistance(mesh)
+    vertices_m, faces, feature_normals, on_surface_m = exact.kernel_arrays(1)
+    value_m = np.empty(len(points_m))
+    sdf_kernels.mesh_signed_distance(
+        vertices_m, faces, feature_normals, on_surface_m, points_m, value_m, np.zeros((0, 3))
+    )
+    inside = igl.winding_number(np.asarray(mesh.vertices), np.asarray(mesh.faces), points_m) > 0.5
+    np.testing.assert_array_equal(value_m < 0, inside)
+    assert 0.2 < inside.mean() < 0.8
+    # Unit pseudonormals, the face normal last.
+    np.testing.assert_allclose(np.linalg.norm(feature_normals, axis=2), 1.0, atol=1e-9)
+    np.testing.assert_allclose(feature_normals[:, 6], mesh.face_normals, atol=1e-12)
