@@ -20,6 +20,12 @@ origin_m, inv_voxel`` (:meth:`estimation.sdf.SignedDistanceField.kernel_arrays`)
 arguments (``mesh``): the environment's ``vertices_m, faces, face_normals, on_surface_m``
 (:meth:`estimation.sdf.ExactSignedDistance.kernel_arrays`). Frames and conventions as in
 :mod:`estimation.factors`.
+
+Compiled on first use and cached on disk (numba's ``cache=True``). numba keys each cache
+entry on its own file only: after editing a kernel these call from another module
+(``estimation.sdf_kernels``, ``estimation.factors``), delete ``estimation/__pycache__`` or
+touch this file, or the old one stays compiled in (the tests that compare this path with the
+reference one would then fail).
 """
 
 from __future__ import annotations
