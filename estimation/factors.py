@@ -544,6 +544,10 @@ def contact_step_factor(
         sigmas: (h2's m, h3's m, h4's force rows N, h4's torque rows N·m).
         rest_T_guess: As :func:`non_penetration_factor`'s.
     """
+    if len(sigmas) != 4 or not all(np.isfinite(sigma) and sigma > 0 for sigma in sigmas):
+        raise ValueError(
+            f"sigmas must be four positive numbers (h2 m, h3 m, h4 N, h4 N·m), got {sigmas!r}"
+        )
     penetration_m, contact_m, force_n, torque_nm = sigmas
     samples = np.ascontiguousarray(object_p_samples, dtype=float).reshape(-1, 3)
     noise = gtsam.noiseModel.Diagonal.Sigmas(

@@ -444,3 +444,13 @@ def test_a_contact_step_factor_is_its_three_factors_stacked(compiled):
         ]
     )
     np.testing.assert_allclose(analytic, numeric, atol=2e-5)
+
+
+@pytest.mark.parametrize("sigmas", [(5e-4, 1e-3, 0.6), (5e-4, 0.0, 0.6, 0.012), (np.nan, 1, 1, 1)])
+def test_a_contact_step_factor_refuses_bad_sigmas(sigmas):
+    keys = [gtsam.symbol("o", 0), gtsam.symbol("c", 1), gtsam.symbol("f", 1)]
+    with pytest.raises(ValueError, match="four positive numbers"):
+        contact_step_factor(
+            *keys, np.eye(4), np.eye(4), np.zeros((3, 3)), PlaneSdf(), SphereSdf(), np.zeros(6),
+            sigmas,
+        )  # fmt: skip
