@@ -110,8 +110,9 @@ def non_penetration(
             world_p[n, i] = total
     value = np.empty(count)
     gradient = np.empty((count if with_jacobian else 0, 3))
+    no_faces = np.zeros(0, dtype=np.int64)
     mesh_signed_distance_from(vertices_m, faces, face_normals, on_surface_m, world_p,
-                              first_faces, value, gradient)  # fmt: skip
+                              first_faces, value, gradient, no_faces)  # fmt: skip
     if with_jacobian:
         return _h2_residual_and_jacobian(value, gradient, rotation, object_p_samples)
     return np.minimum(0.0, value), np.zeros((0, 6))

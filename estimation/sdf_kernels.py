@@ -236,31 +236,41 @@ def mesh_signed_distance(
         out_value: (N,) written: signed distances, m.
         out_gradient: (N, 3) written: unit gradients, or a (0, 3) array to skip.
     """
-    for n in range(points_m.shape[0]):
-        _point_signed_distance(vertices_m, faces, feature_normals, on_surface_m, points_m, n, 0,
-                               out_value, out_gradient)  # fmt: skip
+    first_faces = np.zeros(points_m.shape[0], dtype=np.int64)
+    mesh_signed_distance_from(vertices_m, faces, feature_normals, on_surface_m, points_m,
+                              first_faces, out_value, out_gradient,
+                              np.zeros(0, dtype=np.int64))  # fmt: skip
 
 
 @numba.njit(cache=True)
 def mesh_signed_distance_from(
     vertices_m, faces, feature_normals, on_surface_m, points_m, first_faces, out_value,
-    out_gradient,
+    out_gradient, out_faces,
 ):  # fmt: skip
-    """:func:`mesh_signed_distance`, trying face ``first_faces[n]`` first for point n (the
-    one closest to it a moment before, say): the distance to the first face tried bounds
-    the search, and the plane test then skips most of the others. The same distances (a
-    tie between faces goes to the one tried first); ``first_faces`` is (N,) int64."""
+    """:func:`mesh_signed_distance`, searching the faces from ``first_faces[n]`` on for point
+    n (the one closest to it a moment before, say): the distance to the first face tried
+    bounds the search, and the plane test then skips most of the others. The same distances
+    (a tie between faces goes to the one tried first); ``first_faces`` is (N,) int64, and
+    ``out_faces`` is written with each point's closest face ((N,) int64, or a (0,) array to
+    skip; with a (0,) ``out_value`` only the faces are computed). The one compiled body of
+    the brute force, which the other kernels call (numba takes seconds to compile it)."""
     for n in range(points_m.shape[0]):
-        _point_signed_distance(vertices_m, faces, feature_normals, on_surface_m, points_m, n,
-                               first_faces[n], out_value, out_gradient)  # fmt: skip
+        face = _point_signed_distance(
+            vertices_m, faces, feature_normals, on_surface_m, points_m, n, first_faces[n],
+            out_value, out_gradient,
+        )  # fmt: skip
+        if out_faces.shape[0] > 0:
+            out_faces[n] = face
 
 
 @numba.njit(cache=True)
 def mesh_closest_faces(vertices_m, faces, feature_normals, points_m):
     """The index of the face closest to each (N, 3) point: (N,) int64 (the first of ties)."""
-    closest = np.empty(points_m.shape[0], dtype=np.int64)
-    for n in range(points_m.shape[0]):
-        closest[n] = _closest_face(vertices_m, faces, feature_normals, points_m, n, 0)[1]
+    count = points_m.shape[0]
+    closest = np.empty(count, dtype=np.int64)
+    mesh_signed_distance_from(vertices_m, faces, feature_normals, 0.0, points_m,
+                              np.zeros(count, dtype=np.int64), np.zeros(0),
+                              np.zeros((0, 3)), closest)  # fmt: skip
     return closest
 
 
@@ -279,12 +289,16 @@ def _face_distance(vertices_m, faces, f, px, py, pz):
 
 @numba.njit(cache=True, inline="always")
 def _closest_face(vertices_m, faces, feature_normals, points_m, n, first_face):
-    """(squared distance, face, feature, closest point) of point n, the search started at
-    ``first_face``."""
+    """(squared distance, face, feature, closest point) of point n, the faces searched in
+    turn from ``first_face`` on."""
     px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
-    best, qx, qy, qz, best_feature = _face_distance(vertices_m, faces, first_face, px, py, pz)
-    best_face = first_face
-    for f in range(faces.shape[0]):
+    best, best_face, best_feature = np.inf, first_face, FACE_INTERIOR
+    qx = qy = qz = 0.0
+    count = faces.shape[0]
+    for k in range(count):
+        f = first_face + k
+        if f >= count:
+            f -= count
         # The distance to a face is at least that to its plane: skip faces that cannot be
         # closer than the best so far (most of them, near a large flat face).
         a = faces[f, 0]
@@ -306,11 +320,14 @@ def _point_signed_distance(
     vertices_m, faces, feature_normals, on_surface_m, points_m, n, first_face, out_value,
     out_gradient,
 ):  # fmt: skip
-    """Writes point n's signed distance (and gradient) for the two kernels above."""
+    """Writes point n's signed distance (and gradient) unless ``out_value`` is empty;
+    returns its closest face."""
     px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
     best, best_face, feature, qx, qy, qz = _closest_face(
         vertices_m, faces, feature_normals, points_m, n, first_face
     )
+    if out_value.shape[0] == 0:  # only the face asked for
+        return best_face
     distance = math.sqrt(best)
     # Along the closest feature's normal (for a face's interior p - q is that normal times
     # the distance, so this always decides there).
@@ -342,3 +359,4 @@ def _point_signed_distance(
             out_gradient[n, 0] = (px - qx) * scale
             out_gradient[n, 1] = (py - qy) * scale
             out_gradient[n, 2] = (pz - qz) * scale
+    return best_face

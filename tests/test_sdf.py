@@ -447,11 +447,23 @@ def test_a_search_started_at_any_face_finds_the_same_distance():
     closest = sdf_kernels.mesh_closest_faces(vertices_m, faces, normals, points_m)
     for first_faces in (closest, rng.integers(0, len(faces), len(points_m))):
         hinted_m, hinted_gradient = np.empty(len(points_m)), np.empty((len(points_m), 3))
+        found = np.empty(len(points_m), dtype=np.int64)
         sdf_kernels.mesh_signed_distance_from(
             vertices_m, faces, normals, on_surface_m, points_m, first_faces, hinted_m,
-            hinted_gradient,
+            hinted_gradient, found,
         )  # fmt: skip
         np.testing.assert_allclose(hinted_m, value_m, rtol=0, atol=1e-15)
+        # The face it reports is at that distance (a tie may name another face than the plain
+        # search's).
+        np.testing.assert_allclose(
+            np.linalg.norm(
+                trimesh.triangles.closest_point(mesh.triangles[found], points_m) - points_m,
+                axis=1,
+            ),
+            np.abs(value_m),
+            rtol=0,
+            atol=1e-12,
+        )
         np.testing.assert_allclose(hinted_gradient, gradient, rtol=0, atol=1e-9)
     # The closest face is the one at the distance found.
     triangles = mesh.triangles[closest]
