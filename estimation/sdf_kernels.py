@@ -7,7 +7,7 @@ libigl call about 15 us; these kernels cost about 1 us plus a few tens of ns per
 face, so the SDF stops being the estimator's bottleneck (profile: ``tacgraph bench``).
 
 Compiled on first use and cached on disk next to this file (numba's ``cache=True``), so only
-the first process after an install pays the compile time (about 25 s with
+the first process after an install pays the compile time (about 15 s with
 :mod:`estimation.factor_kernels`, which build on these, once).
 
 Conventions: points (N, 3) float64 in the SDF's frame, m; distances negative inside.
