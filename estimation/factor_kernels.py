@@ -17,7 +17,7 @@ distance the reference path's fallback computes; the factor then takes that path
 
 Grid arguments (``grid``): the object SDF's ``flat_values, strides, last_cell, last_node,
 origin_m, inv_voxel`` (:meth:`estimation.sdf.SignedDistanceField.kernel_arrays`); mesh
-arguments (``mesh``): the environment's ``vertices_m, faces, face_normals, on_surface_m``
+arguments (``mesh``): the environment's ``vertices_m, faces, feature_normals, on_surface_m``
 (:meth:`estimation.sdf.ExactSignedDistance.kernel_arrays`). Frames and conventions as in
 :mod:`estimation.factors`.
 
@@ -75,20 +75,19 @@ def geometric_consistency(
                        object_p, value, gradient, on_grid)  # fmt: skip
     if inside < count:
         return value, np.zeros((0, 6)), False
-    if with_jacobian:
-        jacobian = geometric_consistency_jacobian(gradient, object_p)
-    else:
-        jacobian = np.zeros((count, 0))
+    if not with_jacobian:
+        if huber_m > 0.0:
+            value = _huber(value, np.zeros((count, 0)), huber_m)[0]
+        return value, np.zeros((0, 6)), True
+    jacobian = geometric_consistency_jacobian(gradient, object_p)
     if huber_m > 0.0:
         value, jacobian = _huber(value, jacobian, huber_m)
-    if not with_jacobian:
-        jacobian = np.zeros((0, 6))
     return value, jacobian, True
 
 
 @numba.njit(cache=True)
 def non_penetration(
-    rest_T, world_T_hand, object_p_samples, first_faces, vertices_m, faces, face_normals,
+    rest_T, world_T_hand, object_p_samples, first_faces, vertices_m, faces, feature_normals,
     on_surface_m, with_jacobian,
 ):  # fmt: skip
     """h2 = min(0, SDF_env(g δ o_r P_i)) at the object samples, exact by brute force, each
@@ -111,7 +110,7 @@ def non_penetration(
     value = np.empty(count)
     gradient = np.empty((count if with_jacobian else 0, 3))
     no_faces = np.zeros(0, dtype=np.int64)
-    mesh_signed_distance_from(vertices_m, faces, face_normals, on_surface_m, world_p,
+    mesh_signed_distance_from(vertices_m, faces, feature_normals, on_surface_m, world_p,
                               first_faces, value, gradient, no_faces)  # fmt: skip
     if with_jacobian:
         return _h2_residual_and_jacobian(value, gradient, rotation, object_p_samples)
@@ -120,7 +119,7 @@ def non_penetration(
 
 @numba.njit(cache=True)
 def contact_kinematics(
-    rest_T, world_p_contact, world_T_hand, vertices_m, faces, face_normals, on_surface_m,
+    rest_T, world_p_contact, world_T_hand, vertices_m, faces, feature_normals, on_surface_m,
     flat_values, strides, last_cell, last_node, origin_m, inv_voxel,
 ):  # fmt: skip
     """h3 = [SDF_env(c), SDF_obj((g δ o_r)⁻¹ c)] and its Jacobians (cheap enough for two
@@ -132,7 +131,7 @@ def contact_kinematics(
     contact = world_p_contact.reshape(1, 3)
     env_value = np.empty(1)
     env_gradient = np.empty((1, 3))
-    mesh_signed_distance(vertices_m, faces, face_normals, on_surface_m, contact, env_value,
+    mesh_signed_distance(vertices_m, faces, feature_normals, on_surface_m, contact, env_value,
                          env_gradient)  # fmt: skip
     object_p = _inverse_apply(rest_T, _inverse_apply(world_T_hand, contact))
     obj_value = np.empty(1)
@@ -175,7 +174,7 @@ def stack_contact_step(r2, j2, r3, j3_rest, j3_contact, r4, j4_contact, j4_force
 @numba.njit(cache=True)
 def contact_step(
     rest_T, world_p_contact, world_f_contact, world_T_hand, world_T_gripper, grasp_wrench,
-    object_p_samples, first_faces, vertices_m, faces, face_normals, on_surface_m,
+    object_p_samples, first_faces, vertices_m, faces, feature_normals, on_surface_m,
     flat_values, strides, last_cell, last_node, origin_m, inv_voxel, with_jacobian,
 ):  # fmt: skip
     """h2, h3 and h4 of one contact step, stacked as :func:`stack_contact_step` does.
@@ -184,9 +183,9 @@ def contact_step(
         (residual (N + 8,), Jacobians in o_r, c and f, ok).
     """
     r2, j2 = non_penetration(rest_T, world_T_hand, object_p_samples, first_faces, vertices_m,
-                             faces, face_normals, on_surface_m, with_jacobian)  # fmt: skip
+                             faces, feature_normals, on_surface_m, with_jacobian)  # fmt: skip
     r3, j3_rest, j3_contact, ok = contact_kinematics(
-        rest_T, world_p_contact, world_T_hand, vertices_m, faces, face_normals, on_surface_m,
+        rest_T, world_p_contact, world_T_hand, vertices_m, faces, feature_normals, on_surface_m,
         flat_values, strides, last_cell, last_node, origin_m, inv_voxel,
     )  # fmt: skip
     r4, j4_contact, j4_force = _force_balance(

@@ -118,7 +118,6 @@ class ExactSignedDistance(_TrustedEvaluation):
         _check_mesh(mesh)
         self._vertices_m = _read_only(np.array(mesh.vertices, dtype=np.float64, order="C"))
         self._faces = _read_only(np.array(mesh.faces, dtype=np.int64, order="C"))
-        self._face_normals = _read_only(np.array(mesh.face_normals, dtype=np.float64))
         self._feature_normals = _read_only(feature_normals(mesh))
         self._tree = igl.AABB()
         self._tree.init(self._vertices_m, self._faces)
@@ -165,7 +164,9 @@ class ExactSignedDistance(_TrustedEvaluation):
         scale = sign / np.where(on_surface, 1.0, distance_m)
         gradient = (points_m - closest_m) * scale[:, None]
         if on_surface.any():
-            gradient[on_surface] = self._face_normals[face[on_surface]]
+            gradient[on_surface] = self._feature_normals[
+                face[on_surface], sdf_kernels.FACE_INTERIOR
+            ]
         return value_m, gradient
 
 

@@ -721,7 +721,7 @@ class TacGraph(Estimator):
                         _force_key(t),
                         observation.world_T_gripper,
                         observation.in_hand_T,
-                        self._object_samples[env_value < cfg.penetration_margin_m],
+                        self._near_samples(env_value),
                         self._environment_sdf,
                         self._object_sdf,
                         observation.grasp_wrench,
@@ -837,17 +837,21 @@ class TacGraph(Estimator):
         world_p = np.ascontiguousarray(transform_points(world_T_object, self._object_samples))
         return world_p, *self._environment_broad_phase.evaluate_on_grid(world_p)
 
+    def _near_samples(self, env_value) -> np.ndarray:
+        """h2's object samples at this step: those within the margin of the environment."""
+        return self._object_samples[env_value < self.config.penetration_margin_m]
+
     def _add_penetration(self, factors, observation: Observation, env_value, rest_T) -> None:
         """h2 on the object samples that are near the environment at this step, with the
         particle's ``rest_T`` before it."""
-        near = env_value < self.config.penetration_margin_m
-        if near.any():
+        near = self._near_samples(env_value)
+        if len(near):
             factors.add(
                 non_penetration_factor(
                     REST,
                     observation.world_T_gripper,
                     observation.in_hand_T,
-                    self._object_samples[near],
+                    near,
                     self._environment_sdf,
                     self.config.penetration_sigma_m,
                     rest_T_guess=rest_T,
