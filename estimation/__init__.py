@@ -1,4 +1,4 @@
-"""Estimation on arrays and meshes: SE(3) helpers now; TacGraph, baselines and metrics later.
+"""Estimation on arrays and meshes: TacGraph, the baselines, the tactile models, the metrics.
 
 Imports neither pybullet nor gymnasium, so it runs on logged real-robot data too.
 """

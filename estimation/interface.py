@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from estimation.se3 import check_finite, check_rigid_transform
+from estimation.validate import check_finite, check_rigid_transform
 
 
 @dataclass(frozen=True, eq=False)

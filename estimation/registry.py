@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-import importlib
-
 from estimation.interface import Estimator
+from estimation.lazy import import_object
 
 #: name -> "module:Class". Imported on first use, so an optional baseline's dependencies
 #: are only needed when it is asked for.
 ESTIMATORS: dict[str, str] = {
-    "tacgraph": "estimation.tacgraph:TacGraph",
-    "tacgraph-gn": "estimation.tacgraph:TacGraphGN",
-    "tacgraph-ties": "estimation.tacgraph:TacGraphTies",
-    "icp": "estimation.icp:Icp",
-    "chsel": "estimation.chsel_estimator:Chsel",
-    "scope-v1": "estimation.scope:ScopeV1",
-    "scope-v2": "estimation.scope:ScopeV2",
+    "tacgraph": "estimation.tacgraph.estimator:TacGraph",
+    "tacgraph-gn": "estimation.tacgraph.estimator:TacGraphGN",
+    "tacgraph-ties": "estimation.tacgraph.estimator:TacGraphTies",
+    "icp": "estimation.baselines.icp:Icp",
+    "chsel": "estimation.baselines.chsel:Chsel",
+    "scope-v1": "estimation.baselines.scope:ScopeV1",
+    "scope-v2": "estimation.baselines.scope:ScopeV2",
 }
 
 
@@ -27,5 +26,4 @@ def make_estimator(name: str, **kwargs) -> Estimator:
     """
     if name not in ESTIMATORS:
         raise ValueError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
-    module_name, class_name = ESTIMATORS[name].split(":")
-    return getattr(importlib.import_module(module_name), class_name)(**kwargs)
+    return import_object(ESTIMATORS[name])(**kwargs)

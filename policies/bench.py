@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from estimation.se3 import invert_pose
-from tacgraph_gym.objects import OBJECT_NAMES
-from tacgraph_gym.world import PAPER_POKES, TactileWorld, WorldConfig
+from estimation.geometry.se3 import invert_pose
+from tacgraph_gym.sim.objects import OBJECT_NAMES
+from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
+from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 
 #: The issues' targets, ms.
 TARGETS_MS = {
@@ -92,9 +93,10 @@ def bench_object(name: str, repeats: int) -> dict:
 
 def _observations(name: str, steps: int, seed: int):
     """The scene and ``steps + 1`` oracle observations of one grasp poked again and again
-    (the paper's three pokes in turn), so every K sees the same inputs."""
+    (the paper's three pokes in turn), so every K sees the same inputs.
+    """
     from estimation.interface import Scene
-    from tacgraph_gym.tactile_source import OracleTactileSource
+    from tacgraph_gym.tactile.source import OracleTactileSource
 
     source = OracleTactileSource()
     rng = np.random.default_rng(seed)
@@ -125,7 +127,7 @@ def bench_estimator(
     itself costs (plus, with step control, the LM redos, which are per step).
     """
     from estimation.registry import make_estimator
-    from estimation.tacgraph import TacGraphConfig
+    from estimation.tacgraph.estimator import TacGraphConfig
 
     horizon = max(steps) + 2
     inputs = [_observations(object_name, horizon, seed) for seed in range(episodes)]
@@ -173,11 +175,12 @@ def bench_estimator(
 
 def _episode_inputs(name: str, seed: int):
     """A fresh world, TacGraph with K = 16, the default tactile source (the learned models
-    where present) and a generator."""
+    where present) and a generator.
+    """
     from estimation.interface import Scene
     from estimation.registry import make_estimator
-    from estimation.tacgraph import TacGraphConfig
-    from tacgraph_gym.tactile_source import default_tactile_source, make_tactile_source
+    from estimation.tacgraph.estimator import TacGraphConfig
+    from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
     world = TactileWorld(WorldConfig(object=name))
     scene = Scene(world.object.mesh, world.environment.mesh)
@@ -189,8 +192,9 @@ def _episode_inputs(name: str, seed: int):
 def bench_tactile_models(name: str, repeats: int) -> dict | None:
     """The learned source on one object's frames (a grasp and its paper pokes per repeat):
     the three models on both pads (``predict``), and the whole ``observe`` (with the point
-    cloud's de-projection), medians. None where the models are not present."""
-    from tacgraph_gym.tactile_source import default_tactile_source, make_tactile_source
+    cloud's de-projection), medians. None where the models are not present.
+    """
+    from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
     if default_tactile_source() != "learned":
         return None
@@ -221,7 +225,8 @@ def bench_tactile_models(name: str, repeats: int) -> dict | None:
 
 def bench_policy(name: str, episodes: int) -> dict:
     """The ``info-gain`` policy's time to choose a poke (``next_poke``, the last decision,
-    to insert, included), median over every decision of ``episodes`` episodes."""
+    to insert, included), median over every decision of ``episodes`` episodes.
+    """
     from policies.info_gain import InfoGainPolicy
 
     choose_s, particles, pokes = [], [], []
@@ -273,7 +278,8 @@ class _Stopwatch:
 def bench_episode(name: str, episodes: int) -> dict:
     """One whole ``scripted`` episode, TacGraph with K = 16, by part (grasp; pokes;
     estimation, with the tactile source; insertion), median over ``episodes`` grasps (the
-    world's construction left out)."""
+    world's construction left out).
+    """
     runs = []
     for seed in range(episodes):
         world, scene, estimator, source, rng = _episode_inputs(name, seed)

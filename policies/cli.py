@@ -12,7 +12,7 @@ from pathlib import Path
 
 
 def _render(args: argparse.Namespace) -> int:
-    from tacgraph_gym.render import render_episode
+    from tacgraph_gym.sim.render import render_episode
 
     paths = render_episode(args.object, seed=args.seed, out_dir=args.out)
     print(f"wrote {len(paths)} images to {args.out}")
@@ -38,7 +38,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from policies.evaluate import EvaluationConfig, run_evaluation
+    from policies.evaluation.runner import EvaluationConfig, run_evaluation
 
     config = EvaluationConfig(
         objects=tuple(_split(args.objects)),
@@ -87,7 +87,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _make_tactile_data(args: argparse.Namespace) -> int:
-    from tacgraph_gym.tactile_data import TactileDataConfig, make_tactile_data
+    from tacgraph_gym.tactile.data import TactileDataConfig, make_tactile_data
 
     config = TactileDataConfig(
         objects=tuple(_split(args.objects)),
@@ -104,7 +104,7 @@ def _make_tactile_data(args: argparse.Namespace) -> int:
 
 
 def _train_tactile(args: argparse.Namespace) -> int:
-    from estimation.tactile_training import TactileTrainConfig, train_tactile
+    from estimation.tactile.training import TactileTrainConfig, train_tactile
 
     config = TactileTrainConfig(
         depth_epochs=args.depth_epochs,
@@ -125,7 +125,7 @@ def _train_tactile(args: argparse.Namespace) -> int:
 
 
 def _eval_tactile(args: argparse.Namespace) -> int:
-    from policies.tactile_eval import TactileEvalConfig, evaluate_tactile
+    from policies.evaluation.tactile import TactileEvalConfig, evaluate_tactile
 
     config = TactileEvalConfig(
         objects=tuple(_split(args.objects)),

@@ -10,7 +10,7 @@ disagree on most, and inserts once they agree on every candidate (or after ``max
 **Prediction** (a poke is defined in gripper terms: :meth:`Poke.start_pose`). At the start
 the object is in free space, so at rest in hand: ``world_T_object = start_pose @ o_r^k``.
 It then translates along the poke direction d until it touches
-(:func:`tacgraph_gym.pokes.free_travel`, the vertex-ray computation :meth:`TactileWorld.poke`
+(:func:`tacgraph_gym.sim.pokes.free_travel`, the vertex-ray computation :meth:`TactileWorld.poke`
 uses, with points along the environment's sharp edges cast too), which gives per particle
 
 - the travel s_k (m) to first touch,
@@ -50,51 +50,21 @@ on one core (``tacgraph bench``), against 40–60 ms for the poke itself.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from estimation.interface import Estimate, Scene
-from tacgraph_gym.env import CANONICAL_POKES
-from tacgraph_gym.pokes import POKE_START_DISTANCE_M, Poke, free_travel
+from tacgraph_gym.sim.poke_catalogue import CANDIDATE_POKES
+from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, Poke, free_travel
 
 __all__ = [
-    "CANDIDATE_POKES",
     "InfoGainConfig",
     "InfoGainPolicy",
     "PokePrediction",
     "disagreement_m",
 ]
-
-
-def _grid_pokes() -> tuple[Poke, ...]:
-    """Tilts of 15 and 30 deg onto the plate 15 mm in front of the step's wall, leaning away
-    from it (azimuth 180 deg), and onto the step's top 15 mm behind the wall, toward +x, +y,
-    -x and -y (world frame, built-in environment).
-
-    Not on the plate, leaning toward the wall or along it (azimuth 0 and ±90 deg): there an
-    object can touch the plate and the wall at once, which breaks the estimator's one-contact
-    model. The ones along the wall were candidates until measured: without them info-gain
-    inserted 78 of 80 on the four insertion objects (20 episodes each, learned inputs)
-    against 73, the quarter cylinder 19 against 16, at 2.8 pokes either way, and 36 of 40 on
-    two other meshes either way. Its failures with them had the estimate get worse on such
-    a poke (0.3 to 1.3 mm).
-    """
-    plate = ((-0.015, 0.0), (math.pi,))
-    step = ((0.015, 0.0), (0.0, math.pi / 2, math.pi, -math.pi / 2))
-    return tuple(
-        Poke(tilt_rad=math.radians(tilt_deg), azimuth_rad=azimuth, target_xy_m=target)
-        for target, azimuths in (plate, step)
-        for tilt_deg in (15.0, 30.0)
-        for azimuth in azimuths
-    )
-
-
-#: The default candidates (world frame, the built-in environment's poke region): the
-#: discrete env's seven canonical pokes (the paper's three first), then a grid of 10.
-CANDIDATE_POKES: tuple[Poke, ...] = tuple(named.poke for named in CANONICAL_POKES) + _grid_pokes()
 
 
 @dataclass(frozen=True)
@@ -305,7 +275,8 @@ class InfoGainPolicy:
 
     def scored_particles(self, estimate: Estimate) -> tuple[np.ndarray, np.ndarray]:
         """(K, 4, 4) rest poses and (K,) renormalised weights of the particles above
-        ``min_weight`` (the estimate's rest pose, weight 1, if there are none)."""
+        ``min_weight`` (the estimate's rest pose, weight 1, if there are none).
+        """
         particles = [p for p in estimate.particles if p.weight > self.config.min_weight]
         if not particles:
             return estimate.gripper_T_object_rest[None], np.ones(1)
@@ -316,7 +287,8 @@ class InfoGainPolicy:
 
 def _surface_points(environment_mesh, targets_xy) -> np.ndarray:
     """(N, 3) the environment's top surface under each (x, y), world frame: the target
-    point :meth:`TactileWorld.poke` aims the approach axis at."""
+    point :meth:`TactileWorld.poke` aims the approach axis at.
+    """
     xy = np.asarray(targets_xy, float).reshape(-1, 2)
     top = environment_mesh.bounds[1, 2] + 0.05
     origins = np.column_stack([xy, np.full(len(xy), top)])
@@ -332,7 +304,8 @@ def _surface_points(environment_mesh, targets_xy) -> np.ndarray:
 
 def _edge_points(mesh, spacing_m: float, min_angle_rad: float = np.deg2rad(30.0)) -> np.ndarray:
     """(M, 3) points every ``spacing_m`` along the mesh's sharp convex edges, their ends
-    left out (they are vertices), world frame."""
+    left out (they are vertices), world frame.
+    """
     sharp = mesh.face_adjacency_convex & (mesh.face_adjacency_angles > min_angle_rad)
     ends = np.asarray(mesh.vertices)[mesh.face_adjacency_edges[sharp]]  # (E, 2, 3)
     points = []

@@ -1,6 +1,6 @@
 """A trained Stable-Baselines3 policy as an evaluation policy: ``--policies ppo:PATH``.
 
-The model sees what the env's agent saw (``tacgraph_gym.env.estimate_observation`` of the
+The model sees what the env's agent saw (``tacgraph_gym.envs.peg_insertion.estimate_observation`` of the
 latest estimate and tactile observation) and its action is decoded as the env decodes it.
 """
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from estimation.interface import Estimate, Observation, Scene
-from tacgraph_gym.pokes import POKE_ACTION_DIM, Poke
+from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
 
 
 class LearnedPolicy:
@@ -30,7 +30,7 @@ class LearnedPolicy:
 
     def __init__(self, algo: str, path, max_pokes: int = 3, force_threshold_n: float = 3.0):
         from policies.train import ALGORITHMS, _import_sb3
-        from tacgraph_gym.env import float_observation_space
+        from tacgraph_gym.envs.peg_insertion import float_observation_space
 
         if algo not in ALGORITHMS or algo == "dqn":
             raise ValueError(
@@ -60,7 +60,7 @@ class LearnedPolicy:
         self._observation = observation
 
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
-        from tacgraph_gym.env import estimate_observation
+        from tacgraph_gym.envs.peg_insertion import estimate_observation
 
         if self._observation is None:
             raise RuntimeError(

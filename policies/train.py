@@ -85,7 +85,7 @@ def _import_sb3():
 
 
 def _env_kwargs(config: TrainConfig) -> dict:
-    from estimation.tacgraph import TacGraphConfig
+    from estimation.tacgraph.estimator import TacGraphConfig
 
     kwargs = {
         "object": config.objects,

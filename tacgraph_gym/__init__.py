@@ -1,8 +1,9 @@
 """TacGraph-Gym: tactile peg insertion in PyBullet with the estimator in the loop.
 
-The simulated world lives in :mod:`tacgraph_gym.world`::
+The simulated world lives in :mod:`tacgraph_gym.sim.world`::
 
-    from tacgraph_gym.world import TactileWorld, WorldConfig, PAPER_POKES
+    from tacgraph_gym.sim.world import TactileWorld, WorldConfig
+    from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
 
 Importing the package registers the Gymnasium envs listed in :data:`ENV_IDS` (the one side
 effect at import that Gymnasium expects); they are loaded, with pybullet, only when made::
@@ -15,11 +16,11 @@ effect at import that Gymnasium expects); they are loaded, with pybullet, only w
 
 from gymnasium.envs.registration import register
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 _ENTRY_POINTS = (
-    ("TacGraph/PegInsertion-v0", "tacgraph_gym.env:PegInsertionEnv"),
-    ("TacGraph/PegInsertionDiscrete-v0", "tacgraph_gym.env:PegInsertionDiscreteEnv"),
+    ("TacGraph/PegInsertion-v0", "tacgraph_gym.envs.peg_insertion:PegInsertionEnv"),
+    ("TacGraph/PegInsertionDiscrete-v0", "tacgraph_gym.envs.peg_insertion:PegInsertionDiscreteEnv"),
 )
 
 for _env_id, _entry_point in _ENTRY_POINTS:

@@ -1,0 +1,1 @@
+"""The paper's baselines: ICP, CHSEL, and SCOPE with its contact particle filter."""

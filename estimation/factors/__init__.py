@@ -1,0 +1,1 @@
+"""TacGraph's factors (paper section IV-C): residuals, their compiled twins, the GTSAM glue."""

@@ -1,0 +1,1 @@
+"""The TacGraph estimator: its config, the per-particle factor graph and the particle schedule."""

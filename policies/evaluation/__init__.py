@@ -1,0 +1,1 @@
+"""The paper's evaluation protocol: episodes, results, and their reports."""

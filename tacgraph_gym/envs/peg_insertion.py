@@ -1,0 +1,715 @@
+"""The Gymnasium environment: tactile peg insertion with the estimator in the loop.
+
+::
+
+    import gymnasium as gym
+    import tacgraph_gym  # registers every id in tacgraph_gym.ENV_IDS
+
+    env = gym.make("TacGraph/PegInsertion-v0", object="wrench", max_pokes=3)
+    observation, info = env.reset(seed=0)
+    observation, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    env.close()
+
+In worker processes (SB3's ``SubprocVecEnv``, ``make_vec_env(..., vec_env_cls=SubprocVecEnv)``)
+name the id as ``"tacgraph_gym:TacGraph/PegInsertion-v0"``: Gymnasium then imports the package,
+which registers the ids, in each worker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from estimation.geometry.metrics import (
+    add_m,
+    contact_error_m,
+    force_error_n,
+    surface_points,
+    symmetry_group,
+)
+from estimation.geometry.se3 import invert_pose, rotation_angle_rad, transform_points
+from estimation.interface import Estimate, Observation, Particle, Scene
+from estimation.registry import ESTIMATORS, make_estimator
+from tacgraph_gym.sim.camera import CameraConfig
+from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
+from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
+from tacgraph_gym.sim.world import Frame, InsertionResult, TactileWorld, WorldConfig
+from tacgraph_gym.tactile.source import (
+    TACTILE_SOURCES,
+    default_tactile_source,
+    make_tactile_source,
+)
+
+__all__ = [
+    "PegInsertionConfig",
+    "PegInsertionDiscreteEnv",
+    "PegInsertionEnv",
+    "estimate_observation",
+]
+
+#: Surface points of the ADD metric in ``info`` (the paper uses 1000).
+ADD_POINTS = 1000
+#: Observation bounds (SI units); values beyond them are clipped (see the env docstring).
+TRANSLATION_BOUND_M = 0.3
+LOG_VARIANCE_BOUNDS = (-30.0, 5.0)
+FORCE_BOUND_N = 50.0
+TORQUE_BOUND_NM = 5.0
+
+
+@dataclass(frozen=True)
+class PegInsertionConfig:
+    """Everything that defines a PegInsertion env; ``gymnasium.make`` takes its fields as
+    keyword arguments (and records them in ``env.spec.kwargs``).
+
+    Attributes:
+        object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``) or a path to a
+            watertight mesh in metres.
+        estimator: A name from :data:`estimation.registry.ESTIMATORS`.
+        estimator_kwargs: Passed to the estimator, e.g. ``{"config": TacGraphConfig(particles=4)}``
+            (copied).
+        tactile: A name from :data:`tacgraph_gym.tactile.source.TACTILE_SOURCES`; default
+            ``learned`` where the trained models are present (they ship), else ``oracle``.
+        tactile_kwargs: Passed to the tactile source, e.g. ``{"config": OracleNoiseConfig()}``
+            (copied).
+        vision: Add the external camera's cloud at t = 0 (the paper's vision+tactile regime).
+        max_pokes: Pokes per episode; the poke that reaches it also inserts (0: the first
+            step inserts).
+        poke_force_threshold_n: Every poke stops at this grasp force.
+        tactile_images: Add both pads' RGB images to the observation.
+        tactile_image_stride: The images keep every n-th pixel row and column (2: a 120 x 160
+            pad gives 60 x 80).
+        information_weight: Reward per nat of pose-entropy drop (see the env's Rewards).
+        max_information_nats: The entropy drop of one poke is clipped to +- this.
+        poke_cost: Reward subtracted for each poke.
+        success_bonus: Reward for a successful insertion.
+        render_size_px: (H, W) of ``render()``.
+        render_camera: Viewpoint of ``render()`` (distance, yaw, pitch); it looks at the true
+            object's centre.
+        world: The world's other settings; its ``object`` and ``vision`` are replaced by the
+            fields above.
+
+    Raises:
+        ValueError: For an unknown estimator or tactile source (the message lists the known
+            ones) or a value out of range.
+    """
+
+    object: str | os.PathLike = "cylinder"
+    estimator: str = "tacgraph"
+    estimator_kwargs: dict[str, Any] = field(default_factory=dict)
+    tactile: str = field(default_factory=default_tactile_source)
+    tactile_kwargs: dict[str, Any] = field(default_factory=dict)
+    vision: bool = False
+    max_pokes: int = 3
+    poke_force_threshold_n: float = 3.0
+    tactile_images: bool = False
+    tactile_image_stride: int = 2
+    information_weight: float = 1.0
+    max_information_nats: float = 10.0
+    poke_cost: float = 1.0
+    success_bonus: float = 10.0
+    render_size_px: tuple[int, int] = (480, 640)
+    render_camera: CameraConfig = field(
+        default_factory=lambda: CameraConfig(distance_m=0.2, yaw_deg=45.0, pitch_deg=-20.0)
+    )
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+    def __post_init__(self):
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(
+                f"unknown estimator {self.estimator!r}; choose one of {', '.join(ESTIMATORS)}"
+            )
+        if self.tactile not in TACTILE_SOURCES:
+            raise ValueError(
+                f"unknown tactile source {self.tactile!r}; "
+                f"choose one of {', '.join(TACTILE_SOURCES)}"
+            )
+        for name in ("estimator_kwargs", "tactile_kwargs"):
+            value = getattr(self, name)
+            if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
+                raise ValueError(f"{name} must be a dict with str keys, got {value!r}")
+            object.__setattr__(self, name, dict(value))  # a copy the caller cannot change
+        for name, minimum in (("max_pokes", 0), ("tactile_image_stride", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+            if value < minimum:
+                raise ValueError(f"{name} must be at least {minimum}, got {value}")
+        for name in ("information_weight", "poke_cost", "success_bonus"):
+            _check_number(name, getattr(self, name))
+        for name in ("poke_force_threshold_n", "max_information_nats"):
+            if _check_number(name, getattr(self, name)) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        size = self.render_size_px
+        if len(size) != 2 or not all(isinstance(n, int | np.integer) and n > 0 for n in size):
+            raise ValueError(f"render_size_px must be two positive integers, got {size!r}")
+        if not isinstance(self.render_camera, CameraConfig):
+            raise ValueError("render_camera must be a CameraConfig")
+        if not isinstance(self.world, WorldConfig):
+            raise ValueError("world must be a WorldConfig")
+
+    def world_config(self) -> WorldConfig:
+        """The world of this env."""
+        return dataclasses.replace(self.world, object=self.object, vision=bool(self.vision))
+
+
+def _check_number(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return float(value)
+
+
+@dataclass
+class _Episode:
+    """Mutable per-episode state."""
+
+    frame: Frame
+    observation: Observation
+    estimate: Estimate
+    log_det: float | None
+    pokes_used: int = 0
+    done: bool = False
+    final_render: np.ndarray | None = None
+
+
+class PegInsertionEnv(gym.Env):
+    """Tactile peg insertion: poke the held object to cut pose uncertainty, then insert.
+
+    ## Description
+
+    A parallel-jaw gripper with two gel pads holds an object in an elastic grasp
+    (:class:`~tacgraph_gym.sim.world.TactileWorld`). Each step either pokes the object against a
+    known plate-and-step environment or commits to an open-loop insertion into a fixture
+    with 3 mm clearance, placed from the estimator's rest-pose estimate. The estimator
+    (TacGraph by default) is updated after every poke with the tactile source's
+    measurements; its estimate, expressed in the gripper frame, is what the agent observes.
+    The paper's protocol is three fixed pokes, then insert; an active-touch policy chooses
+    where and how to poke, and when to stop.
+
+    ## Action Space
+
+    ``Box(-1, 1, (5,), float32)``: ``[tilt, azimuth, target_x, target_y, commit]``. The first
+    four are :meth:`tacgraph_gym.sim.pokes.Poke.from_action`'s: tilt from vertical over
+    [0, 35] deg, azimuth over [-180, 180] deg, the aim point over the environment's poke
+    region (x in [-30, 30] mm, y in [-40, 40] mm for the built-in one). ``commit > 0`` inserts
+    now, without poking. Actions must be finite and within [-1, 1] (``ValueError``
+    otherwise). ``PegInsertionDiscrete-v0`` has ``Discrete(8)`` instead
+    (:class:`PegInsertionDiscreteEnv`).
+
+    ## Observation Space
+
+    A flat ``Dict`` of ``float32`` ``Box`` es (SB3 takes no nested dicts), all in the gripper
+    frame, after the latest step (t = 0 after ``reset``):
+
+    | key | shape | unit | bounds | meaning |
+    |---|---|---|---|---|
+    | ``rest_translation_m`` | (3,) | m | ±0.3 | translation of the rest-pose estimate o_r* |
+    | ``rest_rotation_6d`` | (6,) | – | ±1 | rotation of o_r*, 6-D (1) |
+    | ``rest_log_variance`` | (6,) | ln rad², ln m² | [−30, 5] | rest covariance, log-diagonal (2) |
+    | ``particle_spread_m`` | (1,) | m | [0, 0.3] | √Σ w_k ‖t_k − t*‖² (3) |
+    | ``particle_spread_rad`` | (1,) | rad | [0, π] | √Σ w_k θ(R*ᵀ R_k)² (3) |
+    | ``weight_entropy`` | (1,) | – | [0, 1] | −Σ w_k ln w_k / ln K (4) |
+    | ``contact_point_m`` | (3,) | m | ±0.3 | estimated contact point c_t (5) |
+    | ``contact_force_n`` | (3,) | N | ±50 | estimated contact force f_t on the object (5) |
+    | ``grasp_wrench`` | (6,) | N, N·m | ±50, ±5 | measured grasp wrench w_t (6) |
+    | ``in_contact`` | (1,) | – | {0, 1} | contact detected by the tactile source, b_t |
+    | ``pokes_used`` | (1,) | – | [0, max(max_pokes, 1)] | pokes made so far |
+    | ``tactile_left`` | (60, 80, 3) uint8 | – | [0, 255] | left pad's RGB image (7) |
+    | ``tactile_right`` | (60, 80, 3) uint8 | – | [0, 255] | right pad's RGB image (7) |
+
+    (1) The rotation's first two columns (the object's x axis, then its y axis, in the
+    gripper frame): continuous, unlike a rotation vector, which jumps at π.
+    (2) ln of the diagonal of the estimator's rest covariance, rotation (rad²) then
+    translation (m²); 5 ("unknown") when the estimator gives none.
+    (3) The particles' weighted RMS distance and angle from the estimate (t*, R*), over
+    their normalised weights w_k; the angle is not reduced by the object's symmetries.
+    (4) Over K particles: 0 when one holds all the weight, 1 when uniform; 0 for K ≤ 1.
+    (5) At the latest step; 0 when the estimate has no contact there.
+    (6) Force, then torque about the gripper origin, as the tactile source measured it.
+    (7) Only with ``tactile_images=True``: every ``tactile_image_stride``-th pixel of the
+    pad's image at the latest step (60 x 80 at the default stride 2); (H, W, 3), so SB3's
+    ``MultiInputPolicy`` gives each a CNN.
+
+    Values beyond the bounds are clipped to them, and NaN (a diverged estimator) becomes 0,
+    so every observation lies in the space.
+
+    ## Rewards
+
+    With u_t = ln det Σ_t, Σ_t the estimator's rest-pose covariance after step t::
+
+        r_t = information_weight * clip((u_{t-1} - u_t) / 2, ±max_information_nats)   (a poke)
+              - poke_cost                                                          (a poke)
+              + success_bonus                                   (a successful insertion)
+
+    (u_{t-1} - u_t) / 2 is the drop in the differential entropy of the Gaussian rest-pose
+    posterior, in nats: the information the poke gave about the pose. It is chosen over the
+    particle spread because it needs no exchange rate between metres and radians (a change
+    of units shifts ln det by a constant, which the difference cancels), it exists for any
+    number of particles (K = 1 too) and any estimator that reports a covariance, and it is
+    TacGraph's own uncertainty (iSAM2's marginal). It describes the winning particle's mode
+    only; the competition between particles shows in ``particle_spread_*`` and
+    ``weight_entropy``, and a wrong winner is what the success bonus penalises. The term is
+    0 when either covariance is missing. A step's terms are in ``info["reward_terms"]``
+    (``information``, ``poke_cost``, ``success_bonus``); they sum to the reward.
+
+    ## Starting State
+
+    A new random grasp (position along the object, rotation about the closing axis, squeeze)
+    from a seed drawn from ``self.np_random``, no contact, the estimator reset with the
+    t = 0 observation. The estimator's and the tactile noise's generators are drawn from
+    ``self.np_random`` too: the same seed and actions give the same episode, bit for bit.
+
+    ## Episode End
+
+    Terminated after the insertion: on a commit, or after the ``max_pokes``-th poke (which
+    inserts at once; with ``max_pokes=0`` every action inserts, without poking). Never
+    truncated: an episode has at most ``max(max_pokes, 1)`` steps.
+    ``step`` before ``reset`` or after the end raises ``RuntimeError`` (the env enforces the
+    order itself, so it is registered without Gymnasium's ``OrderEnforcing``).
+
+    ## Info
+
+    After ``reset`` and every step: ``truth`` (``gripper_T_object_rest``, ``world_T_object``,
+    ``contact_point_world``, ``contact_force_world`` (None without contact), ``in_contact``),
+    the estimator's errors ``add_mm`` (ADD of the object pose o_t over 1000 surface points,
+    up to the object's symmetries), ``contact_error_mm`` and ``force_error_n`` (None unless
+    both the truth and the estimate have a contact), ``estimate_trusted``, ``pokes_used``;
+    after a step also ``poke`` (the poke made, as a dict, or None) and ``reward_terms``;
+    at the end ``insertion`` (``success``, ``max_force_n``, ``depth_m``) and
+    ``is_success`` (SB3's success-rate key).
+
+    ## Arguments
+
+    ``gymnasium.make("TacGraph/PegInsertion-v0", render_mode=None, **fields)`` with any field
+    of :class:`PegInsertionConfig` (``object``, ``estimator``, ``estimator_kwargs``,
+    ``tactile``, ``tactile_kwargs``, ``vision``, ``max_pokes``, ``tactile_images``, the
+    reward weights, ...), or ``config=PegInsertionConfig(...)`` (fields given beside it
+    replace its own). ``render_mode="rgb_array"``: ``render()`` returns an (H, W, 3) uint8
+    image of the scene at the latest step, the estimated object (yellow-olive) and contact
+    (purple) drawn beside the true ones (green, red) as in the paper's figures; after the
+    end, the image of the last step before the insertion.
+
+    TacGraph at its default K = 16 particles takes 4-14 ms per update on one core (60-90 ms
+    at the first contact, which still updates the 48 drawn at t = 0) and 0.1-0.7 s to reset;
+    ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` is about 3x faster.
+
+    ## Version History
+
+    * v0: Initial version.
+
+    Raises:
+        ValueError: For a bad config field or render mode.
+        TypeError: For an unknown keyword.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        config: PegInsertionConfig | None = None,
+        **fields,
+    ):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        if config is not None and not isinstance(config, PegInsertionConfig):
+            raise ValueError(f"config must be a PegInsertionConfig, got {type(config).__name__}")
+        self.config = dataclasses.replace(config or PegInsertionConfig(), **fields)
+        self.render_mode = render_mode
+        self._closed = False
+        self._episode: _Episode | None = None
+        self._world = TactileWorld(self.config.world_config())
+        try:
+            cfg = self.config
+            self._estimator = make_estimator(cfg.estimator, **cfg.estimator_kwargs)
+            self._source = make_tactile_source(cfg.tactile, **cfg.tactile_kwargs)
+            mesh = self._world.object.mesh
+            self._scene = Scene(mesh, self._world.environment.mesh)
+            self._add_points = surface_points(mesh, ADD_POINTS)
+            self._symmetries = symmetry_group(mesh)
+        except BaseException:
+            self._world.close()
+            raise
+        self.action_space = self._make_action_space()
+        self.observation_space = self._make_observation_space()
+
+    # ------------------------------------------------------------------------- Gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Grasps the object anew and resets the estimator; returns (observation, info)."""
+        super().reset(seed=seed)
+        self._check_open()
+        world_seed = int(self.np_random.integers(2**32))
+        self._tactile_rng = np.random.default_rng(self.np_random.integers(2**63))
+        estimator_rng = np.random.default_rng(self.np_random.integers(2**63))
+        self._episode = None
+        frame = self._world.reset(seed=world_seed)
+        observation = self._source.observe(frame, self._tactile_rng)
+        estimate = self._estimator.reset(self._scene, observation, estimator_rng)
+        self._episode = _Episode(frame, observation, estimate, _log_det(estimate))
+        return self._observation(), self._info()
+
+    def step(self, action):
+        """Pokes (or inserts, on a commit or the last allowed poke); see the class docstring."""
+        episode = self._check_episode("step")
+        poke = self._poke_from_action(action)
+        cfg = self.config
+        if episode.pokes_used >= cfg.max_pokes:
+            poke = None  # only with max_pokes = 0: no poke is allowed, so every step inserts
+        terms = {"information": 0.0, "poke_cost": 0.0, "success_bonus": 0.0}
+        if poke is not None:
+            frame = self._world.poke(poke)
+            observation = self._source.observe(frame, self._tactile_rng)
+            estimate = self._estimator.update(observation)
+            log_det = _log_det(estimate)
+            if log_det is not None and episode.log_det is not None:
+                nats = 0.5 * (episode.log_det - log_det)
+                nats = float(np.clip(nats, -cfg.max_information_nats, cfg.max_information_nats))
+                terms["information"] = cfg.information_weight * nats
+            terms["poke_cost"] = -cfg.poke_cost
+            episode.frame, episode.observation, episode.estimate = frame, observation, estimate
+            episode.log_det = log_det if log_det is not None else episode.log_det
+            episode.pokes_used += 1
+        insertion = None
+        if poke is None or episode.pokes_used >= cfg.max_pokes:
+            if self.render_mode == "rgb_array":
+                episode.final_render = self._render_latest()  # the world cannot after insert()
+            insertion = self._world.insert(episode.estimate.gripper_T_object_rest)
+            episode.done = True
+            if insertion.success:
+                terms["success_bonus"] = cfg.success_bonus
+        reward = terms["information"] + terms["poke_cost"] + terms["success_bonus"]
+        info = self._info()
+        info["poke"] = None if poke is None else dataclasses.asdict(poke)
+        info["reward_terms"] = terms
+        if insertion is not None:
+            info["insertion"] = _insertion_info(insertion)
+            info["is_success"] = insertion.success
+        return self._observation(), float(reward), episode.done, False, info
+
+    def render(self) -> np.ndarray | None:
+        """The scene at the latest step with the estimate beside the truth (rgb_array mode)."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "render() was called without a render mode; "
+                'make the env with render_mode="rgb_array"'
+            )
+            return None
+        episode = self._check_episode("render", allow_done=True)
+        if episode.final_render is not None:
+            return episode.final_render.copy()
+        return self._render_latest()
+
+    def close(self) -> None:
+        """Releases the simulator. Safe to call twice."""
+        if not self._closed:
+            self._world.close()
+            self._episode = None
+            self._closed = True
+
+    # ------------------------------------------------------------------------- actions
+    def _make_action_space(self) -> spaces.Space:
+        return spaces.Box(-1.0, 1.0, (POKE_ACTION_DIM + 1,), np.float32)
+
+    def _poke_from_action(self, action) -> Poke | None:
+        """The poke an action asks for, or None for a commit.
+
+        Raises:
+            ValueError: For an action of the wrong shape, not finite, or outside [-1, 1].
+        """
+        try:
+            a = np.asarray(action, dtype=float)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"action must be an array of {POKE_ACTION_DIM + 1} numbers") from error
+        if a.shape != (POKE_ACTION_DIM + 1,):
+            raise ValueError(f"action must have shape ({POKE_ACTION_DIM + 1},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        if np.any(np.abs(a) > 1.0 + 1e-6):
+            raise ValueError(f"action must lie in [-1, 1]^{POKE_ACTION_DIM + 1}, got {a}")
+        if a[POKE_ACTION_DIM] > 0:
+            return None
+        return Poke.from_action(
+            a[:POKE_ACTION_DIM],
+            region_m=self._world.environment.poke_region_m,
+            force_threshold_n=self.config.poke_force_threshold_n,
+        )
+
+    # ------------------------------------------------------------------------- observation
+    def _make_observation_space(self) -> spaces.Dict:
+        items = dict(float_observation_space(self.config.max_pokes).spaces)
+        if self.config.tactile_images:
+            height, width = self._world.config.pad.resolution_px
+            stride = self.config.tactile_image_stride
+            shape = (len(range(0, height, stride)), len(range(0, width, stride)), 3)
+            for side in ("left", "right"):
+                items[f"tactile_{side}"] = spaces.Box(0, 255, shape, np.uint8)
+        return spaces.Dict(items)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        episode = self._episode
+        observation = estimate_observation(
+            episode.estimate,
+            episode.observation,
+            episode.pokes_used,
+            self.observation_space,
+        )
+        if self.config.tactile_images:
+            stride = self.config.tactile_image_stride
+            for side in ("left", "right"):
+                rgb = getattr(episode.frame, side).rgb[::stride, ::stride]
+                observation[f"tactile_{side}"] = np.array(rgb, dtype=np.uint8)  # a copy
+        return observation
+
+    # ------------------------------------------------------------------------- info
+    def _info(self) -> dict[str, Any]:
+        episode = self._episode
+        truth, estimate = episode.frame.truth, episode.estimate
+        contact_m = contact_error_m(estimate.contact_point_world, truth.contact_point_world)
+        force_n = force_error_n(estimate.contact_force_world, truth.contact_force_world)
+        add = add_m(
+            self._add_points, estimate.world_T_object, truth.world_T_object, self._symmetries
+        )
+        return {
+            "truth": {
+                "gripper_T_object_rest": truth.gripper_T_object_rest.copy(),
+                "world_T_object": truth.world_T_object.copy(),
+                "contact_point_world": _copy_or_none(truth.contact_point_world),
+                "contact_force_world": _copy_or_none(truth.contact_force_world),
+                "in_contact": episode.frame.in_contact,
+            },
+            "add_mm": 1e3 * add,
+            "contact_error_mm": None if contact_m is None else 1e3 * contact_m,
+            "force_error_n": force_n,
+            "estimate_trusted": bool(estimate.trusted),
+            "pokes_used": episode.pokes_used,
+        }
+
+    # ------------------------------------------------------------------------- helpers
+    def _render_latest(self) -> np.ndarray:
+        episode = self._episode
+        frame, estimate = episode.frame, episode.estimate
+        center = transform_points(frame.truth.world_T_object, self._world.object.mesh.centroid)
+        height, width = self.config.render_size_px
+        return self._world.render_scene(
+            frame,
+            width_px=int(width),
+            height_px=int(height),
+            camera=self.config.render_camera,
+            target_world_m=center,
+            estimate_world_T_object=estimate.world_T_object,
+            estimate_contact_world=estimate.contact_point_world,
+        )
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("this env is closed; make a new one")
+
+    def _check_episode(self, call: str, allow_done: bool = False) -> _Episode:
+        self._check_open()
+        if self._episode is None:
+            raise RuntimeError(f"{call}() before reset(): call reset() first")
+        if self._episode.done and not allow_done:
+            raise RuntimeError(
+                f"{call}() after the episode ended (the insertion was made): call reset() first"
+            )
+        return self._episode
+
+
+class PegInsertionDiscreteEnv(PegInsertionEnv):
+    """``PegInsertion-v0`` with a small discrete action set: canonical pokes, or insert.
+
+    ## Action Space
+
+    ``Discrete(8)``: an index into :data:`CANONICAL_POKES` (world frame, the built-in
+    environment; stopped at ``poke_force_threshold_n``), or 7 to insert now:
+
+    | action | poke | tilt (deg) | azimuth (deg) | target x, y (mm) |
+    |---|---|---|---|---|
+    | 0 | ``paper_plate_front_of_wall`` | 20 | 180 | −15, 0 |
+    | 1 | ``paper_step_top_edge`` | 25 | 0 | 25, −12 |
+    | 2 | ``paper_step_top_side`` | 20 | 90 | 20, 10 |
+    | 3 | ``plate_vertical`` | 0 | 0 | −20, 0 |
+    | 4 | ``step_top_vertical`` | 0 | 0 | 20, 0 |
+    | 5 | ``step_top_minus_y`` | 20 | −90 | 20, −10 |
+    | 6 | ``plate_diagonal`` | 25 | −135 | −20, −20 |
+    | 7 | insert | | | |
+
+    Actions 0, 1, 2 in turn are the paper's protocol. Anything else (a non-integer, NaN, out
+    of range) raises ``ValueError``. Everything else is as in :class:`PegInsertionEnv`.
+
+    ## Version History
+
+    * v0: Initial version.
+    """
+
+    def _make_action_space(self) -> spaces.Space:
+        return spaces.Discrete(len(CANONICAL_POKES) + 1)
+
+    def _poke_from_action(self, action) -> Poke | None:
+        value = np.asarray(action)
+        if value.size != 1 or value.dtype.kind not in "iuf":
+            raise ValueError(f"action must be one integer, got {action!r}")
+        number = value.reshape(()).item()
+        if not math.isfinite(number) or number != int(number):
+            raise ValueError(f"action must be an integer, got {action!r}")
+        index = int(number)
+        if not 0 <= index <= len(CANONICAL_POKES):
+            raise ValueError(f"action must be in [0, {len(CANONICAL_POKES)}], got {index}")
+        if index == len(CANONICAL_POKES):
+            return None
+        poke = CANONICAL_POKES[index].poke
+        return dataclasses.replace(poke, force_threshold_n=self.config.poke_force_threshold_n)
+
+
+# ----------------------------------------------------------------------------- pure helpers
+def float_observation_space(max_pokes: int) -> spaces.Dict:
+    """The observation space without the pad images (what a policy on the estimate sees)."""
+    return spaces.Dict(
+        {
+            key: spaces.Box(np.float32(low), np.float32(high), shape, np.float32)
+            for key, (shape, low, high) in _observation_bounds(max_pokes).items()
+        }
+    )
+
+
+def _observation_bounds(max_pokes: int) -> dict[str, tuple[tuple[int, ...], Any, Any]]:
+    """Key -> (shape, low, high) of the float observations (see the env docstring)."""
+    wrench = np.repeat([FORCE_BOUND_N, TORQUE_BOUND_NM], 3)
+    return {
+        "rest_translation_m": ((3,), -TRANSLATION_BOUND_M, TRANSLATION_BOUND_M),
+        "rest_rotation_6d": ((6,), -1.0, 1.0),
+        "rest_log_variance": ((6,), *LOG_VARIANCE_BOUNDS),
+        "particle_spread_m": ((1,), 0.0, TRANSLATION_BOUND_M),
+        "particle_spread_rad": ((1,), 0.0, math.pi),
+        "weight_entropy": ((1,), 0.0, 1.0),
+        "contact_point_m": ((3,), -TRANSLATION_BOUND_M, TRANSLATION_BOUND_M),
+        "contact_force_n": ((3,), -FORCE_BOUND_N, FORCE_BOUND_N),
+        "grasp_wrench": ((6,), -wrench, wrench),
+        "in_contact": ((1,), 0.0, 1.0),
+        "pokes_used": ((1,), 0.0, float(max(max_pokes, 1))),  # a Box needs high > low
+    }
+
+
+def estimate_observation(
+    estimate: Estimate,
+    observation: Observation,
+    pokes_used: int,
+    space: spaces.Dict,
+) -> dict[str, np.ndarray]:
+    """The env's float observations from one estimate (see :class:`PegInsertionEnv`).
+
+    Args:
+        estimate: The estimator's output after the latest step.
+        observation: The estimator's input at that step (measured wrench, contact flag,
+            gripper pose).
+        pokes_used: Pokes made so far.
+        space: The env's observation space; each value is clipped into its ``Box`` (and
+            non-finite entries set to 0). Keys the space has beyond these are left out.
+
+    Returns:
+        key -> new float32 array, gripper frame.
+    """
+    rest_T = np.asarray(estimate.gripper_T_object_rest, float)
+    gripper_T_world = invert_pose(observation.world_T_gripper)
+    contact = np.zeros(3)
+    if estimate.contact_point_world is not None:
+        contact = transform_points(gripper_T_world, np.asarray(estimate.contact_point_world))
+    force = np.zeros(3)
+    if estimate.contact_force_world is not None:
+        force = gripper_T_world[:3, :3] @ np.asarray(estimate.contact_force_world, float)
+    spread_m, spread_rad = _particle_spread(estimate.particles, rest_T)
+    values = {
+        "rest_translation_m": rest_T[:3, 3],
+        "rest_rotation_6d": rest_T[:3, :2].T.reshape(6),
+        "rest_log_variance": _log_variance(estimate.rest_covariance),
+        "particle_spread_m": [spread_m],
+        "particle_spread_rad": [spread_rad],
+        "weight_entropy": [_weight_entropy(estimate.particles)],
+        "contact_point_m": contact,
+        "contact_force_n": force,
+        "grasp_wrench": observation.grasp_wrench,
+        "in_contact": [float(observation.in_contact)],
+        "pokes_used": [float(pokes_used)],
+    }
+    result = {}
+    for key, value in values.items():
+        box = space[key]
+        value = np.nan_to_num(np.asarray(value, float), nan=0.0, posinf=np.inf, neginf=-np.inf)
+        result[key] = np.clip(value, box.low, box.high).astype(box.dtype)
+    return result
+
+
+def _weights(particles: tuple[Particle, ...]) -> np.ndarray:
+    weights = np.array([p.weight for p in particles], float)
+    weights = np.where(np.isfinite(weights) & (weights > 0), weights, 0.0)
+    total = weights.sum()
+    return weights / total if total > 0 else np.full(len(particles), 1.0 / len(particles))
+
+
+def _particle_spread(particles: tuple[Particle, ...], rest_T: np.ndarray) -> tuple[float, float]:
+    """Weighted RMS distance (m) and angle (rad) of the particles from the estimate."""
+    if not particles:
+        return 0.0, 0.0
+    weights = _weights(particles)
+    rest_inv = invert_pose(rest_T)
+    offsets_m = [np.linalg.norm(p.gripper_T_object_rest[:3, 3] - rest_T[:3, 3]) for p in particles]
+    angles_rad = [rotation_angle_rad(rest_inv @ p.gripper_T_object_rest) for p in particles]
+    return (
+        float(np.sqrt(weights @ np.square(offsets_m))),
+        float(np.sqrt(weights @ np.square(angles_rad))),
+    )
+
+
+def _weight_entropy(particles: tuple[Particle, ...]) -> float:
+    """-sum w ln w / ln K in [0, 1]; 0 for K <= 1."""
+    if len(particles) <= 1:
+        return 0.0
+    weights = _weights(particles)
+    weights = weights[weights > 0]
+    return float(-(weights @ np.log(weights)) / math.log(len(particles)))
+
+
+def _log_variance(covariance) -> np.ndarray:
+    """Ln of the covariance's diagonal; the upper bound ("unknown") where it has none."""
+    unknown = np.full(6, LOG_VARIANCE_BOUNDS[1])
+    if covariance is None:
+        return unknown
+    diagonal = np.diag(np.asarray(covariance, float))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logs = np.log(diagonal)
+    return np.where(np.isfinite(diagonal) & (diagonal > 0), logs, unknown)
+
+
+def _log_det(estimate: Estimate) -> float | None:
+    """Ln det of the rest covariance, or None when it is missing or not positive definite."""
+    if estimate.rest_covariance is None:
+        return None
+    covariance = np.asarray(estimate.rest_covariance, float)
+    if not np.all(np.isfinite(covariance)):
+        return None
+    sign, log_det = np.linalg.slogdet(covariance)
+    return float(log_det) if sign > 0 and np.isfinite(log_det) else None
+
+
+def _copy_or_none(value):
+    return None if value is None else np.array(value, dtype=float)
+
+
+def _insertion_info(result: InsertionResult) -> dict[str, Any]:
+    return {
+        "success": result.success,
+        "max_force_n": result.max_force_n,
+        "depth_m": result.depth_m,
+    }

@@ -1,0 +1,1 @@
+"""The simulated world: PyBullet, the objects, the known environment, the grasp, pokes, insertion."""

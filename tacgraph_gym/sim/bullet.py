@@ -1,0 +1,339 @@
+"""A thin PyBullet wrapper that names bodies instead of passing raw ids around.
+
+One headless (``DIRECT``) client per instance, so several worlds can live in one process.
+Bodies are added by name; poses are 4x4 ``world_T_body`` arrays of the body's *own* frame
+(the mesh frame), never PyBullet's inertial frame, which this wrapper hides.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+import trimesh
+
+from estimation.cache import atomic_write, cache_dir
+from estimation.geometry.se3 import invert_pose, make_pose, pose_from_pos_quat, pose_to_pos_quat
+
+
+def _write_compound_obj(parts: tuple[np.ndarray, ...]) -> Path:
+    """Writes convex parts as one OBJ with an object per part (PyBullet hulls each one).
+
+    The file name is the hash of the vertices, written atomically, so a killed process never
+    leaves a half-written asset behind and concurrent workers share one file.
+    """
+    digest = hashlib.sha1()
+    for part in parts:
+        digest.update(np.ascontiguousarray(part, dtype=np.float64).tobytes())
+    path = cache_dir("bullet") / f"{digest.hexdigest()[:20]}.obj"
+    if path.exists():
+        return path
+    lines, base = [], 1
+    for index, part in enumerate(parts):
+        hull = trimesh.convex.convex_hull(part)
+        lines.append(f"o part{index}")
+        lines.extend(f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in hull.vertices)
+        lines.extend(f"f {a + base} {b + base} {c + base}" for a, b, c in hull.faces)
+        base += len(hull.vertices)
+    atomic_write(path, lambda handle: handle.write("\n".join(lines) + "\n"), binary=False)
+    return path
+
+
+@dataclass(frozen=True)
+class ContactSummary:
+    """All contact points between two bodies summarised as one point and one force.
+
+    Attributes:
+        point_world: (3,) m, normal-force-weighted mean of the contact points (the midpoint
+            of the two bodies' witness points), or None when there is no contact.
+        force_world: (3,) N, total force on body A from body B (normal plus friction).
+        torque_world: (3,) N·m, total torque on A from B about the world origin.
+        max_penetration_m: deepest penetration (>= 0).
+        count: number of contact points.
+    """
+
+    point_world: np.ndarray | None
+    force_world: np.ndarray
+    torque_world: np.ndarray
+    max_penetration_m: float
+    count: int
+
+
+class BulletSim:
+    """A headless PyBullet world without gravity (the grasp spring balances it, see design).
+
+    Args:
+        time_step_s: Simulator step, s.
+        solver_iterations: Contact solver iterations per step.
+        collision_margin_m: Bullet inflates convex shapes by a margin (1 mm by default, far
+            too much for 3 mm clearances); a small one keeps contacts within 0.1 mm of the
+            true surfaces while the solver still sees contacts coming.
+    """
+
+    def __init__(
+        self,
+        time_step_s: float = 1e-3,
+        solver_iterations: int = 50,
+        collision_margin_m: float = 5e-5,
+    ):
+        self.collision_margin_m = collision_margin_m
+        self._client = pb.connect(pb.DIRECT)
+        pb.setGravity(0.0, 0.0, 0.0, physicsClientId=self._client)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=time_step_s,
+            numSolverIterations=solver_iterations,
+            deterministicOverlappingPairs=1,
+            physicsClientId=self._client,
+        )
+        self.time_step_s = time_step_s
+        self._ids: dict[str, int] = {}
+        self._body_T_inertial: dict[str, np.ndarray] = {}
+        self._inertial_T_body: dict[str, np.ndarray] = {}
+
+    # ----------------------------------------------------------------------------- bodies
+    def _collision_shape(self, convex_parts, mesh=None) -> int:
+        if convex_parts:
+            path = _write_compound_obj(tuple(np.asarray(p, float) for p in convex_parts))
+            return pb.createCollisionShape(
+                pb.GEOM_MESH, fileName=str(path), physicsClientId=self._client
+            )
+        if mesh is None:
+            raise ValueError("a body needs convex parts or a mesh")
+        return pb.createCollisionShape(
+            pb.GEOM_MESH,
+            vertices=np.asarray(mesh.vertices).tolist(),
+            indices=np.asarray(mesh.faces).reshape(-1).tolist(),
+            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+            physicsClientId=self._client,
+        )
+
+    def _visual_shape(self, mesh, rgba) -> int:
+        if mesh is None:
+            return -1
+        return pb.createVisualShape(
+            pb.GEOM_MESH,
+            vertices=np.asarray(mesh.vertices).tolist(),
+            indices=np.asarray(mesh.faces).reshape(-1).tolist(),
+            normals=np.asarray(mesh.vertex_normals).tolist(),
+            rgbaColor=list(rgba),
+            physicsClientId=self._client,
+        )
+
+    def _register(self, name: str, body_id: int, body_T_inertial: np.ndarray) -> None:
+        if name in self._ids:
+            raise ValueError(f"a body named {name!r} already exists")
+        self._ids[name] = body_id
+        self._body_T_inertial[name] = body_T_inertial
+        self._inertial_T_body[name] = invert_pose(body_T_inertial)
+
+    def add_static(self, name, convex_parts, mesh=None, rgba=(0.6, 0.6, 0.6, 1.0), friction=0.4):
+        """Adds a fixed body whose frame is the world frame.
+
+        Args:
+            convex_parts: (V_i, 3) vertex arrays of convex pieces; empty to use ``mesh`` as a
+                concave triangle mesh (fine for static bodies in Bullet).
+            mesh: Optional trimesh used for drawing (and collision when no parts are given).
+        """
+        collision = self._collision_shape(convex_parts, mesh)
+        body = pb.createMultiBody(
+            0.0, collision, self._visual_shape(mesh, rgba), physicsClientId=self._client
+        )
+        pb.changeDynamics(
+            body,
+            -1,
+            lateralFriction=friction,
+            collisionMargin=self.collision_margin_m,
+            physicsClientId=self._client,
+        )
+        self._register(name, body, np.eye(4))
+
+    def add_dynamic(
+        self,
+        name,
+        convex_parts,
+        mesh,
+        mass_kg: float,
+        inertia_kg_m2: float,
+        center_of_mass_m,
+        rgba=(0.85, 0.55, 0.2, 1.0),
+        friction=0.4,
+    ):
+        """Adds a free rigid body with isotropic inertia about ``center_of_mass_m`` (body frame)."""
+        collision = self._collision_shape(convex_parts, mesh)
+        body = pb.createMultiBody(
+            mass_kg,
+            collision,
+            self._visual_shape(mesh, rgba),
+            baseInertialFramePosition=list(map(float, center_of_mass_m)),
+            physicsClientId=self._client,
+        )
+        pb.changeDynamics(
+            body,
+            -1,
+            lateralFriction=friction,
+            collisionMargin=self.collision_margin_m,
+            localInertiaDiagonal=[inertia_kg_m2] * 3,
+            linearDamping=0.0,
+            angularDamping=0.0,
+            physicsClientId=self._client,
+        )
+        self._register(name, body, make_pose(translation_m=center_of_mass_m))
+
+    def add_visual_box(self, name: str, half_extents_m, rgba) -> None:
+        """Adds a box that is drawn but never collides (fingers, palm)."""
+        visual = pb.createVisualShape(
+            pb.GEOM_BOX,
+            halfExtents=list(map(float, half_extents_m)),
+            rgbaColor=list(rgba),
+            physicsClientId=self._client,
+        )
+        body = pb.createMultiBody(0.0, -1, visual, physicsClientId=self._client)
+        self._register(name, body, np.eye(4))
+
+    def add_visual_mesh(self, name: str, mesh, rgba) -> None:
+        """Adds a mesh that is drawn but never collides (e.g. an estimated pose)."""
+        body = pb.createMultiBody(
+            0.0, -1, self._visual_shape(mesh, rgba), physicsClientId=self._client
+        )
+        self._register(name, body, np.eye(4))
+
+    def color(self, name: str) -> tuple[float, ...]:
+        """The body's RGBA colour, 0-1."""
+        return pb.getVisualShapeData(self._ids[name], physicsClientId=self._client)[0][7]
+
+    def set_color(self, name: str, rgba) -> None:
+        pb.changeVisualShape(
+            self._ids[name], -1, rgbaColor=list(rgba), physicsClientId=self._client
+        )
+
+    def save_state(self) -> int:
+        """A snapshot of the whole simulation (bit for bit), for :meth:`restore_state`."""
+        return pb.saveState(physicsClientId=self._client)
+
+    def restore_state(self, state: int) -> None:
+        """Restores and frees a snapshot from :meth:`save_state`."""
+        pb.restoreState(state, physicsClientId=self._client)
+        pb.removeState(state, physicsClientId=self._client)
+
+    def body_id(self, name: str) -> int:
+        return self._ids[name]
+
+    # ----------------------------------------------------------------------------- state
+    def pose(self, name: str) -> np.ndarray:
+        """``world_T_body`` of the body's own frame, (4, 4)."""
+        position, quaternion = pb.getBasePositionAndOrientation(
+            self._ids[name], physicsClientId=self._client
+        )
+        return pose_from_pos_quat(position, quaternion) @ self._inertial_T_body[name]
+
+    def set_pose(self, name: str, world_T_body: np.ndarray, zero_velocity: bool = True) -> None:
+        position, quaternion = pose_to_pos_quat(world_T_body @ self._body_T_inertial[name])
+        body = self._ids[name]
+        pb.resetBasePositionAndOrientation(body, position, quaternion, physicsClientId=self._client)
+        if zero_velocity:
+            pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._client)
+
+    def velocity(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(linear velocity of the centre of mass, angular velocity), world frame, m/s, rad/s."""
+        linear, angular = pb.getBaseVelocity(self._ids[name], physicsClientId=self._client)
+        return np.asarray(linear), np.asarray(angular)
+
+    def center_of_mass_world(self, name: str) -> np.ndarray:
+        position, _ = pb.getBasePositionAndOrientation(
+            self._ids[name], physicsClientId=self._client
+        )
+        return np.asarray(position)
+
+    def apply_wrench(self, name: str, force_world, torque_world, com_world_m) -> None:
+        """Applies a force at the centre of mass ``com_world_m`` and a torque, world frame,
+        for the next step.
+        """
+        body = self._ids[name]
+        pb.applyExternalForce(
+            body,
+            -1,
+            list(force_world),
+            list(com_world_m),
+            pb.WORLD_FRAME,
+            physicsClientId=self._client,
+        )
+        pb.applyExternalTorque(
+            body, -1, list(torque_world), pb.WORLD_FRAME, physicsClientId=self._client
+        )
+
+    def step(self) -> None:
+        pb.stepSimulation(physicsClientId=self._client)
+
+    def detect_collisions(self) -> None:
+        """Recomputes contact points without stepping (after bodies were moved by hand)."""
+        pb.performCollisionDetection(physicsClientId=self._client)
+
+    def contacts(self, name_a: str, name_b: str) -> ContactSummary:
+        """Summarises the contact points of body A with body B (forces on A)."""
+        points = pb.getContactPoints(
+            self._ids[name_a], self._ids[name_b], physicsClientId=self._client
+        )
+        if not points:
+            return ContactSummary(None, np.zeros(3), np.zeros(3), 0.0, 0)
+        data = np.array(
+            [(*c[5], *c[6], *c[7], c[8], c[9], c[10], *c[11], c[12], *c[13]) for c in points]
+        )
+        midpoints = 0.5 * (data[:, 0:3] + data[:, 3:6])
+        forces = (
+            data[:, 10:11] * data[:, 6:9]
+            - data[:, 11:12] * data[:, 12:15]
+            - data[:, 15:16] * data[:, 16:19]
+        )  # PyBullet reports friction as applied to body B along its friction directions
+        normal = np.maximum(data[:, 10], 0.0)
+        weights = normal / normal.sum() if normal.sum() > 0 else np.full(len(data), 1 / len(data))
+        mean_point = weights @ midpoints
+        force = forces.sum(axis=0)
+        # Move the mean point onto the wrench's central axis (the nearest point whose force
+        # alone gives the contacts' torque): exact for one patch or a line contact, whose
+        # friction forces are not parallel; the paper's single-contact summary.
+        torque_about_mean = np.cross(midpoints - mean_point, forces).sum(axis=0)
+        force_sq = float(force @ force)
+        if force_sq > 1e-12:
+            mean_point = mean_point + np.cross(force, torque_about_mean) / force_sq
+        return ContactSummary(
+            point_world=mean_point,
+            force_world=force,
+            torque_world=np.cross(midpoints, forces).sum(axis=0),
+            max_penetration_m=float(max(0.0, -data[:, 9].min())),
+            count=len(points),
+        )
+
+    def closest_distance(self, name_a: str, name_b: str, max_distance_m: float) -> float:
+        """Signed distance between two bodies (negative in penetration); inf beyond the bound."""
+        points = pb.getClosestPoints(
+            self._ids[name_a], self._ids[name_b], max_distance_m, physicsClientId=self._client
+        )
+        return min((c[8] for c in points), default=float("inf"))
+
+    # ----------------------------------------------------------------------------- camera
+    def camera_image(self, view, projection, width_px: int, height_px: int):
+        """Renders with the CPU TinyRenderer (no OpenGL context): rgb, depth buffer, seg ids."""
+        _, _, rgba, depth, seg = pb.getCameraImage(
+            width_px,
+            height_px,
+            viewMatrix=view,
+            projectionMatrix=projection,
+            renderer=pb.ER_TINY_RENDERER,
+            lightDirection=[0.4, -0.6, 1.0],
+            shadow=0,
+            physicsClientId=self._client,
+        )
+        rgba = np.asarray(rgba, np.uint8).reshape(height_px, width_px, 4)
+        return (
+            rgba[..., :3],
+            np.asarray(depth, float).reshape(height_px, width_px),
+            np.asarray(seg).reshape(height_px, width_px),
+        )
+
+    def close(self) -> None:
+        if self._client is not None:
+            pb.disconnect(physicsClientId=self._client)
+            self._client = None

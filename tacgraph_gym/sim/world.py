@@ -1,0 +1,812 @@
+"""The simulated robot cell: an elastic grasp, two gel pads, a known environment, a fixture.
+
+This is the public API that the estimator, the env and the evaluation use::
+
+    world = TactileWorld(WorldConfig(object="wrench"))
+    frame0 = world.reset(seed=0)            # a new random grasp, no contact yet
+    frame = world.poke(PAPER_POKES[0])       # guarded move into the environment
+    result = world.insert(gripper_T_object_rest)   # open loop from a rest-pose estimate
+    world.close()
+
+Physics (see ``elastic_grasp.py``): the object is a free PyBullet body held by a 6-D
+spring-damper at its rest pose in hand; gravity is off (the grasp balances it); the gripper is
+kinematic and never collides (the spring is the grasp). Motions are slow and every
+observation is taken after the object has settled, so frames are quasi-static equilibria.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import shapely
+from scipy.ndimage import binary_dilation, binary_erosion
+
+from estimation.geometry.se3 import invert_pose, make_pose, transform_points
+from estimation.validate import check_finite, check_rigid_transform
+from tacgraph_gym.sim.bullet import BulletSim
+from tacgraph_gym.sim.camera import CameraConfig, view_projection, vision_point_cloud
+from tacgraph_gym.sim.environment import (
+    EnvironmentConfig,
+    build_environment,
+    build_fixture,
+    load_environment,
+)
+from tacgraph_gym.sim.grasp_sampler import Grasp, GraspSampler, GripperConfig
+from tacgraph_gym.sim.grasp_spring import ElasticGrasp, ElasticGraspConfig
+from tacgraph_gym.sim.objects import load_object
+from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, WORLD_R_GRIPPER_HOME, Poke, free_travel_m
+from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
+
+__all__ = [
+    "ESTIMATE_CONTACT_RGB",
+    "ESTIMATE_RGB",
+    "TRUTH_CONTACT_RGB",
+    "TRUTH_RGB",
+    "Frame",
+    "InsertionConfig",
+    "InsertionResult",
+    "MotionConfig",
+    "Poke",
+    "TactileWorld",
+    "Truth",
+    "WorldConfig",
+]
+
+
+#: The paper's figure colours (RGB, 0-255) for :meth:`TactileWorld.render_scene` with an
+#: estimate: predicted pose yellow-olive, true pose green, predicted contact purple, true
+#: contact red.
+ESTIMATE_RGB = (184, 183, 89)
+TRUTH_RGB = (83, 123, 42)
+ESTIMATE_CONTACT_RGB = (122, 5, 114)
+TRUTH_CONTACT_RGB = (250, 76, 80)
+#: Where the estimate's visual-only copy of the object waits between renders: far below the
+#: plate, out of every camera's view (the external camera's far plane is 2 m).
+_PARKED_T = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -10.0], [0, 0, 0, 1.0]])
+#: Opacity of the estimated object beside the true one and over it; outline width in pixels.
+_GHOST_ALPHA = 0.85
+_GHOST_ALPHA_OVER_TRUTH = 0.3
+_OUTLINE_PX = 2
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """How the gripper moves and when the object counts as settled. SI units.
+
+    Attributes:
+        home_clearance_m: Height of the object's tip above the step top at home.
+        poke_standoff_m: Distance from the leading point to the target when a poke starts.
+        fast_speed_m_s: Speed in free space.
+        slow_speed_m_s: Speed once the object is within ``slow_zone_m`` of a surface.
+        settle_speed_m_s: The object is settled when its speed is below this ...
+        settle_angular_rad_s: ... and its angular speed below this.
+        max_settle_steps: Upper bound on settling steps.
+    """
+
+    home_clearance_m: float = 0.04
+    poke_standoff_m: float = 0.005
+    fast_speed_m_s: float = 0.08
+    slow_speed_m_s: float = 0.02
+    slow_zone_m: float = 0.001
+    settle_speed_m_s: float = 1e-4
+    settle_angular_rad_s: float = 1e-3
+    max_settle_steps: int = 1500
+
+
+@dataclass(frozen=True)
+class InsertionConfig:
+    """The paper's open-loop insertion protocol. SI units.
+
+    The gripper puts the *estimated* object over the hole, axis vertical, ``start_height_m``
+    above the fixture, and descends until the estimated tip is ``release_height_m`` above
+    the hole floor, or the fixture feels more than ``force_limit_n``. Success: the force
+    limit was never passed, and the true tip is inside the hole within ``depth_tolerance_m``
+    of the release depth.
+    """
+
+    start_height_m: float = 0.008
+    speed_m_s: float = 0.04
+    force_limit_n: float = 5.0
+    release_height_m: float = 0.005
+    depth_tolerance_m: float = 0.002
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a world. Frozen: build a new world to change it.
+
+    Attributes:
+        object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``) or a path to a
+            watertight STL/OBJ/PLY mesh in metres.
+        environment: None for the built-in plate with a step, or a path to a mesh file.
+        vision: Render the external camera's point cloud at reset (vision+tactile regime).
+        friction: Coulomb friction between object and environment.
+        time_step_s: Simulator step.
+    """
+
+    object: str | os.PathLike = "cylinder"
+    environment: str | os.PathLike | None = None
+    vision: bool = False
+    friction: float = 0.4
+    time_step_s: float = 1e-3
+    env: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    grasp: ElasticGraspConfig = field(default_factory=ElasticGraspConfig)
+    pad: GelPadConfig = field(default_factory=GelPadConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    insertion: InsertionConfig = field(default_factory=InsertionConfig)
+
+
+@dataclass(frozen=True, eq=False)
+class Truth:
+    """Ground truth from the simulator at one frame.
+
+    Attributes:
+        gripper_T_object_rest: (4, 4) rest pose o_r.
+        world_T_object: (4, 4) object pose o_t.
+        in_hand_T: (4, 4) in-hand displacement δ_t, gripper frame: o_t = g_t · δ_t · o_r.
+        contact_point_world: (3,) m summary contact point c_t, or None without contact.
+        contact_force_world: (3,) N force on the object from the environment f_t, or None.
+        grasp_wrench: (6,) [N, N·m] force then torque about the gripper origin, gripper frame,
+            caused by the contact (what the pads transmit; zero without contact).
+    """
+
+    gripper_T_object_rest: np.ndarray
+    world_T_object: np.ndarray
+    in_hand_T: np.ndarray
+    contact_point_world: np.ndarray | None
+    contact_force_world: np.ndarray | None
+    grasp_wrench: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """What the robot observes at one step, and the truth behind it.
+
+    Attributes:
+        t: Step index: 0 after the grasp, then one per poke.
+        world_T_gripper: (4, 4) gripper pose g_t (proprioception).
+        left, right: The two pads' readings.
+        vision_points_world: (N, 3) m camera cloud at t = 0 in the vision regime, else None.
+        truth: Ground truth.
+        poke: The poke that produced this frame (None at t = 0).
+        travel_m: How far the gripper moved along the poke before stopping (0 at t = 0).
+        gripper_gap_m: Distance between the two undeformed gels (the finger opening).
+    """
+
+    t: int
+    world_T_gripper: np.ndarray
+    left: PadReading
+    right: PadReading
+    vision_points_world: np.ndarray | None
+    truth: Truth
+    poke: Poke | None = None
+    travel_m: float = 0.0
+    gripper_gap_m: float = 0.0
+
+    @property
+    def in_contact(self) -> bool:
+        return self.truth.contact_point_world is not None
+
+
+@dataclass(frozen=True)
+class InsertionResult:
+    """Outcome of one open-loop insertion.
+
+    Attributes:
+        success: The object went in (see :class:`InsertionConfig`).
+        max_force_n: Largest force the fixture felt.
+        depth_m: How far the object's true tip went below the fixture's top surface.
+    """
+
+    success: bool
+    max_force_n: float
+    depth_m: float
+
+
+class TactileWorld:
+    """A PyBullet robot cell with a held object. See the module docstring for the API.
+
+    Args:
+        config: The world's configuration.
+
+    Raises:
+        ValueError, FileNotFoundError: For a bad object or environment (see ``load_object``).
+    """
+
+    def __init__(self, config: WorldConfig = WorldConfig()):
+        self.config = config
+        self.object = load_object(config.object, max_width_m=config.gripper.max_opening_m)
+        if config.environment is None:
+            self.environment = build_environment(config.env)
+        else:
+            self.environment = load_environment(config.environment, config.env)
+        self.fixture = build_fixture(self.object, config.env)
+        self._grasps = GraspSampler(self.object, config.gripper)
+        self._pads = PadRenderer(self.object.mesh, config.pad)
+        self._spring = ElasticGrasp(config.grasp)
+        self._vertices = np.asarray(self.object.mesh.vertices)
+        self._seeds = np.random.SeedSequence()
+
+        self._sim = BulletSim(config.time_step_s)
+        try:
+            self._build_scene()
+        except BaseException:
+            self._sim.close()  # nothing half-built is left connected
+            raise
+        self._closed = False
+        self._episode = None
+        self._object_rgba = None  # set when render_scene first draws an estimate
+
+    def _build_scene(self) -> None:
+        config = self.config
+        self._sim.add_static(
+            "environment",
+            self.environment.convex_parts,
+            self.environment.mesh,
+            rgba=(0.55, 0.58, 0.62, 1.0),
+            friction=config.friction,
+        )
+        self._sim.add_static(
+            "fixture",
+            self.fixture.convex_parts,
+            self.fixture.mesh,
+            rgba=(0.35, 0.45, 0.6, 1.0),
+            friction=config.friction,
+        )
+        grasp = config.grasp
+        self._sim.add_dynamic(
+            "object",
+            self.object.convex_parts,
+            self.object.mesh,
+            mass_kg=grasp.sim_mass_kg,
+            inertia_kg_m2=grasp.sim_inertia_kg_m2,
+            center_of_mass_m=self.object.mesh.center_mass,
+            friction=config.friction,
+        )
+        self._add_gripper_visuals()
+
+    # ------------------------------------------------------------------------- public API
+    def reset(self, seed: int | None = None) -> Frame:
+        """Grasps the object anew (random grasp from ``seed``) and returns the t = 0 frame."""
+        self._check_open()
+        if seed is None:
+            seed = int(self._seeds.spawn(1)[0].generate_state(1)[0])
+        rng = np.random.default_rng(seed)
+        grasp = self._grasps.sample(rng)
+        self._episode = _Episode(seed=int(seed), grasp=grasp, t=0)
+
+        top_z = self.environment.mesh.bounds[1, 2]
+        world_T_gripper = make_pose(WORLD_R_GRIPPER_HOME)
+        tip = self._object_points_world(world_T_gripper, grasp.gripper_T_object_rest).min(axis=0)
+        region = np.mean(self.environment.poke_region_m, axis=1)
+        world_T_gripper[:3, 3] = [
+            region[0],
+            region[1],
+            top_z + self.config.motion.home_clearance_m - tip[2],
+        ]
+        self._teleport(world_T_gripper, in_hand_T=np.eye(4))
+        self._home_T = world_T_gripper.copy()
+        vision = None
+        if self.config.vision:
+            self._place_gripper_visuals()
+            target = self._sim.pose("object") @ np.append(self.object.mesh.centroid, 1.0)
+            vision = vision_point_cloud(
+                self._sim, "object", target[:3], self.config.camera, self._frame_rng(0, "camera")
+            )
+        return self._observe(poke=None, travel_m=0.0, vision=vision)
+
+    def poke(self, poke: Poke) -> Frame:
+        """Performs one guarded poke and returns the frame at its deepest point.
+
+        The gripper starts at ``poke.start_pose`` (its approach axis through the target,
+        well back from it), moves along its approach axis until the grasp force reaches the
+        threshold (or the travel limit), waits for the object to settle, observes, backs off
+        out of contact and lets the object return to rest. The free-space part of the
+        approach is done in one move to just short of the first contact (found by casting
+        the object's and the environment's vertices at each other along the approach); that
+        is what a slow approach through free space would reach, in a fraction of the steps.
+        """
+        self._check_episode()
+        if not isinstance(poke, Poke):
+            raise TypeError(
+                f"poke must be a Poke (see Poke.from_action), got {type(poke).__name__}"
+            )
+        motion = self.config.motion
+        direction = poke.direction_world
+        world_T_gripper = poke.start_pose(self._surface_point(poke.target_xy_m))
+        self._teleport(world_T_gripper)
+        if self._sim.closest_distance("object", "environment", 0.01) < 0.002:
+            raise RuntimeError("the poke's start pose touches the environment")
+        travel_max = POKE_START_DISTANCE_M + poke.travel_limit_m
+        free = self._free_travel_m(direction)
+        skip = max(0.0, min(free, travel_max) - motion.poke_standoff_m)
+        start_m = world_T_gripper[:3, 3].copy()
+        while True:
+            # Vertex rays can miss an edge-on-edge first contact: check the skip, and back off
+            # until the object is clear by a millimetre.
+            world_T_gripper[:3, 3] = start_m + direction * skip
+            self._teleport(world_T_gripper)
+            clear = self._sim.closest_distance("object", "environment", 0.002) > 0.001
+            if clear or skip == 0.0:
+                break
+            skip = max(0.0, skip - 0.002)
+        guarded = self._guarded_move(
+            direction,
+            travel_max - skip,
+            stop=lambda s: np.linalg.norm(s.grasp_wrench[:3]) >= poke.force_threshold_n,
+            obstacle="environment",
+            force_scale_n=poke.force_threshold_n,
+        )
+        self._settle()
+        frame = self._observe(poke=poke, travel_m=skip + guarded, vision=None)
+        self._move_to(world_T_gripper[:3, 3], motion.fast_speed_m_s)
+        self._settle(until_rest=True)
+        self._teleport(self._home_T)
+        return frame
+
+    def _free_travel_m(self, direction: np.ndarray) -> float:
+        """How far the object can move along ``direction`` before it meets the environment
+        (m, inf if never): see :func:`tacgraph_gym.sim.pokes.free_travel_m`.
+        """
+        travel_m, _ = free_travel_m(
+            self.object.mesh, self._sim.pose("object"), self.environment.mesh, direction
+        )
+        return travel_m
+
+    def insert(self, gripper_T_object_rest) -> InsertionResult:
+        """Open-loop insertion from a rest-pose estimate (the paper's protocol); ends the episode.
+
+        Args:
+            gripper_T_object_rest: (4, 4) estimated rest pose o_r.
+        """
+        self._check_episode()
+        estimate = check_rigid_transform("gripper_T_object_rest", gripper_T_object_rest)
+        cfg = self.config.insertion
+        fixture = self.fixture
+        world_T_object_start = fixture.world_T_hole.copy()
+        rise = fixture.top_z_m - fixture.floor_z_m + cfg.start_height_m
+        world_T_object_start[2, 3] += rise
+        world_T_gripper = world_T_object_start @ invert_pose(estimate)
+        self._teleport(world_T_gripper)
+        # The robot comes from above: raise the start until the true object is clear.
+        lift = 0.0
+        while self._sim.closest_distance("object", "fixture", 0.01) < 0.001 and lift < 0.1:
+            world_T_gripper[2, 3] += 0.005
+            lift += 0.005
+            self._teleport(world_T_gripper)
+        descent = rise + lift - cfg.release_height_m
+        max_force = [0.0]
+
+        def over_force(_state) -> bool:
+            contact = self._sim.contacts("object", "fixture")
+            self._note_penetration(contact.max_penetration_m)
+            force = np.linalg.norm(contact.force_world)
+            max_force[0] = max(max_force[0], force)
+            return force > cfg.force_limit_n
+
+        self._guarded_move(
+            np.array([0.0, 0.0, -1.0]),
+            descent,
+            stop=over_force,
+            obstacle=None,
+            speed_m_s=cfg.speed_m_s,
+        )
+        points = transform_points(self._sim.pose("object"), self._vertices)
+        tip_z = points[:, 2].min()
+        depth = fixture.top_z_m - tip_z
+        inside = _inside_hole(points[points[:, 2] < fixture.top_z_m], fixture.hole_world)
+        required = (
+            fixture.top_z_m - fixture.floor_z_m - cfg.release_height_m - cfg.depth_tolerance_m
+        )
+        success = max_force[0] <= cfg.force_limit_n and inside and depth >= required
+        self._episode = None
+        return InsertionResult(bool(success), float(max_force[0]), float(depth))
+
+    def render_scene(
+        self,
+        frame: Frame | None = None,
+        width_px: int = 640,
+        height_px: int = 480,
+        camera: CameraConfig | None = None,
+        target_world_m=(-0.04, 0.0, 0.04),
+        estimate_world_T_object=None,
+        estimate_contact_world=None,
+    ) -> np.ndarray:
+        """An RGB image (H, W, 3) uint8 of the cell, with the object and gripper as in ``frame``.
+
+        Rendered on the CPU (TinyRenderer); the simulation state is left untouched.
+
+        With an estimate (either keyword), it is drawn beside the truth in the paper's figure
+        colours: the true object green (:data:`TRUTH_RGB`, outlined), the estimated object a
+        yellow-olive copy (:data:`ESTIMATE_RGB`, outlined) drawn over the truth (nearly opaque
+        beside it, a tint over it, so both show where they overlap), the true contact
+        (``frame.truth``; none without ``frame``) a red disc and the estimated contact a
+        purple one, both on top. The estimate's copy of the object is visual only (no
+        collision) and waits far off-camera between renders; it is created by the first such
+        call, so a world that never draws an estimate is unchanged.
+
+        Args:
+            frame: The frame to show (default: the current state).
+            width_px, height_px: Image size.
+            camera: Viewpoint (distance, yaw, pitch); its resolution and field of view are
+                replaced.
+            target_world_m: (3,) m, world frame, where the camera looks.
+            estimate_world_T_object: (4, 4) estimated object pose o_t, or None.
+            estimate_contact_world: (3,) m estimated contact point c_t, world frame, or None.
+        """
+        self._check_episode()
+        overlay = estimate_world_T_object is not None or estimate_contact_world is not None
+        if estimate_world_T_object is not None:
+            estimate_world_T_object = check_rigid_transform(
+                "estimate_world_T_object", estimate_world_T_object
+            )
+        if estimate_contact_world is not None:
+            estimate_contact_world = check_finite(
+                "estimate_contact_world", estimate_contact_world, (3,)
+            )
+        camera = camera or CameraConfig(distance_m=0.3, yaw_deg=70.0, pitch_deg=-20.0)
+        camera = replace(camera, resolution_px=(height_px, width_px), fov_deg=40.0)
+        if overlay:
+            self._add_estimate_visuals()  # before the state is saved: restoring needs the bodies
+        # PyBullet's own snapshot, restored bit for bit: putting the object back through a 4x4
+        # pose rounds its quaternion's last bits, and the physics after a render would then
+        # differ from the physics without one.
+        saved_gripper, saved_state = self._world_T_gripper, self._sim.save_state()
+        if frame is not None:
+            self._world_T_gripper = frame.world_T_gripper
+            self._sim.set_pose("object", frame.truth.world_T_object)
+        try:
+            self._place_gripper_visuals()
+            view, projection = view_projection(camera, target_world_m)
+            if overlay:
+                truth_contact = None if frame is None else frame.truth.contact_point_world
+                rgb = self._render_with_estimate(
+                    view,
+                    projection,
+                    (width_px, height_px),
+                    estimate_world_T_object,
+                    estimate_contact_world,
+                    truth_contact,
+                )
+            else:
+                rgb, _, _ = self._sim.camera_image(view, projection, width_px, height_px)
+        finally:
+            self._world_T_gripper = saved_gripper
+            self._sim.restore_state(saved_state)
+        return rgb
+
+    def _render_with_estimate(
+        self, view, projection, size_px, world_T_estimate, estimate_contact, truth_contact
+    ) -> np.ndarray:
+        """Two renders composed: the truth, then the estimate with the true object moved away
+        (TinyRenderer has no transparency, and coincident surfaces would z-fight).
+        """
+        sim, (width_px, height_px) = self._sim, size_px
+        object_id = sim.body_id("object")
+        sim.set_color("object", _rgba(TRUTH_RGB))
+        try:
+            truth_rgb, _, truth_seg = sim.camera_image(view, projection, width_px, height_px)
+            estimate_rgb, ghost = truth_rgb, np.zeros(truth_seg.shape, bool)
+            if world_T_estimate is not None:
+                sim.set_pose("object", _PARKED_T)  # render_scene puts it back
+                sim.set_pose("estimate_object", world_T_estimate)
+                estimate_rgb, _, estimate_seg = sim.camera_image(
+                    view, projection, width_px, height_px
+                )
+                ghost = estimate_seg == sim.body_id("estimate_object")
+        finally:
+            sim.set_color("object", self._object_rgba)
+
+        truth = truth_seg == object_id
+        rgb = truth_rgb.astype(float)
+        # Where the estimate lies beside the truth it is nearly opaque; over the truth it is
+        # a tint, so the green shows through; both outlines are drawn solid on top.
+        alpha = np.where(truth, _GHOST_ALPHA_OVER_TRUTH, _GHOST_ALPHA)[ghost, None]
+        rgb[ghost] = (1 - alpha) * rgb[ghost] + alpha * estimate_rgb[ghost]
+        rgb[binary_dilation(truth, iterations=_OUTLINE_PX) & ~truth] = TRUTH_RGB
+        rgb[ghost & ~binary_erosion(ghost, iterations=_OUTLINE_PX)] = ESTIMATE_RGB
+        # The true contact's disc is larger, so it still shows under a close estimate.
+        radius_px = max(3.0, 0.01 * height_px)
+        for point, colour, scale in (
+            (truth_contact, TRUTH_CONTACT_RGB, 1.6),
+            (estimate_contact, ESTIMATE_CONTACT_RGB, 1.0),
+        ):
+            if point is not None:
+                center = _project(view, projection, point, size_px)
+                _draw_disc(rgb, center, scale * radius_px, colour)
+        return np.round(rgb).astype(np.uint8)
+
+    def current_truth(self) -> Truth:
+        """Ground truth now, without rendering the pads (for tests and debugging)."""
+        self._check_episode()
+        return self._truth()
+
+    def close(self) -> None:
+        """Releases the simulator. Safe to call twice."""
+        if not self._closed:
+            self._sim.close()
+            self._closed = True
+
+    def __enter__(self) -> TactileWorld:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def max_penetration_m(self) -> float:
+        """Deepest penetration of the object into the environment or fixture since reset, m
+        (sampled every few steps of each move, and at every observation).
+        """
+        self._check_episode()
+        return self._episode.max_penetration_m
+
+    @property
+    def gap_m(self) -> float:
+        """Distance between the undeformed gels in the current grasp."""
+        self._check_episode()
+        return self._episode.grasp.gap_m
+
+    # ------------------------------------------------------------------------- physics
+    def _step(self) -> None:
+        """One simulator step with the spring's wrench applied."""
+        state, com = self._spring_state()
+        self._sim.apply_wrench("object", state.force_world, state.torque_com_world, com)
+        self._sim.step()
+        self._last_state = state
+
+    def _spring_state(self):
+        sim = self._sim
+        com = sim.center_of_mass_world("object")
+        state = self._spring.state(
+            self._world_T_gripper,
+            sim.pose("object"),
+            self._episode.grasp.gripper_T_object_rest,
+            com,
+            sim.velocity("object"),
+            self._gripper_velocity,
+        )
+        return state, com
+
+    def _teleport(self, world_T_gripper: np.ndarray, in_hand_T: np.ndarray | None = None) -> None:
+        """Moves gripper and object together through free space, as a slow transfer would.
+
+        The object keeps its current in-hand displacement (pass ``in_hand_T`` to set it, as
+        a new grasp does), so a poke that did not let the object return to rest shows.
+        """
+        if in_hand_T is None:
+            in_hand_T = invert_pose(self._world_T_gripper) @ self._sim.pose("object")
+            in_hand_T = in_hand_T @ invert_pose(self._episode.grasp.gripper_T_object_rest)
+        self._world_T_gripper = world_T_gripper.copy()
+        self._gripper_velocity = (np.zeros(3), np.zeros(3))
+        rest = self._episode.grasp.gripper_T_object_rest
+        self._sim.set_pose("object", world_T_gripper @ in_hand_T @ rest)
+
+    def _guarded_move(
+        self, direction, distance_m, stop, obstacle, speed_m_s=None, force_scale_n=3.0
+    ) -> float:
+        """Translates the gripper along ``direction`` until ``stop(spring_state)`` or the distance.
+
+        Near ``obstacle`` the speed drops to the slow speed as the grasp force approaches
+        ``force_scale_n``.
+
+        Returns:
+            The distance travelled, m.
+        """
+        motion = self.config.motion
+        dt = self.config.time_step_s
+        travelled = 0.0
+        fast = speed_m_s or motion.fast_speed_m_s
+        speed = fast
+        step_index = 0
+        while travelled < distance_m:
+            if obstacle is not None and step_index % 5 == 0:
+                near = self._sim.closest_distance("object", obstacle, motion.slow_zone_m)
+                self._note_penetration(-near)
+                # Touch down slowly, then let the speed follow the force still to go: fast
+                # while sliding with little force, slow as the threshold nears.
+                speed = fast
+                if near < motion.slow_zone_m:
+                    force = np.linalg.norm(self._last_state.grasp_wrench[:3]) if step_index else 0.0
+                    remaining = max(0.0, 1.0 - force / force_scale_n)
+                    speed = motion.slow_speed_m_s + (fast - motion.slow_speed_m_s) * remaining**2
+                    if force < 0.2:
+                        speed = motion.slow_speed_m_s
+            ds = min(speed * dt, distance_m - travelled)
+            self._world_T_gripper[:3, 3] += direction * ds
+            self._gripper_velocity = (direction * ds / dt, np.zeros(3))
+            self._step()
+            travelled += ds
+            step_index += 1
+            if stop(self._last_state):
+                break
+        self._gripper_velocity = (np.zeros(3), np.zeros(3))
+        return travelled
+
+    def _move_to(self, position_m, speed_m_s) -> None:
+        delta = np.asarray(position_m) - self._world_T_gripper[:3, 3]
+        distance = float(np.linalg.norm(delta))
+        if distance > 0:
+            self._guarded_move(delta / distance, distance, lambda s: False, None, speed_m_s)
+
+    def _settle(self, until_rest: bool = False) -> None:
+        """Holds the gripper still until the object stops moving (and, optionally, is at rest)."""
+        motion = self.config.motion
+        for step_index in range(motion.max_settle_steps):
+            self._step()
+            if step_index < 10:
+                continue
+            linear, angular = self._sim.velocity("object")
+            still = (
+                np.linalg.norm(linear) < motion.settle_speed_m_s
+                and np.linalg.norm(angular) < motion.settle_angular_rad_s
+            )
+            if until_rest:
+                delta = self._last_state.in_hand_T
+                still = (
+                    still
+                    and np.linalg.norm(delta[:3, 3]) < 1e-6
+                    and np.trace(delta[:3, :3]) > 3.0 - 1e-10  # angle below ~1e-5 rad
+                )
+            if still:
+                return
+
+    # ------------------------------------------------------------------------- observation
+    def _note_penetration(self, depth_m: float) -> None:
+        episode = self._episode
+        episode.max_penetration_m = max(episode.max_penetration_m, float(depth_m))
+
+    def _truth(self) -> Truth:
+        # Contact points are only refreshed by a simulation step; after a teleport (reset,
+        # or the move home) detect them anew, or a previous episode's contact would show.
+        self._sim.detect_collisions()
+        state, _ = self._spring_state()
+        contact = self._sim.contacts("object", "environment")
+        fixture = self._sim.contacts("object", "fixture")
+        self._note_penetration(max(contact.max_penetration_m, fixture.max_penetration_m))
+        if fixture.count and not contact.count:
+            contact = fixture
+        in_contact = contact.count > 0 and np.linalg.norm(contact.force_world) > 1e-6
+        return Truth(
+            gripper_T_object_rest=self._episode.grasp.gripper_T_object_rest.copy(),
+            world_T_object=self._sim.pose("object"),
+            in_hand_T=state.in_hand_T,
+            contact_point_world=contact.point_world if in_contact else None,
+            contact_force_world=contact.force_world if in_contact else None,
+            grasp_wrench=state.grasp_wrench if in_contact else np.zeros(6),
+        )
+
+    def _observe(self, poke, travel_m, vision) -> Frame:
+        truth = self._truth()
+        gripper_T_object = invert_pose(self._world_T_gripper) @ truth.world_T_object
+        left, right = self._pads.render(
+            gripper_T_object,
+            truth.in_hand_T,
+            self._episode.grasp.gap_m,
+            self._frame_rng(self._episode.t, "pads"),
+        )
+        frame = Frame(
+            t=self._episode.t,
+            world_T_gripper=self._world_T_gripper.copy(),
+            left=left,
+            right=right,
+            vision_points_world=vision,
+            truth=truth,
+            poke=poke,
+            travel_m=float(travel_m),
+            gripper_gap_m=float(self._episode.grasp.gap_m),
+        )
+        self._episode.t += 1
+        return frame
+
+    def _frame_rng(self, t: int, stream: str) -> np.random.Generator:
+        """Sensor noise: its own stream per (episode seed, step, sensor), so rendering more
+        or less never changes the grasp or the physics.
+        """
+        code = {"pads": 1, "camera": 2}[stream]
+        return np.random.default_rng([self._episode.seed, t, code])
+
+    # ------------------------------------------------------------------------- helpers
+    def _object_points_world(self, world_T_gripper, gripper_T_object) -> np.ndarray:
+        return transform_points(world_T_gripper @ gripper_T_object, self._vertices)
+
+    def _surface_point(self, xy) -> np.ndarray:
+        """The environment's top surface under (x, y), world frame."""
+        top = self.environment.mesh.bounds[1, 2] + 0.05
+        hits, _, _ = self.environment.mesh.ray.intersects_location(
+            [[xy[0], xy[1], top]], [[0.0, 0.0, -1.0]], multiple_hits=False
+        )
+        if len(hits) == 0:
+            raise ValueError(f"poke target {tuple(xy)} is not above the environment")
+        return hits[0]
+
+    def _add_gripper_visuals(self) -> None:
+        cfg = self.config.gripper
+        length = cfg.finger_length_m
+        half = (cfg.finger_width_m / 2, cfg.finger_thickness_m / 2, length / 2)
+        for side in ("left", "right"):
+            self._sim.add_visual_box(f"finger_{side}", half, (0.25, 0.25, 0.28, 1.0))
+        self._sim.add_visual_box(
+            "palm", (cfg.finger_width_m / 2, 0.045, cfg.palm_thickness_m / 2), (0.2, 0.2, 0.22, 1.0)
+        )
+
+    def _add_estimate_visuals(self) -> None:
+        """Creates, once, the visual-only copy of the object that draws an estimate (a body
+        without a collision shape never enters the physics).
+        """
+        if self._object_rgba is not None:
+            return
+        self._object_rgba = self._sim.color("object")  # put back after each such render
+        self._sim.add_visual_mesh("estimate_object", self.object.mesh, _rgba(ESTIMATE_RGB))
+        self._sim.set_pose("estimate_object", _PARKED_T)
+
+    def _place_gripper_visuals(self) -> None:
+        """Puts fingers and palm where the gripper is (only needed for images)."""
+        cfg = self.config.gripper
+        gap = self._episode.grasp.gap_m
+        z_mid = cfg.fingertip_z_m - cfg.finger_length_m / 2
+        for side, sign in (("left", -1.0), ("right", 1.0)):
+            y = sign * (gap / 2 + cfg.finger_thickness_m / 2)
+            self._sim.set_pose(
+                f"finger_{side}", self._world_T_gripper @ make_pose(translation_m=[0, y, z_mid])
+            )
+        z_palm = cfg.palm_z_m - cfg.palm_thickness_m / 2
+        self._sim.set_pose("palm", self._world_T_gripper @ make_pose(translation_m=[0, 0, z_palm]))
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("this TactileWorld is closed; create a new one")
+
+    def _check_episode(self) -> None:
+        self._check_open()
+        if self._episode is None:
+            raise RuntimeError("no grasp: call reset() first (an insertion ends the episode too)")
+
+
+@dataclass
+class _Episode:
+    """Mutable per-episode state: the grasp, the step counter, the worst penetration."""
+
+    seed: int
+    grasp: Grasp
+    t: int = 0
+    max_penetration_m: float = 0.0
+
+
+def _rgba(rgb: tuple[int, int, int]) -> list[float]:
+    """An opaque PyBullet colour from 0-255 RGB."""
+    return [channel / 255.0 for channel in rgb] + [1.0]
+
+
+def _project(view, projection, world_p, size_px) -> np.ndarray | None:
+    """Pixel (column, row) of a (3,) world point in a PyBullet camera, None behind it."""
+    view_m = np.asarray(view, float).reshape(4, 4).T  # PyBullet matrices are column-major
+    projection_m = np.asarray(projection, float).reshape(4, 4).T
+    clip = projection_m @ view_m @ np.append(np.asarray(world_p, float), 1.0)
+    if clip[3] <= 0:
+        return None
+    ndc = clip[:3] / clip[3]
+    width_px, height_px = size_px
+    return np.array([(ndc[0] + 1) / 2 * width_px, (1 - ndc[1]) / 2 * height_px])
+
+
+def _draw_disc(rgb: np.ndarray, center_px, radius_px: float, colour) -> None:
+    """Paints a filled disc with a dark rim into an (H, W, 3) image, in place."""
+    if center_px is None:
+        return
+    rows, cols = np.ogrid[: rgb.shape[0], : rgb.shape[1]]
+    distance = np.hypot(cols + 0.5 - center_px[0], rows + 0.5 - center_px[1])
+    rgb[distance <= radius_px + 1.0] = (20, 20, 20)
+    rgb[distance <= radius_px] = colour
+
+
+def _inside_hole(points_world: np.ndarray, hole) -> bool:
+    """True if every point's (x, y) lies inside the hole outline (0.2 mm tolerance)."""
+    if len(points_world) == 0:
+        return False
+    inside = shapely.contains_xy(hole.buffer(2e-4), points_world[:, 0], points_world[:, 1])
+    return bool(np.all(inside))

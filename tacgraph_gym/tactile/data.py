@@ -1,0 +1,316 @@
+"""``tacgraph make-tactile-data``: labelled pad readings for the tactile models (paper V-B).
+
+Samples are collected the way the paper collected its real ones, in groups of one random
+grasp of a train object each:
+
+- **rest** (1 per grasp): the grasp itself; depth labels from the known geometry
+  (``PadReading.depth_m``), no displacement, no wrench, no contact.
+- **poke** (``pokes_per_grasp``): a random guarded poke into the environment (random tilt,
+  azimuth, target and force threshold); displacement and wrench labels from the simulator's
+  ``truth.in_hand_T`` and ``truth.grasp_wrench`` (the paper's environment F/T sensor).
+- **delta** (``deltas_per_grasp``): the object held fixed while the gripper makes a small
+  random delta motion (Kim and Rodriguez): the pads rendered at the displaced pose, labelled
+  with that displacement and the spring's equilibrium wrench for it (what an F/T sensor under
+  the fixture would read). These cover displacements the pokes rarely make.
+
+Storage per sample (both pads, images pooled by ``PadGeometry.pool``): ``rgb`` (2, h, w, 3)
+uint8, ``depth_mm`` (2, h, w) float16, ``marker_shift_px`` (2, M, 2) float32 native px,
+``gap_m``, ``in_hand`` (6,) ``[t m, rotation vector rad]`` and ``wrench`` (6,) ``[N, N·m]``
+(gripper frame), ``in_contact``, ``kind`` (0 rest, 1 poke, 2 delta), ``object_index``,
+``group`` (one id per grasp, so a validation split never shares a grasp with training). About
+45 kB a sample before compression.
+
+Shards of ``shard_size`` samples are written atomically as ``shard_NNNNN.npz``; a rerun skips
+the complete ones (resumable after a kill), and shard ``i`` draws everything from
+``numpy.random.default_rng([seed, i])``, so the data set is the same whichever shards a run
+happened to write.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from estimation.cache import atomic_write
+from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
+from estimation.tactile.models import PadGeometry, pool_depth, pool_rgb
+from estimation.tactile.training import SAMPLE_FIELDS
+from tacgraph_gym.sim.grasp_spring import ElasticGrasp
+from tacgraph_gym.sim.objects import TRAIN_OBJECTS
+from tacgraph_gym.sim.pokes import Poke
+from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig
+from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
+
+__all__ = ["KINDS", "TactileDataConfig", "make_tactile_data", "pad_geometry"]
+
+#: Sample kinds, by their code in ``kind``.
+KINDS = ("rest", "poke", "delta")
+_FIELDS = SAMPLE_FIELDS
+
+
+@dataclass(frozen=True)
+class TactileDataConfig:
+    """One data set.
+
+    Attributes:
+        objects: Object names (or mesh paths) to grasp, one drawn uniformly per grasp.
+        samples: Total number of samples.
+        seed: Seeds every shard (see the module docstring).
+        shard_size: Samples per shard file.
+        pokes_per_grasp: Random pokes after each grasp.
+        deltas_per_grasp: Random delta motions rendered after each grasp.
+        max_translation_m: (x, y, z) largest delta-motion translation, gripper frame.
+        max_rotation_rad: (x, y, z) largest delta-motion rotation vector, gripper frame.
+        force_range_n: The pokes' force thresholds are drawn uniformly from this range.
+        end_in_pad_probability: Share of the delta motions rendered with the grasp slid along
+            the object's axis so that one of its ends lies inside the pads (a contact patch
+            that stops inside the pad, as near an object's end). Valid for objects of
+            constant cross-section along z, as the three train objects are; 0 draws nothing
+            extra, so data made without it is unchanged.
+    """
+
+    objects: tuple[str, ...] = TRAIN_OBJECTS
+    samples: int = 6000
+    seed: int = 0
+    shard_size: int = 240
+    pokes_per_grasp: int = 2
+    deltas_per_grasp: int = 3
+    max_translation_m: tuple[float, float, float] = (0.002, 0.0008, 0.002)
+    max_rotation_rad: tuple[float, float, float] = (0.07, 0.17, 0.07)
+    force_range_n: tuple[float, float] = (0.5, 5.0)
+    end_in_pad_probability: float = 0.0
+
+    def __post_init__(self):
+        if not self.objects:
+            raise ValueError("--objects must name at least one object")
+        for name in ("samples", "shard_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"--{name} must be a positive integer, got {value}")
+        if self.pokes_per_grasp < 0 or self.deltas_per_grasp < 0:
+            raise ValueError("pokes_per_grasp and deltas_per_grasp must be >= 0")
+        low, high = self.force_range_n
+        if not 0 < low <= high:
+            raise ValueError(f"force_range_n must be 0 < low <= high, got {self.force_range_n}")
+
+    @property
+    def shards(self) -> int:
+        return math.ceil(self.samples / self.shard_size)
+
+    def shard_samples(self, index: int) -> int:
+        """How many samples shard ``index`` holds (the last may be short)."""
+        return min(self.shard_size, self.samples - index * self.shard_size)
+
+
+def pad_geometry(pad: GelPadConfig | None = None, pool: int = 2) -> PadGeometry:
+    """The :class:`PadGeometry` of a renderer's pad config (default ``GelPadConfig()``)."""
+    pad = GelPadConfig() if pad is None else pad
+    return PadGeometry(
+        resolution_px=tuple(pad.resolution_px),
+        size_m=tuple(pad.size_m),
+        marker_grid=tuple(pad.marker_grid),
+        pool=pool,
+        contact_threshold_m=pad.contact_threshold_m,
+    )
+
+
+class _Collector:
+    """The open worlds (one per object) and the per-sample arrays of one shard."""
+
+    def __init__(self, config: TactileDataConfig, geometry: PadGeometry):
+        self.config = config
+        self.geometry = geometry
+        self.worlds: dict[str, TactileWorld] = {}
+        self.renderers: dict[str, PadRenderer] = {}
+        self.rows: list[dict] = []
+
+    def world(self, name: str) -> TactileWorld:
+        if name not in self.worlds:
+            world = TactileWorld(WorldConfig(object=name))
+            self.worlds[name] = world
+            self.renderers[name] = PadRenderer(world.object.mesh, world.config.pad)
+        return self.worlds[name]
+
+    def close(self) -> None:
+        for world in self.worlds.values():
+            world.close()
+
+    def add(
+        self,
+        left: PadReading,
+        right: PadReading,
+        gap_m,
+        in_hand_T,
+        wrench,
+        contact,
+        kind,
+        obj,
+        group,
+    ):
+        rotvec, translation = pose_to_rotvec(in_hand_T)
+        pool = self.geometry.pool
+        self.rows.append(
+            {
+                "rgb": pool_rgb(np.stack([left.rgb, right.rgb]), pool),
+                "depth_mm": (
+                    1e3 * pool_depth(np.stack([left.depth_m, right.depth_m]), pool)
+                ).astype(np.float16),
+                "marker_shift_px": np.stack([left.marker_shift_px, right.marker_shift_px]).astype(
+                    np.float32
+                ),
+                "gap_m": np.float32(gap_m),
+                "in_hand": np.concatenate([translation, rotvec]).astype(np.float32),
+                "wrench": np.asarray(wrench, dtype=np.float32),
+                "in_contact": bool(contact),
+                "kind": np.uint8(KINDS.index(kind)),
+                "object_index": np.uint8(obj),
+                "group": np.int32(group),
+            }
+        )
+
+    def add_frame(self, frame: Frame, kind: str, obj: int, group: int) -> None:
+        self.add(
+            frame.left,
+            frame.right,
+            frame.gripper_gap_m,
+            frame.truth.in_hand_T,
+            frame.truth.grasp_wrench,
+            frame.in_contact,
+            kind,
+            obj,
+            group,
+        )
+
+    def grasp_group(self, rng: np.random.Generator, group: int) -> None:
+        """One random grasp: its rest sample, random pokes, random delta motions."""
+        cfg = self.config
+        obj = int(rng.integers(len(cfg.objects)))
+        name = cfg.objects[obj]
+        world = self.world(name)
+        rest = world.reset(seed=int(rng.integers(2**31)))
+        self.add_frame(rest, "rest", obj, group)
+        for _ in range(cfg.pokes_per_grasp):
+            poke = Poke.from_action(
+                rng.uniform(-1.0, 1.0, 4), force_threshold_n=float(rng.uniform(*cfg.force_range_n))
+            )
+            try:
+                frame = world.poke(poke)
+            except (RuntimeError, ValueError):  # a start pose that touches, a target off the plate
+                continue
+            self.add_frame(frame, "poke", obj, group)
+        renderer, spring = self.renderers[name], ElasticGrasp(world.config.grasp)
+        grasp_T_rest = rest.truth.gripper_T_object_rest
+        for _ in range(cfg.deltas_per_grasp):
+            gripper_T_rest = grasp_T_rest
+            if cfg.end_in_pad_probability > 0 and rng.uniform() < cfg.end_in_pad_probability:
+                gripper_T_rest = _slide_to_end(grasp_T_rest, world.object.mesh.bounds, rng)
+            # A scale drawn first keeps small displacements as common as large ones.
+            scale = rng.uniform()
+            rotvec = scale * rng.uniform(-1, 1, 3) * np.asarray(cfg.max_rotation_rad)
+            shift = scale * rng.uniform(-1, 1, 3) * np.asarray(cfg.max_translation_m)
+            in_hand_T = pose_from_rotvec(rotvec, shift)
+            gripper_T_object = in_hand_T @ gripper_T_rest
+            left, right = renderer.render(gripper_T_object, in_hand_T, rest.gripper_gap_m, rng)
+            still = (np.zeros(3), np.zeros(3))
+            state = spring.state(
+                np.eye(4), gripper_T_object, gripper_T_rest, np.zeros(3), still, still
+            )
+            self.add(
+                left,
+                right,
+                rest.gripper_gap_m,
+                in_hand_T,
+                state.grasp_wrench,
+                True,
+                "delta",
+                obj,
+                group,
+            )
+
+
+def _slide_to_end(gripper_T_rest: np.ndarray, bounds: np.ndarray, rng) -> np.ndarray:
+    """The rest pose slid along the object's z axis so that its lower or upper end (object z
+    ``bounds[0, 2]`` or ``bounds[1, 2]``) lies between 6 mm short of and 10 mm past the
+    grasp centre, i.e. inside the 24 mm long pads.
+    """
+    center_z = (np.linalg.inv(gripper_T_rest) @ np.array([0.0, 0.0, 0.0, 1.0]))[2]
+    past_m = rng.uniform(-0.006, 0.010)
+    upper = rng.uniform() < 0.5
+    target_z = bounds[1, 2] - past_m if upper else bounds[0, 2] + past_m
+    slid = gripper_T_rest.copy()
+    slid[:3, 3] += (center_z - target_z) * gripper_T_rest[:3, 2]
+    return slid
+
+
+def _shard_path(out: Path, index: int) -> Path:
+    return out / f"shard_{index:05d}.npz"
+
+
+def _shard_complete(path: Path, expected: int) -> bool:
+    try:
+        with np.load(path) as shard:
+            return all(name in shard for name in _FIELDS) and len(shard["kind"]) == expected
+    except (OSError, ValueError, EOFError):
+        return False
+
+
+def make_tactile_data(config: TactileDataConfig, out: Path, progress: bool = True) -> list[Path]:
+    """Writes (or completes) the data set in ``out``; returns the shard paths.
+
+    Raises:
+        ValueError: If ``out`` holds a data set made with another config.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    geometry = pad_geometry()
+    manifest = {"config": asdict(config), "geometry": asdict(geometry)}
+    manifest = json.loads(json.dumps(manifest))  # tuples as lists, as read back
+    manifest_path = out / "manifest.json"
+    if manifest_path.exists():
+        existing = json.loads(manifest_path.read_text())
+        # A config field added after the data was made reads as its default.
+        defaults = json.loads(json.dumps(asdict(TactileDataConfig())))
+        existing["config"] = {**defaults, **existing.get("config", {})}
+        if existing != manifest:
+            raise ValueError(
+                f"{out} holds a tactile data set made with another config "
+                f"({manifest_path}); use a new --out folder"
+            )
+    else:
+        atomic_write(manifest_path, lambda h: h.write(json.dumps(manifest, indent=1)), binary=False)
+
+    paths = [_shard_path(out, i) for i in range(config.shards)]
+    todo = [i for i, path in enumerate(paths) if not _shard_complete(path, config.shard_samples(i))]
+    done = config.samples - sum(config.shard_samples(i) for i in todo)
+    collector = _Collector(config, geometry)
+    bar = tqdm(total=config.samples, initial=done, unit="sample", disable=not progress)
+    try:
+        background = None
+        for index in todo:
+            rng = np.random.default_rng([config.seed, index])
+            collector.rows = []
+            group = index * 10_000
+            expected = config.shard_samples(index)
+            while len(collector.rows) < expected:
+                before = len(collector.rows)
+                collector.grasp_group(rng, group)
+                group += 1
+                bar.update(min(len(collector.rows), expected) - before)
+            rows = collector.rows[:expected]
+            if background is None:
+                renderer = next(iter(collector.renderers.values()))
+                background = pool_rgb(renderer.background_rgb("left"), geometry.pool)
+            arrays = {name: np.stack([row[name] for row in rows]) for name in _FIELDS}
+            arrays["background"] = background
+            arrays["objects"] = np.array([str(name) for name in config.objects])
+            atomic_write(paths[index], lambda handle, a=arrays: np.savez_compressed(handle, **a))
+    finally:
+        bar.close()
+        collector.close()
+    return paths

@@ -1,0 +1,149 @@
+"""The ``learned`` tactile source: the paper's tactile models run on the simulated pad images.
+
+Where the ``oracle`` source reads the simulator's truth, this one sees only what a real robot
+would: both pads' RGB images and marker fields, and the gripper's opening. The models
+(:mod:`estimation.tactile.models`, trained by ``tacgraph train-tactile`` on the three train
+objects only) give, per frame:
+
+- ``points_gripper``: each pad's predicted depth map, thresholded and de-projected with the
+  pad's pose (as ``tacgraph_gym.tactile.pad`` de-projects the true one), subsampled to
+  ``max_points_per_pad``;
+- ``in_hand_T``: the displacement model's δ_t;
+- ``grasp_wrench``: the wrench model's w_t, and ``in_contact`` its force norm above the
+  threshold.
+
+As for the oracle, the rest grasp (``frame.t == 0``) is the reference of the displacement and
+the wrench: at t = 0 they are the identity and zero and there is no contact, whatever the
+models would say (``tacgraph eval-tactile`` measures the models' raw outputs, t = 0
+included). Proprioception and the camera cloud are passed through.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from estimation.geometry.se3 import pose_from_rotvec
+from estimation.interface import Observation
+from estimation.tactile.models import WEIGHTS_DIR, TactileModels, TactilePrediction, deproject
+from tacgraph_gym.sim.world import Frame
+from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
+from tacgraph_gym.tactile.source import frame_observation, subsample_rows
+
+__all__ = ["LearnedSourceConfig", "LearnedTactileSource", "no_contact_image"]
+
+
+@dataclass(frozen=True)
+class LearnedSourceConfig:
+    """The ``learned`` tactile source.
+
+    Attributes:
+        weights: Folder of ``depth.pt``, ``displacement.pt`` and ``wrench.pt``; None for the
+            weights shipped in ``estimation/weights``.
+        max_points_per_pad: Each pad's predicted contact points are subsampled to at most
+            this many (uniformly, without replacement), as the oracle does.
+        contact_threshold_n: Contact when the predicted force's norm exceeds this, N; None
+            for the threshold stored with the wrench model.
+        pad: The pads' model; its lighting gives the no-contact image the depth model
+            subtracts (a real sensor would take one with nothing touching).
+    """
+
+    weights: str | Path | None = None
+    max_points_per_pad: int = 800
+    contact_threshold_n: float | None = None
+    pad: GelPadConfig = field(default_factory=GelPadConfig)
+
+    def __post_init__(self):
+        if isinstance(self.max_points_per_pad, bool) or self.max_points_per_pad < 1:
+            raise ValueError(
+                f"max_points_per_pad must be a positive integer, got {self.max_points_per_pad}"
+            )
+        if self.contact_threshold_n is not None and not self.contact_threshold_n > 0:
+            raise ValueError(f"contact_threshold_n must be > 0, got {self.contact_threshold_n}")
+
+
+def no_contact_image(pad: GelPadConfig | None = None) -> np.ndarray:
+    """The (H, W, 3) uint8 image of a pad with nothing touching it (markers at rest).
+
+    The image depends on the pad's lighting only, not on any object: a small box stands in
+    for the object the renderer needs. ``pad`` defaults to ``GelPadConfig()``.
+    """
+    pad = GelPadConfig() if pad is None else pad
+    return PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), pad).background_rgb("left")
+
+
+@functools.lru_cache(maxsize=4)
+def _load(folder: Path) -> TactileModels:
+    """The models in ``folder``, loaded once per process (an evaluation builds a source per
+    episode). Callers never modify them: a different threshold gets a copy.
+    """
+    return TactileModels.load(folder)
+
+
+class LearnedTactileSource:
+    """The tactile models as a tactile source (see the module docstring).
+
+    Args:
+        config: Which weights, how many points, the contact threshold.
+        models: Already loaded models (then ``config.weights`` is ignored), e.g. to share
+            one copy between sources.
+
+    Raises:
+        estimation.tactile.models.TactileWeightsError: If a weights file is missing,
+            truncated or does not fit; the message says how to regenerate it.
+    """
+
+    name = "learned"
+
+    def __init__(self, config: LearnedSourceConfig = LearnedSourceConfig(), models=None):
+        if not isinstance(config, LearnedSourceConfig):
+            raise TypeError(f"config must be a LearnedSourceConfig, got {type(config).__name__}")
+        self.config = config
+        if models is None:
+            folder = WEIGHTS_DIR if config.weights is None else Path(config.weights)
+            models = _load(folder.resolve())
+        if config.contact_threshold_n is not None:
+            models = dataclasses.replace(models, contact_threshold_n=config.contact_threshold_n)
+        self.models = models
+        self._background = no_contact_image(config.pad)
+
+    def predict(self, frame: Frame) -> TactilePrediction:
+        """The models' raw outputs for one frame (no t = 0 convention)."""
+        return self.models.predict(
+            (frame.left.rgb, frame.right.rgb),
+            self._background,
+            (frame.left.marker_shift_px, frame.right.marker_shift_px),
+            frame.gripper_gap_m,
+        )
+
+    def points(self, frame: Frame, prediction: TactilePrediction) -> list[np.ndarray]:
+        """Each pad's (N, 3) m predicted contact points, gripper frame, all of them."""
+        geometry = self.models.geometry
+        pads = (frame.left, frame.right)
+        return [
+            deproject(prediction.depth_m[i], pad.gripper_T_pad, geometry)
+            for i, pad in enumerate(pads)
+        ]
+
+    def observe(self, frame: Frame, rng: np.random.Generator) -> Observation:
+        """The estimator's inputs for one frame.
+
+        Args:
+            frame: A frame from :class:`~tacgraph_gym.sim.world.TactileWorld`.
+            rng: Draws the points' subsample (the only randomness).
+        """
+        prediction = self.predict(frame)
+        if frame.t == 0:
+            in_hand_T, grasp_wrench, in_contact = np.eye(4), np.zeros(6), False
+        else:
+            in_hand_T = pose_from_rotvec(prediction.in_hand[3:], prediction.in_hand[:3])
+            grasp_wrench, in_contact = prediction.grasp_wrench, prediction.in_contact
+        points = []
+        for pad_points in self.points(frame, prediction):
+            points.append(subsample_rows(pad_points, self.config.max_points_per_pad, rng))
+        return frame_observation(frame, points, in_hand_T, grasp_wrench, in_contact)

@@ -1,0 +1,520 @@
+"""GelSight-Mini-like tactile rendering of a grasped rigid object on two gel pads.
+
+Frames (lengths in m):
+
+* Gripper frame: origin midway between the two undeformed gel surfaces, at the centre of the
+  pads' sensing area; +z is the approach direction (palm to fingertips), +y the closing axis
+  from the left pad to the right pad, x = y x z. The left gel surface is the plane
+  y = -gap_m / 2 (gel at y < -gap_m / 2), the right one y = +gap_m / 2.
+* Pad frame (camera convention): z is the viewing direction from inside the sensor toward the
+  object, x runs along image columns (+z of the gripper on both pads), y along image rows. The
+  undeformed gel surface is the plane z = 0, the gel fills -gel_thickness_m < z < 0.
+* Pixels: (u, v) = (column, row) in px, floats, with integer values at pixel centres, so pixel
+  (row r, col c) is centred at (u, v) = (c, r) and at pad
+  ((c + 0.5 - W / 2) * size_x / W, (r + 0.5 - H / 2) * size_y / H, 0).
+
+Per pad the renderer casts one ray per pixel (and one per marker) from the back of the gel along
++z of the pad against the object; the indentation depth is how far the first hit lies below the
+gel surface. The RGB image is shaded by photometric stereo from the (slightly blurred) depth map
+with three coloured point LEDs at the border of the gel, behind its surface (so a flat membrane
+pressed toward the camera sees them at a lower angle and darkens: the cue that makes the depth
+of a flat press observable, as the near LEDs of a GelSight Mini do), markers are dark dots
+that follow the object's in-hand displacement inside the contact patch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from estimation.geometry.se3 import invert_pose, make_pose, rotate_vectors, transform_points
+from estimation.validate import check_finite, check_rigid_transform
+
+SIDES = ("left", "right")
+
+# Columns are the pad axes (x, y, z) in gripper coordinates; see the module docstring.
+_GRIPPER_R_PAD = {
+    "left": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+    "right": np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]),
+}
+# Rays whose direction is this close to parallel to the hit triangle are treated as misses.
+_GRAZING_COS = 1e-9
+
+
+@dataclass(frozen=True)
+class GelPadConfig:
+    """A GelSight-Mini-like pad. Lengths in metres, colours in uint8 levels (0-255).
+
+    Attributes:
+        size_m: (rows extent along pad y, cols extent along pad x) of the sensing area.
+        resolution_px: (H, W) of the images; the native GelSight Mini is 240 x 320.
+        gel_thickness_m: Elastomer thickness; indentation depth saturates at this value.
+        marker_grid: (rows, cols) of markers, evenly spaced with a half-pitch margin.
+        contact_threshold_m: Depth above which a pixel is in contact (point cloud, patch).
+        marker_fade_m: Marker motion decays as exp(-(d / marker_fade_m)^2) at a distance d
+            outside the contact patch.
+        marker_radius_m: Radius of the printed marker dots.
+        image_noise_std: Standard deviation of the additive Gaussian image noise.
+        ambient_rgb: Image colour with all LEDs off (the grey-blue base of the gel).
+        led_rgb: Colour of each of the three LEDs (red, green, blue) at full intensity.
+        led_azimuth_rad: In-plane direction, from the pad centre toward each LED, as an angle in
+            the pad x-y plane from +x toward +y (so -pi/2 is the image top).
+        led_elevation_rad: Elevation of each LED above the gel plane seen from the pad centre;
+            low, as the LEDs shine in from the border of the gel.
+        led_distance_m: In-plane distance from the pad centre to each LED (outside the sensing
+            area). With ``led_elevation_rad`` it puts the LEDs
+            ``led_distance_m * tan(led_elevation_rad)`` behind the undeformed gel surface, so
+            the light reaches a membrane pressed ``d`` toward the camera at a lower angle: a
+            flat press darkens by about ``d / that height`` (4.6 % at 0.25 mm).
+        led_falloff_m: Length over which each LED's glow fades away from its border.
+        led_floor: Fraction of each LED's intensity that reaches the far side of the pad.
+        vignetting: Relative darkening at the image corners.
+        blur_sigma_m: Standard deviation of the Gaussian that smooths the height map before
+            shading (the elastomer rounds off sharp edges).
+        marker_rgb: Colour of the marker dots.
+        marker_opacity: How much a marker dot covers the gel behind it, in [0, 1].
+    """
+
+    size_m: tuple[float, float] = (0.018, 0.024)
+    resolution_px: tuple[int, int] = (120, 160)
+    gel_thickness_m: float = 0.0045
+    marker_grid: tuple[int, int] = (7, 9)
+    contact_threshold_m: float = 5e-5
+    marker_fade_m: float = 0.002
+    marker_radius_m: float = 0.0004
+    image_noise_std: float = 1.5
+    ambient_rgb: tuple[float, float, float] = (55.0, 62.0, 82.0)
+    led_rgb: tuple[tuple[float, float, float], ...] = (
+        (160.0, 40.0, 30.0),
+        (30.0, 140.0, 50.0),
+        (35.0, 50.0, 165.0),
+    )
+    led_azimuth_rad: tuple[float, float, float] = (-np.pi / 2, 5 * np.pi / 6, np.pi / 6)
+    led_elevation_rad: float = 0.35
+    led_distance_m: float = 0.015
+    led_falloff_m: float = 0.004
+    led_floor: float = 0.55
+    vignetting: float = 0.3
+    blur_sigma_m: float = 0.0003
+    marker_rgb: tuple[float, float, float] = (38.0, 38.0, 44.0)
+    marker_opacity: float = 0.9
+
+    def __post_init__(self):
+        positive = {
+            "size_m": self.size_m,
+            "resolution_px": self.resolution_px,
+            "gel_thickness_m": (self.gel_thickness_m,),
+            "marker_grid": self.marker_grid,
+            "contact_threshold_m": (self.contact_threshold_m,),
+            "marker_fade_m": (self.marker_fade_m,),
+            "marker_radius_m": (self.marker_radius_m,),
+            "led_falloff_m": (self.led_falloff_m,),
+            "led_elevation_rad": (self.led_elevation_rad,),
+            "led_distance_m": (self.led_distance_m,),
+        }
+        for name, values in positive.items():
+            if len(values) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in values):
+                raise ValueError(f"GelPadConfig.{name} must be positive, got {values}")
+        if len(self.led_rgb) != 3 or len(self.led_azimuth_rad) != 3:
+            raise ValueError("GelPadConfig needs exactly three LEDs (led_rgb, led_azimuth_rad)")
+        led_height_m = self.led_distance_m * np.tan(self.led_elevation_rad)
+        if not led_height_m > self.gel_thickness_m:
+            raise ValueError(
+                f"the LEDs sit led_distance_m * tan(led_elevation_rad) = {led_height_m:.4g} m "
+                f"behind the gel surface, which must exceed gel_thickness_m = "
+                f"{self.gel_thickness_m} m (a fully pressed membrane would pass them); raise "
+                "led_distance_m or led_elevation_rad"
+            )
+        if self.image_noise_std < 0 or self.blur_sigma_m < 0:
+            raise ValueError("GelPadConfig.image_noise_std and blur_sigma_m must be >= 0")
+
+    @property
+    def pixel_pitch_m(self) -> tuple[float, float]:
+        """(along rows / pad y, along columns / pad x) size of one pixel, m."""
+        return (
+            self.size_m[0] / self.resolution_px[0],
+            self.size_m[1] / self.resolution_px[1],
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class PadReading:
+    """One pad's reading. Pixel coordinates are (u, v) = (column, row), in px, floats.
+
+    Attributes:
+        rgb: (H, W, 3) uint8 GelSight-like image.
+        depth_m: (H, W) gel indentation, m, exactly 0 outside the contact patch.
+        marker_rest_px: (M, 2) marker centres in the undisplaced grasp, px, row-major over the
+            marker grid.
+        marker_shift_px: (M, 2) displacement of each marker, px.
+        points_gripper: (N, 3) tactile point cloud, gripper frame, m: the contact pixels
+            (depth > contact_threshold_m) de-projected onto the object surface, row-major.
+            Where the object reaches through the whole gel (depth saturated at
+            gel_thickness_m) the point is on the back of the gel instead.
+        gripper_T_pad: (4, 4) pose of the pad frame.
+    """
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    marker_rest_px: np.ndarray
+    marker_shift_px: np.ndarray
+    points_gripper: np.ndarray
+    gripper_T_pad: np.ndarray
+
+
+def _check_side(side: str) -> None:
+    if side not in SIDES:
+        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+
+
+def _check_gap(gap_m) -> float:
+    gap = check_finite("gap_m", gap_m, ())
+    if gap <= 0:
+        raise ValueError(f"gap_m must be > 0, got {float(gap)}")
+    return float(gap)
+
+
+def _make_intersector(mesh: trimesh.Trimesh):
+    """Embree ray intersector for ``mesh``, or trimesh's pure-numpy one without embreex."""
+    try:
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+    except ImportError:  # pragma: no cover - embreex is a dependency; this is the slow path
+        from trimesh.ray.ray_triangle import RayMeshIntersector
+    return RayMeshIntersector(mesh)
+
+
+class PadRenderer:
+    """Renders both gel pads of a parallel-jaw gripper holding one rigid object.
+
+    Everything that does not depend on the pose (ray grids in the pad frame, marker windows,
+    the no-contact background, the lighting fields) is computed once here.
+
+    Args:
+        mesh: The object, in its own frame, m. Should be watertight.
+        config: The pad model.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, config: GelPadConfig = GelPadConfig()):
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ValueError("mesh must be a non-empty trimesh.Trimesh")
+        self.mesh = mesh
+        self.config = config
+        self._intersector = _make_intersector(mesh)
+        # float64 plane of every face, object frame: the exact hit point along a ray
+        self._face_normals = np.asarray(mesh.face_normals, dtype=float)
+        self._face_offsets = np.einsum("ij,ij->i", self._face_normals, mesh.triangles[:, 0, :])
+
+        height, width = config.resolution_px
+        self._pitch_m = np.array(config.pixel_pitch_m)  # (rows, cols)
+        cols = np.arange(width, dtype=float)
+        rows = np.arange(height, dtype=float)
+        pad_x = (cols + 0.5 - width / 2) * self._pitch_m[1]
+        pad_y = (rows + 0.5 - height / 2) * self._pitch_m[0]
+        grid_x, grid_y = np.meshgrid(pad_x, pad_y)  # (H, W) each
+
+        marker_rows, marker_cols = config.marker_grid
+        marker_v = (np.arange(marker_rows) + 0.5) * height / marker_rows - 0.5
+        marker_u = (np.arange(marker_cols) + 0.5) * width / marker_cols - 0.5
+        mu, mv = np.meshgrid(marker_u, marker_v)
+        self._marker_rest_px = np.stack([mu.ravel(), mv.ravel()], axis=1)
+        self._marker_pad_xy = self._px_to_pad_xy(self._marker_rest_px)
+        self._marker_pixel = (
+            np.clip(np.rint(self._marker_rest_px[:, 1]).astype(int), 0, height - 1),
+            np.clip(np.rint(self._marker_rest_px[:, 0]).astype(int), 0, width - 1),
+        )
+
+        # Rays in the pad frame: every pixel, then every marker, from the back of the gel.
+        ray_xy = np.concatenate(
+            [np.stack([grid_x.ravel(), grid_y.ravel()], axis=1), self._marker_pad_xy]
+        )
+        self._pad_ray_origins = np.column_stack(
+            [ray_xy, np.full(len(ray_xy), -config.gel_thickness_m)]
+        )
+
+        # Marker dots: a square window of pixel offsets around each (sub-pixel) centre.
+        radius_px = config.marker_radius_m / self._pitch_m.min()
+        half = int(np.ceil(radius_px + 1.0))
+        offsets = np.arange(-half, half + 1)
+        self._marker_radius_px = radius_px
+        self._window_dv, self._window_du = (o.ravel() for o in np.meshgrid(offsets, offsets))
+
+        self._build_lighting(grid_x, grid_y)
+
+    # ----------------------------------------------------------------------------- geometry
+    def _px_to_pad_xy(self, uv_px: np.ndarray) -> np.ndarray:
+        """(N, 2) pixel (u, v) to (N, 2) pad (x, y), m."""
+        height, width = self.config.resolution_px
+        return np.column_stack(
+            [
+                (uv_px[:, 0] + 0.5 - width / 2) * self._pitch_m[1],
+                (uv_px[:, 1] + 0.5 - height / 2) * self._pitch_m[0],
+            ]
+        )
+
+    @staticmethod
+    def gripper_T_pad(side: str, gap_m: float) -> np.ndarray:
+        """The (4, 4) pose of one pad's camera frame in the gripper frame.
+
+        Args:
+            side: "left" (at y = -gap_m / 2, looking along +y) or "right" (at +gap_m / 2,
+                looking along -y).
+            gap_m: Distance between the two undeformed gel surfaces, m, > 0.
+
+        Raises:
+            ValueError: On an unknown side or a gap that is not finite and positive.
+        """
+        _check_side(side)
+        gap = _check_gap(gap_m)
+        sign = -1.0 if side == "left" else 1.0
+        return make_pose(_GRIPPER_R_PAD[side], [0.0, sign * gap / 2, 0.0])
+
+    # ----------------------------------------------------------------------------- shading
+    def _build_lighting(self, grid_x: np.ndarray, grid_y: np.ndarray) -> None:
+        """Precomputes the LED positions, per-pixel LED intensities and the background."""
+        cfg = self.config
+        azimuth = np.asarray(cfg.led_azimuth_rad, dtype=float)
+        # LEDs at the border, on the camera side of the membrane (pad -z), pad frame.
+        self._led_height_m = np.float32(cfg.led_distance_m * np.tan(cfg.led_elevation_rad))
+        led_xy = cfg.led_distance_m * np.column_stack([np.cos(azimuth), np.sin(azimuth)])
+        grid_xy = np.stack([grid_x, grid_y], axis=-1).astype(np.float32)  # (H, W, 2)
+        # (H, W, 3 lights, 2) in-plane offset from each pixel toward each LED
+        self._to_led_xy = (led_xy[None, None] - grid_xy[:, :, None]).astype(np.float32)
+        # Cosine of incidence on the flat, undeformed membrane: what a pressed one is shaded
+        # relative to, so the no-contact image is exactly the background.
+        self._flat_shade = self._incidence(np.zeros(grid_x.shape, np.float32), 0.0, 0.0)
+
+        # Each LED glows brightest at the border it sits on and fades across the pad.
+        half_extent = np.array([cfg.size_m[1], cfg.size_m[0]]) / 2
+        intensity = []
+        for az in azimuth:
+            toward = np.array([np.cos(az), np.sin(az)])
+            reach = np.abs(toward) @ half_extent  # support of the pad rectangle along `toward`
+            distance = reach - (grid_x * toward[0] + grid_y * toward[1])
+            glow = np.exp(-distance / cfg.led_falloff_m)
+            intensity.append(cfg.led_floor + (1.0 - cfg.led_floor) * glow)
+        radius2 = (grid_x / half_extent[0]) ** 2 + (grid_y / half_extent[1]) ** 2
+        vignette = 1.0 - cfg.vignetting * radius2 / 2.0  # corners have radius2 = 2
+        # (H, W, 3 lights) intensity times vignette; (3 lights, 3 channels) colours
+        self._led_field = (np.stack(intensity, axis=-1) * vignette[..., None]).astype(np.float32)
+        self._led_rgb = np.asarray(cfg.led_rgb, dtype=np.float32)
+        self._ambient_field = (vignette[..., None] * np.asarray(cfg.ambient_rgb)).astype(np.float32)
+        self._background = self._ambient_field + self._led_field @ self._led_rgb
+        self._blur_sigma_px = cfg.blur_sigma_m / self._pitch_m
+
+    def _incidence(self, height_m: np.ndarray, slope_x, slope_y) -> np.ndarray:
+        """(H, W, 3 lights) cosine of incidence of each LED's light on the membrane.
+
+        Args:
+            height_m: (H, W) how far the membrane is pressed toward the camera, m.
+            slope_x, slope_y: (H, W) or scalar d height / d pad x, y.
+        """
+        # The membrane is at pad z = -height; its normal toward the camera is
+        # (-dh/dx, -dh/dy, -1) / norm, so a pressed area's rim faces outward, into the lights.
+        # The vector from the membrane to an LED: (to_led_xy, height - led_height).
+        to_led = self._to_led_xy
+        to_led_z = height_m[..., None] - self._led_height_m
+        length = np.sqrt(to_led[..., 0] ** 2 + to_led[..., 1] ** 2 + to_led_z**2)
+        slope_x = np.asarray(slope_x, np.float32)[..., None]
+        slope_y = np.asarray(slope_y, np.float32)[..., None]
+        inv_norm = 1.0 / np.sqrt(1.0 + slope_x**2 + slope_y**2)
+        dot = -slope_x * to_led[..., 0] - slope_y * to_led[..., 1] - to_led_z
+        return (dot * inv_norm / length).astype(np.float32)
+
+    def background_rgb(self, side: str) -> np.ndarray:
+        """The (H, W, 3) uint8 no-contact image of a pad, without noise or markers' motion.
+
+        Both pads are the same sensor, so both sides share one background; markers are drawn
+        at rest.
+        """
+        _check_side(side)
+        image = self._background.copy()
+        self._draw_markers(image, self._marker_rest_px)
+        return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+    def _shade(self, depth_m: np.ndarray) -> np.ndarray:
+        """(H, W, 3) float32 image of the gel under indentation ``depth_m`` (H, W), m."""
+        if not np.any(depth_m):
+            return self._background.copy()
+        height = ndimage.gaussian_filter(
+            depth_m.astype(np.float32), self._blur_sigma_px, mode="nearest", truncate=3.0
+        )
+        slope_y, slope_x = np.gradient(height, *self._pitch_m.astype(np.float32))
+        # Relative to the flat membrane, so the background is exactly the no-contact image.
+        gain = np.maximum(self._incidence(height, slope_x, slope_y), 0.0) / self._flat_shade
+        return self._ambient_field + (self._led_field * gain) @ self._led_rgb
+
+    def _draw_markers(self, image: np.ndarray, centres_px: np.ndarray) -> None:
+        """Blends anti-aliased dark dots at (M, 2) (u, v) ``centres_px`` into ``image``."""
+        height, width = self.config.resolution_px
+        base_u = np.floor(centres_px[:, 0]).astype(int)
+        base_v = np.floor(centres_px[:, 1]).astype(int)
+        cols = base_u[:, None] + self._window_du  # (M, K*K)
+        rows = base_v[:, None] + self._window_dv
+        distance = np.hypot(cols - centres_px[:, :1], rows - centres_px[:, 1:])
+        coverage = np.clip(self._marker_radius_px + 0.5 - distance, 0.0, 1.0)
+        inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & (coverage > 0)
+        alpha = np.zeros(height * width, dtype=np.float32)
+        np.maximum.at(alpha, rows[inside] * width + cols[inside], coverage[inside])
+        alpha = (self.config.marker_opacity * alpha).reshape(height, width, 1)
+        image *= 1.0 - alpha
+        image += alpha * np.asarray(self.config.marker_rgb, dtype=np.float32)
+
+    # ----------------------------------------------------------------------------- rendering
+    def render(
+        self,
+        gripper_T_object: np.ndarray,
+        in_hand_T: np.ndarray,
+        gap_m: float,
+        rng: np.random.Generator,
+    ) -> tuple[PadReading, PadReading]:
+        """Renders both pads.
+
+        Args:
+            gripper_T_object: (4, 4) pose of the object in the gripper frame (already including
+                the in-hand displacement).
+            in_hand_T: (4, 4) in-hand displacement since the rest grasp, gripper frame
+                (gripper_T_object = in_hand_T @ gripper_T_object_rest); it moves the markers.
+            gap_m: Distance between the two undeformed gel surfaces, m, > 0.
+            rng: Source of the image noise (left pad drawn first, then right).
+
+        Returns:
+            The (left, right) readings.
+
+        Raises:
+            ValueError: If a pose is not a rigid transform or gap_m is not finite and > 0.
+            TypeError: If rng is not a numpy Generator.
+        """
+        gripper_T_object = check_rigid_transform("gripper_T_object", gripper_T_object)
+        in_hand_T = check_rigid_transform("in_hand_T", in_hand_T)
+        gap = _check_gap(gap_m)
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        return tuple(
+            self._render_pad(side, gripper_T_object, in_hand_T, gap, rng) for side in SIDES
+        )
+
+    def _cast(self, pad_T_object: np.ndarray, first_ray: int = 0) -> np.ndarray:
+        """Casts the pad rays from ``first_ray`` on against the object.
+
+        Returns:
+            (R,) indentation depth under each ray (pixels, then markers), m, in
+            [0, gel_thickness_m].
+        """
+        object_T_pad = invert_pose(pad_T_object)
+        pad_origins = self._pad_ray_origins[first_ray:]
+        origins = transform_points(object_T_pad, pad_origins)
+        direction = object_T_pad[:3, 2].copy()
+        triangle = self._intersector.intersects_first(
+            origins, np.broadcast_to(direction, origins.shape)
+        )
+        depth = np.zeros(len(origins))
+        hit = np.flatnonzero(triangle >= 0)
+        if hit.size == 0:
+            return depth
+        # Embree only says which face is hit (in float32); the hit itself comes from that
+        # face's plane in the pad frame, n . p = offset, in float64.
+        pad_n_face = rotate_vectors(pad_T_object, self._face_normals)
+        pad_offset = self._face_offsets + pad_n_face @ pad_T_object[:3, 3]
+        normal, offset = pad_n_face[triangle[hit]], pad_offset[triangle[hit]]
+        cos = normal[:, 2]  # against the ray direction, +z of the pad
+        entering = cos < -_GRAZING_COS
+        xy = pad_origins[hit, :2]
+        z_hit = (offset - normal[:, 0] * xy[:, 0] - normal[:, 1] * xy[:, 1]) / np.where(
+            entering, cos, -1.0
+        )
+        thickness = self.config.gel_thickness_m
+        # A ray whose first face is one it leaves through starts inside the object: the object
+        # reaches through the whole gel and the depth saturates.
+        leaving = cos > _GRAZING_COS
+        depth[hit] = np.where(
+            entering, np.clip(-z_hit, 0.0, thickness), np.where(leaving, thickness, 0.0)
+        )
+        return depth
+
+    def _render_pad(
+        self,
+        side: str,
+        gripper_T_object: np.ndarray,
+        in_hand_T: np.ndarray,
+        gap_m: float,
+        rng: np.random.Generator,
+    ) -> PadReading:
+        cfg = self.config
+        height, width = cfg.resolution_px
+        n_pixels = height * width
+        gripper_T_pad = self.gripper_T_pad(side, gap_m)
+        depth_all = self._cast(invert_pose(gripper_T_pad) @ gripper_T_object)
+
+        depth_m = depth_all[:n_pixels].reshape(height, width)
+        contact = depth_m > cfg.contact_threshold_m
+        # The hit points: each contact pixel's ray, depth_m below the gel surface.
+        pad_p_contact = np.column_stack(
+            [self._pad_ray_origins[:n_pixels][contact.ravel(), :2], -depth_m[contact]]
+        )
+        points_gripper = transform_points(gripper_T_pad, pad_p_contact)
+
+        # Markers are printed on the gel, which sticks to the object: each follows the
+        # material point it touched in the rest grasp, so cast the marker rays at rest.
+        gripper_T_object_rest = invert_pose(in_hand_T) @ gripper_T_object
+        marker_depth_rest_m = self._cast(
+            invert_pose(gripper_T_pad) @ gripper_T_object_rest, first_ray=n_pixels
+        )
+        marker_shift_px = self._marker_shift(
+            contact,
+            depth_all[n_pixels:],
+            marker_depth_rest_m,
+            gripper_T_pad,
+            in_hand_T,
+        )
+        image = self._shade(depth_m)
+        self._draw_markers(image, self._marker_rest_px + marker_shift_px)
+        if cfg.image_noise_std > 0:
+            noise = rng.standard_normal(image.shape, dtype=np.float32)
+            image += np.float32(cfg.image_noise_std) * noise
+        rgb = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+        return PadReading(
+            rgb=rgb,
+            depth_m=depth_m,
+            marker_rest_px=self._marker_rest_px.copy(),
+            marker_shift_px=marker_shift_px,
+            points_gripper=points_gripper,
+            gripper_T_pad=gripper_T_pad,
+        )
+
+    def _marker_shift(
+        self,
+        contact: np.ndarray,
+        marker_depth_m: np.ndarray,
+        marker_depth_rest_m: np.ndarray,
+        gripper_T_pad: np.ndarray,
+        in_hand_T: np.ndarray,
+    ) -> np.ndarray:
+        """(M, 2) marker displacement, px: the in-plane motion of the gel under each marker.
+
+        Args:
+            contact: (H, W) bool contact patch.
+            marker_depth_m: (M,) indentation under each marker's centre now, m.
+            marker_depth_rest_m: (M,) the same in the rest grasp, m.
+            gripper_T_pad: (4, 4) pad pose.
+            in_hand_T: (4, 4) in-hand displacement, gripper frame.
+        """
+        n_markers = len(self._marker_rest_px)
+        if not contact.any():
+            return np.zeros((n_markers, 2))
+        in_contact = marker_depth_m > self.config.contact_threshold_m
+        # The gel surface point under each marker in the rest grasp: on the object where it
+        # touched, else the undeformed gel surface.
+        pad_p_marker = np.column_stack([self._marker_pad_xy, -marker_depth_rest_m])
+        gripper_p_marker = transform_points(gripper_T_pad, pad_p_marker)
+        # in_hand_T p - p, written so that an identity displacement gives exactly zero.
+        gripper_motion = gripper_p_marker @ (in_hand_T[:3, :3] - np.eye(3)).T + in_hand_T[:3, 3]
+        pad_motion = rotate_vectors(invert_pose(gripper_T_pad), gripper_motion)
+        shift_px = pad_motion[:, :2] / self._pitch_m[::-1]  # (x / col pitch, y / row pitch)
+
+        distance_m = ndimage.distance_transform_edt(~contact, sampling=self._pitch_m)
+        distance_m = distance_m[self._marker_pixel]
+        weight = np.where(in_contact, 1.0, np.exp(-((distance_m / self.config.marker_fade_m) ** 2)))
+        return shift_px * weight[:, None]

@@ -1,0 +1,56 @@
+"""``tacgraph train`` on a tiny budget: checkpoints, resume, the saved model acts."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import tacgraph_gym  # noqa: F401  (registers the envs)
+from policies.cli import main
+from policies.train import TrainConfig, latest_checkpoint
+
+
+def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
+    from stable_baselines3 import PPO
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "ppo", "--n-envs", "1", "--out", str(out), "--particles", "2"]
+    argv += ["--checkpoint-every", "8", "--eval-every", "12", "--eval-episodes", "1"]
+    assert main([*argv, "--timesteps", "16"]) == 0
+    assert (out / "model.zip").exists() and (out / "config.json").exists()
+    assert (out / "learning_curve.png").exists()
+    assert latest_checkpoint(out)[1] == 16
+    assert main([*argv, "--timesteps", "24", "--resume"]) == 0
+    assert latest_checkpoint(out)[1] == 24
+
+    # The checkpoint is an evaluation policy: --policies ppo:PATH.
+    from policies.evaluation.runner import EvaluationConfig, run_evaluation
+
+    result = run_evaluation(
+        EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'model.zip'}",), episodes=1),
+        progress=False,
+    )
+    (episode,) = result.episodes
+    assert (
+        episode.policy == f"ppo:{out / 'model.zip'}"
+        and len(episode.steps) == len(episode.pokes) + 1
+    )
+    with pytest.raises(FileNotFoundError, match="tacgraph train"):
+        EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'missing.zip'}",))
+
+    model = PPO.load(out / "model.zip")
+    env = gym.make("TacGraph/PegInsertion-v0", object="wrench")
+    observation, _ = env.reset(seed=0)
+    action, _ = model.predict(observation, deterministic=True)
+    assert env.action_space.contains(action.astype(np.float32))
+    env.close()
+
+
+def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
+    with pytest.raises(ValueError, match="algo"):
+        TrainConfig(algo="alphazero")
+    with pytest.raises(ValueError, match="timesteps"):
+        TrainConfig(timesteps=0)
+    code = main(["train", "--out", str(tmp_path / "none"), "--resume", "--timesteps", "8"])
+    assert code == 2 and "no checkpoint" in capsys.readouterr().err
