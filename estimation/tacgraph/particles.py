@@ -15,15 +15,18 @@ the best distinct ones are kept.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial.distance import cdist
+import trimesh
 from scipy.spatial.transform import Rotation
 
-from estimation.factors.residuals import geometric_consistency_jacobian, huber_residual
-from estimation.geometry.sdf import SdfConfig, signed_distance_field
+from estimation.factors.kernels import geometric_consistency_jacobian
+from estimation.factors.residuals import huber_residual
+from estimation.geometry.sdf import SdfConfig, SignedDistanceField, signed_distance_field
 from estimation.geometry.se3 import invert_pose, make_pose, transform_points
 from estimation.interface import Observation, Scene
+from estimation.validate import check_int
 
 
 @dataclass(frozen=True)
@@ -32,9 +35,7 @@ class ParticleConfig:
 
     Attributes:
         directions: Closing-axis candidates (distinct face normals) to try. Curved faces
-            match the observed width along many normals: with 8, a quarter cylinder's
-            grasp was missed (final ADD 23 mm in one episode of ten; 16 keeps all ten under
-            1 mm).
+            match the observed width along many normals, so a few would miss the grasp.
         rotations: Rotations about the closing axis per direction, over half a turn.
         offsets: Offsets along the fingers per (direction, rotation).
         tip_range_m: Where along gripper +z the object's far end may start.
@@ -45,8 +46,12 @@ class ParticleConfig:
         distinct_m: Particles closer than this (m, rotation counted at 20 mm) are duplicates.
         icp_bounded: ICP takes the object SDF's cheap bound off its grid, not the exact
             distance (see :func:`icp_refine_many`).
-        icp_prune_after: After this many ICP steps only the 2 × (particles asked for)
-            lowest-cost candidates go on (None: all go on; see :func:`icp_refine_many`).
+        icp_prune: Prune the ICP: after ``icp_prune_after`` steps only the 2 × (particles
+            asked for) lowest-cost candidates go on (see :func:`icp_refine_many`).
+        icp_prune_after: The ICP steps before ``icp_prune`` prunes.
+
+    Raises:
+        ValueError: For a negative or non-integer ``icp_prune_after``.
     """
 
     directions: int = 16
@@ -59,22 +64,41 @@ class ParticleConfig:
     icp_huber_m: float = 1.5e-3
     distinct_m: float = 0.002
     icp_bounded: bool = False
-    icp_prune_after: int | None = None
+    icp_prune: bool = False
+    icp_prune_after: int = 4
 
     def __post_init__(self):
-        prune = self.icp_prune_after
-        if prune is not None and (
-            isinstance(prune, bool) or not isinstance(prune, int) or prune < 0
-        ):
-            raise ValueError(f"icp_prune_after must be an integer >= 0 or None, got {prune!r}")
+        check_int("icp_prune_after", self.icp_prune_after, 0)
 
 
-def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: float, huber_m=0.0):
-    """Point-to-surface ICP: damped Gauss-Newton on sum_i SDF(o_r⁻¹ P_i)² (Huber beyond
-    ``huber_m``, so stray points do not drag the fit).
+class InitialParticles(NamedTuple):
+    """What :func:`initial_particles` returns.
+
+    Attributes:
+        object_sdf: The object's SDF (object frame).
+        points_gripper: (N, 3) m, the t = 0 cloud, gripper frame.
+        seeds: (rest pose (4, 4), ICP cost m²) pairs, best first.
+    """
+
+    object_sdf: SignedDistanceField
+    points_gripper: np.ndarray
+    seeds: list[tuple[np.ndarray, float]]
+
+
+def icp_refine(
+    rest_T: np.ndarray,
+    points_gripper: np.ndarray,
+    object_sdf: SignedDistanceField,
+    iterations: int,
+    damping: float,
+    huber_m: float = 0.0,
+) -> tuple[np.ndarray, float]:
+    """Point-to-surface ICP: damped Gauss-Newton on Σ_i SDF(o_r⁻¹ P_i)².
+
+    Residuals beyond ``huber_m`` (m) are Huber-weighted, so stray points do not drag the fit.
 
     Returns:
-        The refined (4, 4) rest pose and its mean (robust) squared residual (m²).
+        The refined (4, 4) rest pose and its mean (robust) squared residual, m².
     """
     poses, costs = icp_refine_many(
         np.asarray(rest_T, float)[None], points_gripper, object_sdf, iterations, damping, huber_m
@@ -84,36 +108,43 @@ def icp_refine(rest_T, points_gripper, object_sdf, iterations: int, damping: flo
 
 def icp_refine_many(
     rest_T: np.ndarray,
-    points_gripper,
-    object_sdf,
+    points_gripper: np.ndarray,
+    object_sdf: SignedDistanceField,
     iterations: int,
     damping: float,
-    huber_m=0.0,
+    huber_m: float = 0.0,
     bounded: bool = False,
     prune_after: int | None = None,
     prune_keep: int | None = None,
-):
-    """:func:`icp_refine` of C candidate poses at once: every candidate's points go to the SDF
-    in one call, and the 6 x 6 systems are solved together (one candidate at a time spent
-    most of its time in per-call overhead: 1.5 ms a candidate, against 0.1 ms batched). A
-    candidate stops at its first step that does not lower its cost.
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`icp_refine` of C candidate poses at once.
+
+    Every candidate's points go to the SDF in one call, and the 6 x 6 systems are solved
+    together, as one candidate at a time would spend most of its time in per-call overhead.
+    A candidate stops at its first step that does not lower its cost.
 
     Args:
         rest_T: (C, 4, 4) starting rest poses.
         points_gripper: (N, 3) observed points, gripper frame, m.
+        object_sdf: The object's SDF (object frame).
+        iterations: Damped Gauss-Newton steps at most.
+        damping: Levenberg damping, relative to the Gauss-Newton matrix's trace.
+        huber_m: Huber threshold of the residuals, m (0: plain least squares).
         bounded: Off the object's grid, use the SDF's cheap upper bound
             (:meth:`~estimation.geometry.sdf.SignedDistanceField.evaluate_bounded`), not the exact
             distance: such points are 10 mm or more from the object, deep in the Huber
             loss's linear part.
         prune_after: After this many steps only the ``prune_keep`` lowest-cost candidates
-            go on; the others keep the pose and cost they reached (None: all go on). Four
-            steps sort them: on the curved objects, the 48 best at the end ranked in the
-            best 63 after four of twelve, and every one that ties the best at the end was
-            within 2× of the best after four (of 768 candidates).
+            go on; the others keep the pose and cost they reached. Not given, all go on. A
+            few steps already sort the candidates: the best at the end are among the best
+            after four.
         prune_keep: How many go on after ``prune_after``.
 
     Returns:
         (C, 4, 4) refined poses and their (C,) mean (robust) squared residuals, m².
+
+    Raises:
+        ValueError: For ``prune_after`` without a ``prune_keep`` of at least 1.
     """
     if prune_after is not None and (prune_keep is None or prune_keep < 1):
         raise ValueError(f"prune_after needs prune_keep >= 1, got {prune_keep!r}")
@@ -140,7 +171,7 @@ def icp_refine_many(
     costs = np.mean(residual**2, axis=1)
     active = np.arange(count)
     for iteration in range(iterations):
-        if prune_after is not None and iteration == prune_after and len(active) > prune_keep:
+        if prune_keep is not None and iteration == prune_after and len(active) > prune_keep:
             best = np.argsort(costs, kind="stable")[:prune_keep]
             active = active[np.isin(active, best)]
         if len(active) == 0:
@@ -165,8 +196,9 @@ def icp_refine_many(
 
 
 def _exp_many(xi: np.ndarray) -> np.ndarray:
-    """Pose3 exponential maps of (B, 6) (ω, v) (first-order translation: fine for small ICP
-    steps), (B, 4, 4).
+    """(B, 4, 4) Pose3 exponential maps of (B, 6) tangents (ω rad, v m).
+
+    The translation is first order, which is fine for small ICP steps.
     """
     poses = np.tile(np.eye(4), (len(xi), 1, 1))
     poses[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
@@ -175,8 +207,10 @@ def _exp_many(xi: np.ndarray) -> np.ndarray:
 
 
 def t0_points(observation: Observation, max_points: int, rng: np.random.Generator) -> np.ndarray:
-    """The t = 0 cloud P, gripper frame, that every estimator starts from: the tactile points, the
-    camera's cloud moved into the gripper frame, then a random subset of ``max_points``.
+    """The t = 0 cloud P that every estimator starts from.
+
+    The tactile points, then the camera's cloud moved into the gripper frame; of more than
+    ``max_points``, a random subset drawn from ``rng``.
 
     Returns:
         (N, 3) m, gripper frame.
@@ -203,14 +237,12 @@ def initial_particles(
     extra: list[np.ndarray] | None = None,
     tie_ratio: float | None = None,
     max_count: int | None = None,
-):
-    """What every estimator starts from (TacGraph, and the baselines, as the paper did): the
-    object's SDF, the t = 0 cloud (:func:`t0_points`) and ``count`` rest-pose particles
-    (:func:`initial_rest_poses`), drawing from ``rng`` in that order.
+) -> InitialParticles:
+    """What every estimator starts from: TacGraph, and the baselines, as the paper did.
 
-    Returns:
-        The object SDF, the (N, 3) cloud (gripper frame, m), and the (rest pose, ICP cost)
-        pairs, best first.
+    The object's SDF, the t = 0 cloud (:func:`t0_points`) and ``count`` rest-pose particles
+    (:func:`initial_rest_poses`, which describes the other arguments), drawing from ``rng``
+    in that order.
     """
     object_sdf = signed_distance_field(scene.object_mesh, object_sdf_config)
     points = t0_points(observation, max_points, rng)
@@ -218,12 +250,12 @@ def initial_particles(
         scene.object_mesh, object_sdf, points, observation.gripper_gap_m, count, rng, config, extra,
         tie_ratio, max_count,
     )  # fmt: skip
-    return object_sdf, points, seeds
+    return InitialParticles(object_sdf, points, seeds)
 
 
 def initial_rest_poses(
-    object_mesh,
-    object_sdf,
+    object_mesh: trimesh.Trimesh,
+    object_sdf: SignedDistanceField,
     points_gripper: np.ndarray,
     gap_m: float,
     count: int,
@@ -245,8 +277,8 @@ def initial_rest_poses(
         config: The heuristic's settings.
         extra: Rest poses to include as candidates (e.g. a known prior); always kept.
         tie_ratio: Past ``count``, distinct candidates whose ICP cost is within this factor
-            of the best one's are kept too, up to ``max_count`` in all (None: exactly
-            ``count``). Where the touch leaves directions open, many candidates fit the
+            of the best one's are kept too, up to ``max_count`` in all; not given, exactly
+            ``count``. Where the touch leaves directions open, many candidates fit the
             cloud equally well, and their order by cost is the noise's.
         max_count: The most particles kept with ``tie_ratio``.
 
@@ -284,7 +316,8 @@ def initial_rest_poses(
         return []
     limit = count if tie_ratio is None else max(count, max_count or count)
     refined_poses, refined_costs = [], []
-    for starts, prune in ((candidates, config.icp_prune_after), (extra, None)):
+    prune_after = config.icp_prune_after if config.icp_prune else None
+    for starts, prune in ((candidates, prune_after), (extra, None)):
         if starts:  # the extra poses on their own: never pruned
             poses, costs = icp_refine_many(
                 np.stack(starts), points_gripper, object_sdf, config.icp_iterations,
@@ -322,66 +355,34 @@ def _rotation_m(cos: np.ndarray) -> np.ndarray:
 
 
 def pose_distances_m(a_T: np.ndarray, b_T: np.ndarray) -> np.ndarray:
-    """(A, B) distances, m, between (A, 4, 4) and (B, 4, 4) poses: the translations' distance
-    plus the relative rotation's angle times 20 mm (how particles are told apart).
+    """(A, B) distances, m, between (A, 4, 4) and (B, 4, 4) poses, as particles are told apart.
+
+    The translations' distance plus the relative rotation's angle in
+    :data:`ROTATION_M_PER_RAD` metres.
     """
     gap_m = np.linalg.norm(a_T[:, None, :3, 3] - b_T[None, :, :3, 3], axis=-1)
     cos = (np.einsum("aji,bji->ab", a_T[:, :3, :3], b_T[:, :3, :3]) - 1.0) / 2.0
     return gap_m + _rotation_m(cos)
 
 
-def close_up_to_symmetry(rest_T: np.ndarray, symmetries: np.ndarray, limit_m: float) -> np.ndarray:
-    """Which poses are within ``limit_m`` of each other by :func:`pose_distances_m`, up to
-    the object's symmetries: ``close[i, j]`` when some ``S`` has ``d(T_i, T_j S) < limit_m``.
+def _closing_directions(
+    mesh: trimesh.Trimesh,
+    vertices: np.ndarray,
+    width: float,
+    rng: np.random.Generator,
+    config: ParticleConfig,
+) -> list[np.ndarray]:
+    """Distinct object-frame directions d (gripper +y) whose width matches the observed one.
 
-    The symmetries fix a point c of the object (its centre of mass), so ``T_j S`` puts c
-    where ``T_j`` does, and a pair can only be close if ``T_i c`` and ``T_j c`` are within
-    ``limit_m (1 + |c| / 20 mm)``; only those pairs are turned by every symmetry (all of
-    them, for the cylinder's 256 symmetries and 96 particles, took 230 ms).
-
-    Args:
-        rest_T: (A, 4, 4) poses.
-        symmetries: (S, 4, 4) object-frame transforms that fix a common point, identity
-            included (``estimation.geometry.metrics.symmetry_group``).
-        limit_m: The distance below which two poses are one.
-
-    Returns:
-        (A, A) bool.
-    """
-    if len(symmetries) == 1:  # the identity alone: the plain distances (4x cheaper)
-        return pose_distances_m(rest_T, rest_T @ symmetries[0]) < limit_m
-    count = len(rest_T)
-    # A point every symmetry fixes: (I - R_S) c = t_S (least squares: the nearest to the
-    # origin where they share an axis).
-    lhs = (np.eye(3) - symmetries[:, :3, :3]).reshape(-1, 3)
-    fixed_m = np.linalg.lstsq(lhs, symmetries[:, :3, 3].reshape(-1), rcond=None)[0]
-    reach_m = limit_m * (1.0 + np.linalg.norm(fixed_m) / ROTATION_M_PER_RAD)
-    anchor_m = rest_T[:, :3, :3] @ fixed_m + rest_T[:, :3, 3]
-    i, j = np.nonzero(cdist(anchor_m, anchor_m) < reach_m)
-    turned = rest_T[j][:, None] @ symmetries[None]  # (P, S, 4, 4)
-    gap_m = np.linalg.norm(rest_T[i][:, None, :3, 3] - turned[..., :3, 3], axis=-1)
-    cos = (np.einsum("pji,psji->ps", rest_T[i, :3, :3], turned[..., :3, :3]) - 1.0) / 2.0
-    near = (gap_m + _rotation_m(cos) < limit_m).any(axis=1)
-    close = np.zeros((count, count), dtype=bool)
-    close[i[near], j[near]] = True
-    return close
-
-
-def _closing_directions(mesh, vertices, width, rng, config) -> list[np.ndarray]:
-    """Distinct object-frame directions d (gripper +y) whose width matches the observed one:
-    face normals first (pads flat on faces), then directions perpendicular to the insertion
+    Face normals first (pads flat on faces), then directions perpendicular to the insertion
     axis, the closest widths first (pads on edges or corners). Face normals that do not
     match are the last resort.
 
     The perpendicular directions are tried even where a face normal matches: the width is
-    the gel's, within ``width_tolerance_m``, and an edge grasp can match a face by chance.
-    The rectangle (30 x 20 mm) held across two edges, its closing axis 17° off the 20 mm
-    side, is 27.9 mm wide, within 3 mm of its 30 mm side: from the face normals alone every
-    particle was 60-100° off, and TacGraph ended 13-18 mm off (seeds 88, 111, 132 and 182
-    of 200, on both rectangles). With them, 200 oracle episodes (seeds 0-199): rectangle
-    final ADD 1.01 → 0.73 mm, slanted rectangle 2.49 → 2.33 mm, both with none of those four
-    left. Without a matching face normal (a quarter cylinder held across its two arc edges,
-    45 mm apart, had none within 25° of its closing axis), they are the only candidates.
+    the gel's, within ``width_tolerance_m``, and an edge grasp can match a face by chance (a
+    30 x 20 mm box held across two edges, its closing axis 17° off the 20 mm side, is 27.9 mm
+    wide). Where no face normal matches (a quarter cylinder held across its two arc edges),
+    they are the only candidates.
     """
     faces = rng.choice(len(mesh.faces), size=256, p=mesh.area_faces / mesh.area_faces.sum())
     normals = np.vstack([mesh.face_normals[faces], -mesh.face_normals[faces]])
@@ -397,9 +398,16 @@ def _width_mismatch_m(directions: np.ndarray, vertices: np.ndarray, width: float
     return np.abs(np.ptp(vertices @ directions.T, axis=0) - width)
 
 
-def _distinct_matches(directions, vertices, width, config, chosen=None):
-    """In order, the directions whose width matches (after those already ``chosen``) and
-    those whose width does not, each list 5° apart, until ``config.directions`` match.
+def _distinct_matches(
+    directions: np.ndarray,
+    vertices: np.ndarray,
+    width: float,
+    config: ParticleConfig,
+    chosen: list[np.ndarray] | None = None,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The directions whose width matches, and those whose width does not, each 5° apart.
+
+    In order, after those already ``chosen``, until ``config.directions`` match.
     """
     matches = _width_mismatch_m(directions, vertices, width) <= config.width_tolerance_m
     chosen = [] if chosen is None else list(chosen)

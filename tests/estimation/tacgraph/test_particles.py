@@ -13,10 +13,11 @@ from estimation.geometry.se3 import pose_from_rotvec
 from estimation.interface import Scene
 from estimation.tacgraph.estimator import TacGraph
 from estimation.tacgraph.particles import icp_refine, icp_refine_many
-from policies.evaluation.runner import EvaluationConfig, episode_rngs
+from policies.evaluation.config import EvaluationConfig
+from policies.evaluation.runner import episode_rngs
 from tacgraph_gym.sim.objects import load_object
 from tacgraph_gym.sim.world import TactileWorld
-from tacgraph_gym.tactile.source import OracleTactileSource
+from tacgraph_gym.tactile.oracle import OracleTactileSource
 
 
 @pytest.fixture(scope="module")
@@ -152,32 +153,6 @@ def test_pose_distances_count_translation_and_rotation_at_20_mm_a_radian():
         [[0.005, 0.005 + 0.02 * np.pi / 2], [0.005 + 0.02 * np.pi / 2, 0.005]],
         atol=1e-12,
     )
-
-
-@pytest.mark.parametrize("name", ["cylinder", "rectangle", "slanted_rectangle"])
-def test_closeness_up_to_symmetry_is_the_brute_force_minimum_over_the_group(name):
-    """The pair filter on the symmetries' fixed point drops no close pair: the result is
-    the minimum of ``pose_distances_m`` over every symmetry, below the limit. Half the poses
-    are the other half turned by a random symmetry and moved by 0.2 mm."""
-    from scipy.spatial.transform import Rotation
-
-    from estimation.tacgraph.particles import close_up_to_symmetry, pose_distances_m
-
-    group = np.stack(symmetry_group(load_object(name).mesh))
-    rng = np.random.default_rng(0)
-    rest_T = np.tile(np.eye(4), (40, 1, 1))
-    rest_T[:, :3, :3] = Rotation.random(40, random_state=1).as_matrix()
-    rest_T[:, :3, 3] = rng.normal(0.0, 2e-3, (40, 3))
-    rest_T[20:] = rest_T[:20] @ group[rng.integers(0, len(group), 20)]
-    rest_T[20:, :3, 3] += rng.normal(0.0, 2e-4, (20, 3))
-    limit_m = 5e-4
-    close = close_up_to_symmetry(rest_T, group, limit_m)
-    turned = (rest_T[None] @ group[:, None]).reshape(-1, 4, 4)
-    brute = pose_distances_m(rest_T, turned).reshape(40, len(group), 40).min(axis=1) < limit_m
-    np.testing.assert_array_equal(close, brute)
-    assert close[np.arange(20, 40), np.arange(20)].mean() > 0.5  # the turned copies are found
-    plain = close_up_to_symmetry(rest_T, np.eye(4)[None], limit_m)
-    np.testing.assert_array_equal(plain, pose_distances_m(rest_T, rest_T) < limit_m)
 
 
 @pytest.mark.parametrize("prune", [-1, 2.5, True])
