@@ -10,8 +10,12 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from estimation.geometry.sdf import ExactSignedDistance, mesh_hash
 from estimation.geometry.se3 import transform_points
 from estimation.validate import check_finite, check_rigid_transform
+
+# symmetry_group's results by (mesh hash, tolerance, max order): a mesh's group is fixed.
+_SYMMETRY_CACHE: dict[tuple[str, float, int], tuple[np.ndarray, ...]] = {}
 
 
 def surface_points(mesh: trimesh.Trimesh, count: int = 1000, seed: int = 0) -> np.ndarray:
@@ -67,7 +71,9 @@ def add_m(object_points, world_T_estimate, world_T_truth, symmetries=None) -> fl
     return best
 
 
-def symmetry_group(mesh: trimesh.Trimesh, tolerance_m: float = 2e-4, max_order: int = 128):
+def symmetry_group(
+    mesh: trimesh.Trimesh, tolerance_m: float = 2e-4, max_order: int = 128
+) -> tuple[np.ndarray, ...]:
     """The proper rotations that map ``mesh`` onto itself, about its centre of mass.
 
     Tries rotations by 2π/n about each principal axis of inertia (n up to ``max_order``,
@@ -76,8 +82,6 @@ def symmetry_group(mesh: trimesh.Trimesh, tolerance_m: float = 2e-4, max_order: 
     Returns:
         Tuple of (4, 4) object-frame transforms, identity first.
     """
-    from estimation.geometry.sdf import ExactSignedDistance, mesh_hash
-
     key = (mesh_hash(mesh), tolerance_m, max_order)
     if key in _SYMMETRY_CACHE:
         return _SYMMETRY_CACHE[key]
@@ -120,9 +124,6 @@ def symmetry_group(mesh: trimesh.Trimesh, tolerance_m: float = 2e-4, max_order: 
         transforms.append(transform)
     _SYMMETRY_CACHE[key] = tuple(transforms)
     return _SYMMETRY_CACHE[key]
-
-
-_SYMMETRY_CACHE: dict = {}
 
 
 def contact_error_m(estimate_point, truth_point) -> float | None:

@@ -13,10 +13,10 @@ the mesh's frame, m; negative inside, positive outside):
   ones. Used for the environment: it has few faces, so it is fast, and unlike a grid it keeps
   the plate's and the step's edges sharp.
 
-Signs come from the generalised winding number, not from libigl's pseudonormal test: on the
-built-in wrench at 0.5 mm the pseudonormal test puts 20 grid nodes up to 5.5 mm outside
-the jaw (in the plane of a side face) inside the mesh; the winding number gets every node of
-all six objects right (checked against ``igl.winding_number``).
+Signs come from the generalised winding number, not from libigl's pseudonormal test, which
+puts some grid nodes in the plane of a side face on the wrong side of a mesh whose faces meet
+at sharp angles (the built-in wrench's jaw); the winding number is exact for a watertight
+mesh.
 
 Grid values are stored as float32: a signed distance under 0.1 m rounds by at most 4e-9 m,
 far below the 1e-6 m the factors resolve, and it halves memory (4 bytes per grid node) and
@@ -33,8 +33,10 @@ import hashlib
 import threading
 import warnings
 import zipfile
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import igl
 import numpy as np
@@ -42,6 +44,7 @@ import trimesh
 
 from estimation.cache import atomic_write, cache_dir
 from estimation.geometry import sdf_kernels
+from estimation.geometry.sdf_kernels import GridArrays, MeshArrays
 from estimation.validate import check_finite
 
 # Bump when the cached grid's layout or the way it is computed changes.
@@ -50,9 +53,8 @@ _CACHE_FORMAT = 1
 _ON_SURFACE_M = 1e-9
 # Grid nodes per libigl call while building, to bound the memory of the temporary arrays.
 _BUILD_CHUNK_NODES = 500_000
-# Up to this many point-face pairs, brute force (compiled, ~13 ns a pair) beats libigl's AABB
-# tree and winding number (~15 us a call plus ~0.5 us a point for the environment); measured
-# on the environment (28 faces), a box and a 1280-face sphere.
+# Up to this many point-face pairs, the compiled brute force is faster than libigl's AABB tree
+# and winding number, whose fixed cost per call dominates small queries.
 _BRUTE_FORCE_PAIRS = 20_000
 
 _MEMORY_CACHE: dict[str, SignedDistanceField] = {}
@@ -83,18 +85,32 @@ class SdfConfig:
             raise ValueError(f"SdfConfig.max_voxels must be an integer >= 8, got {self.max_voxels}")
 
 
-class _TrustedEvaluation:
+class _TrustedEvaluation(ABC):
     """The unchecked entry point both SDFs share (each defines ``_evaluate``)."""
 
-    def evaluate_trusted(self, points_m: np.ndarray, with_gradient: bool = True):
-        """``value_and_gradient`` (gradient None without ``with_gradient``) without the input
-        checks, for the factors' inner loops, which call it thousands of times per episode
-        on points they computed (the checks cost 5 µs a call, a tenth of h3's linearisation).
+    def evaluate_trusted(
+        self, points_m: np.ndarray, with_gradient: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``value_and_gradient`` without the input checks.
+
+        For the factors' inner loops, which call it thousands of times per episode on points
+        they computed, where the checks would cost a good part of a factor's evaluation.
 
         Args:
             points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+            with_gradient: Whether to compute the gradients.
+
+        Returns:
+            (N,) signed distances, m, and the (N, 3) gradients (None without
+            ``with_gradient``).
         """
         return self._evaluate(points_m, with_gradient)
+
+    @abstractmethod
+    def _evaluate(
+        self, points_m: np.ndarray, with_gradient: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Signed distances and (where ``with_gradient``) gradients at checked points."""
 
 
 class ExactSignedDistance(_TrustedEvaluation):
@@ -102,10 +118,9 @@ class ExactSignedDistance(_TrustedEvaluation):
 
     The gradient is ``sign * (x - closest) / |x - closest|``; within 1e-9 m of the surface it
     is the outward normal of the closest face. Queries of up to ``_BRUTE_FORCE_PAIRS``
-    point-face pairs run a compiled loop over the faces (1 us for one point, 0.2 us a point
-    for the 28-face environment); larger ones libigl's AABB tree and winding number (15 us a
-    call, then about 0.6 us per point for the environment, 6 us for a 400-face object), on
-    one core.
+    point-face pairs run a compiled loop over the faces
+    (:func:`estimation.geometry.sdf_kernels.mesh_signed_distance`), larger ones libigl's AABB
+    tree and winding number.
 
     Args:
         mesh: Watertight, consistently wound, outward-facing mesh, m. Copied.
@@ -119,6 +134,10 @@ class ExactSignedDistance(_TrustedEvaluation):
         self._vertices_m = _read_only(np.array(mesh.vertices, dtype=np.float64, order="C"))
         self._faces = _read_only(np.array(mesh.faces, dtype=np.int64, order="C"))
         self._feature_normals = _read_only(feature_normals(mesh))
+        self._mesh_arrays = MeshArrays(
+            self._vertices_m, self._faces, self._feature_normals, _ON_SURFACE_M
+        )
+        self._mesh_fields = tuple(self._mesh_arrays)  # as the kernels are called
         self._tree = igl.AABB()
         self._tree.init(self._vertices_m, self._faces)
 
@@ -127,30 +146,32 @@ class ExactSignedDistance(_TrustedEvaluation):
         points_m = _check_points(points_m)
         return self._evaluate(points_m, with_gradient=False)[0]
 
-    def kernel_arrays(self, point_count: int) -> tuple | None:
-        """``(vertices_m, faces, feature_normals, on_surface_m)`` for the compiled brute force
-        (:func:`estimation.geometry.sdf_kernels.mesh_signed_distance`, as :meth:`value` uses it) on
-        queries of ``point_count`` points, or None where :meth:`value` would take libigl.
+    def kernel_arrays(self, point_count: int) -> MeshArrays | None:
+        """The mesh as the compiled brute force takes it, for queries of ``point_count`` points.
+
+        Returns:
+            The arrays :meth:`value` passes to
+            :func:`estimation.geometry.sdf_kernels.mesh_signed_distance`, or None where
+            :meth:`value` takes libigl for that many points.
         """
         if point_count * len(self._faces) > _BRUTE_FORCE_PAIRS:
             return None
-        return self._vertices_m, self._faces, self._feature_normals, _ON_SURFACE_M
+        return self._mesh_arrays
 
     def value_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances, (N,) m, and their unit gradients, (N, 3), mesh frame."""
         points_m = _check_points(points_m)
-        return self._evaluate(points_m, with_gradient=True)
+        return cast(tuple[np.ndarray, np.ndarray], self._evaluate(points_m, with_gradient=True))
 
-    def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
+    def _evaluate(
+        self, points_m: np.ndarray, with_gradient: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         if len(points_m) == 0:
             return np.zeros(0), np.zeros((0, 3))
         if len(points_m) * len(self._faces) <= _BRUTE_FORCE_PAIRS:
             value_m = np.empty(len(points_m))
             gradient = np.empty((len(points_m) if with_gradient else 0, 3))
-            sdf_kernels.mesh_signed_distance(
-                self._vertices_m, self._faces, self._feature_normals, _ON_SURFACE_M,
-                points_m, value_m, gradient,
-            )  # fmt: skip
+            sdf_kernels.mesh_signed_distance(self._mesh_fields, points_m, value_m, gradient)
             return value_m, gradient if with_gradient else None
         squared_m2, face, closest_m = self._tree.squared_distance(
             self._vertices_m, self._faces, points_m
@@ -177,9 +198,8 @@ class SignedDistanceField(_TrustedEvaluation):
     Inside a cell the value is the trilinear interpolant of the 8 corner distances and the
     gradient is its exact derivative (so it is continuous in value, not in gradient, across
     cell faces, and rounds the SDF within a voxel of a sharp edge). Prefer
-    :func:`signed_distance_field`, which caches the grid; this constructor always computes it
-    (0.3 to 2 s per million grid nodes on one core, more for meshes with more faces; 0.5 to
-    5 s for the built-in objects at 0.5 mm).
+    :func:`signed_distance_field`, which caches the grid; this constructor always computes it,
+    which takes seconds for the built-in objects at 0.5 mm.
 
     Args:
         mesh: Watertight, consistently wound, outward-facing mesh, m. Copied for the exact
@@ -234,7 +254,11 @@ class SignedDistanceField(_TrustedEvaluation):
 
     def _set_values(self, values_m: np.ndarray) -> None:
         self._values_m = _read_only(np.ascontiguousarray(values_m, dtype=np.float32))
-        self._flat_values_m = self._values_m.reshape(-1)
+        self._grid_arrays = GridArrays(
+            self._values_m.reshape(-1), self._strides, self._last_cell, self._last_node,
+            self._origin_m, self._inv_voxel,
+        )  # fmt: skip
+        self._grid_fields = tuple(self._grid_arrays)  # as the kernels are called
 
     @property
     def values_m(self) -> np.ndarray:
@@ -244,14 +268,9 @@ class SignedDistanceField(_TrustedEvaluation):
         """
         return self._values_m
 
-    def kernel_arrays(self) -> tuple:
-        """``(flat_values, strides, last_cell, last_node, origin_m, inv_voxel)``: the grid as
-        :func:`estimation.geometry.sdf_kernels.trilinear` takes it (read-only arrays).
-        """
-        return (
-            self._flat_values_m, self._strides, self._last_cell, self._last_node,
-            self._origin_m, self._inv_voxel,
-        )  # fmt: skip
+    def kernel_arrays(self) -> GridArrays:
+        """The grid as :func:`estimation.geometry.sdf_kernels.trilinear` takes it (read-only)."""
+        return self._grid_arrays
 
     @property
     def nbytes(self) -> int:
@@ -264,33 +283,39 @@ class SignedDistanceField(_TrustedEvaluation):
 
     def value_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances, (N,) m, and their gradients, (N, 3), about unit length."""
-        return self._evaluate(_check_points(points_m), with_gradient=True)
+        points_m = _check_points(points_m)
+        return cast(tuple[np.ndarray, np.ndarray], self._evaluate(points_m, with_gradient=True))
 
-    def evaluate_bounded(self, points_m: np.ndarray, with_gradient: bool = True):
-        """:meth:`evaluate_trusted` with a cheap bound off the grid in place of the exact
-        distance: the value at the nearest point of the grid's box plus the distance to it.
-        By the triangle inequality that is an upper bound, too large by at most twice the
-        distance beyond the box (whose faces are ``config.padding_m`` or more from the mesh);
-        the gradient is the bound's. For fits that treat such points as outliers anyway (ICP's
-        Huber loss): poor candidates put many points off the grid, and the exact fallback
-        then took a quarter of the t = 0 ICP's time.
+    def evaluate_bounded(
+        self, points_m: np.ndarray, with_gradient: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`evaluate_trusted` with a cheap bound off the grid in place of the exact distance.
+
+        Off the grid the value is the one at the nearest point of the grid's box plus the
+        distance to it. By the triangle inequality that is an upper bound, too large by at
+        most twice the distance beyond the box (whose faces are ``config.padding_m`` or more
+        from the mesh); the gradient is the bound's. For fits that treat such points as
+        outliers anyway (ICP's Huber loss), where poor candidates put many points off the
+        grid and the exact fallback would dominate the fit's time.
 
         Args:
             points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
+            with_gradient: Whether to compute the gradients.
+
+        Returns:
+            (N,) values, m, and the (N, 3) gradients (None without ``with_gradient``).
         """
         value_m = np.empty(len(points_m))
         gradient = np.empty((len(points_m) if with_gradient else 0, 3))
-        sdf_kernels.trilinear_bounded(
-            self._flat_values_m, self._strides, self._last_cell, self._last_node,
-            self._origin_m, self._inv_voxel, points_m, value_m, gradient,
-        )  # fmt: skip
+        sdf_kernels.trilinear_bounded(self._grid_fields, points_m, value_m, gradient)
         return value_m, gradient if with_gradient else None
 
     def evaluate_on_grid(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`evaluate_trusted` with +inf (and a zero gradient) off the grid in place of
-        the exact distance: for a broad phase that only asks which points are near the mesh
-        (one compiled call; a point off a grid padded by ``config.padding_m`` is at least
-        that far from the mesh).
+        """:meth:`evaluate_trusted` with +inf (and a zero gradient) off the grid.
+
+        For a broad phase that only asks which points are near the mesh, in one compiled
+        call: a point off a grid padded by ``config.padding_m`` is at least that far from the
+        mesh.
 
         Args:
             points_m: Finite, C-contiguous (N, 3) float64 points, mesh frame, m.
@@ -301,22 +326,18 @@ class SignedDistanceField(_TrustedEvaluation):
         value_m = np.empty(len(points_m))
         gradient = np.empty((len(points_m), 3))
         on_grid = np.empty(len(points_m), dtype=bool)
-        sdf_kernels.trilinear(
-            self._flat_values_m, self._strides, self._last_cell, self._last_node,
-            self._origin_m, self._inv_voxel, points_m, value_m, gradient, on_grid,
-        )  # fmt: skip
+        sdf_kernels.trilinear(self._grid_fields, points_m, value_m, gradient, on_grid)
         value_m[~on_grid] = np.inf
         gradient[~on_grid] = 0.0
         return value_m, gradient
 
-    def _evaluate(self, points_m: np.ndarray, with_gradient: bool):
+    def _evaluate(
+        self, points_m: np.ndarray, with_gradient: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         value_m = np.empty(len(points_m))
         gradient = np.empty((len(points_m) if with_gradient else 0, 3))
         on_grid = np.empty(len(points_m), dtype=bool)
-        count = sdf_kernels.trilinear(
-            self._flat_values_m, self._strides, self._last_cell, self._last_node,
-            self._origin_m, self._inv_voxel, points_m, value_m, gradient, on_grid,
-        )  # fmt: skip
+        count = sdf_kernels.trilinear(self._grid_fields, points_m, value_m, gradient, on_grid)
         if count < len(points_m):
             off_grid = ~on_grid
             exact_value, exact_gradient = self._exact._evaluate(points_m[off_grid], with_gradient)
@@ -353,8 +374,9 @@ def signed_distance_field(
 
 
 def feature_normals(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Each face's vertex, edge and face normals, for the brute force's sign test
-    (:func:`estimation.geometry.sdf_kernels.mesh_signed_distance`).
+    """Each face's vertex, edge and face normals, for the brute force's sign test.
+
+    The sign test is :func:`estimation.geometry.sdf_kernels.mesh_signed_distance`'s.
 
     A vertex's is the angle-weighted pseudonormal (its faces' normals weighted by their
     angles at it), an edge's the sum of its two faces' normals (Bærentzen and Aanæs, 2005);
@@ -438,8 +460,9 @@ def _requested_bounds(mesh, config: SdfConfig, bounds_m) -> tuple[np.ndarray, np
 def _grid_shape(lower_m, upper_m, config: SdfConfig) -> tuple[int, int, int]:
     # The tolerance keeps an extent that is a whole number of voxels from growing a node.
     cells = np.ceil((upper_m - lower_m) / config.voxel_m - 1e-9).astype(int)
-    shape = tuple(int(n) + 1 for n in np.maximum(cells, 1))
-    count = int(np.prod(shape, dtype=np.int64))
+    nx, ny, nz = (int(n) + 1 for n in np.maximum(cells, 1))
+    shape = nx, ny, nz
+    count = nx * ny * nz
     if count > config.max_voxels:
         raise ValueError(
             f"the SDF grid would have {shape[0]}x{shape[1]}x{shape[2]} = {count:,} nodes "

@@ -1,14 +1,19 @@
 """Compiled (numba) kernels behind :mod:`estimation.geometry.sdf`'s evaluators.
 
 The factor graph asks for signed distances at a few points at a time, thousands of times per
-episode: h3 at one contact point, h2 at tens of object samples. Vectorised numpy costs about
-40 us per such call whatever the point count (a few dozen small-array operations), and a
-libigl call about 15 us; these kernels cost about 1 us plus a few tens of ns per point and
-face, so the SDF stops being the estimator's bottleneck (profile: ``tacgraph bench``).
+episode: h3 at one contact point, h2 at tens of object samples. At that size vectorised numpy
+and libigl cost a fixed overhead per call many times the arithmetic; these loops cost little
+more than the arithmetic, so the SDF is not the estimator's bottleneck (profile:
+``tacgraph bench``).
 
-Compiled on first use and cached on disk next to this file (numba's ``cache=True``), so only
-the first process after an install pays the compile time (about 15 s with
-:mod:`estimation.factors.kernels`, which build on these, once).
+The kernels take an SDF's arrays as one of two named tuples, :class:`GridArrays` (the
+object's grid) and :class:`MeshArrays` (a mesh for the exact brute force), which
+:meth:`~estimation.geometry.sdf.SignedDistanceField.kernel_arrays` and
+:meth:`~estimation.geometry.sdf.ExactSignedDistance.kernel_arrays` return. Python passes
+them as plain tuples of the same fields (``tuple(grid)``), which numba dispatches faster than
+named ones, and a kernel that reads the fields names them again first
+(``grid = GridArrays(*grid)``). The kernels are compiled on first use and cached on disk
+(:func:`estimation.compiled.njit`).
 
 Conventions: points (N, 3) float64 in the SDF's frame, m; distances negative inside.
 """
@@ -16,37 +21,62 @@ Conventions: points (N, 3) float64 in the SDF's frame, m; distances negative ins
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
-import numba
 import numpy as np
+
+from estimation import compiled
 
 _FOUR_PI = 4.0 * math.pi
 #: The feature index of a face's interior (0-2 its vertices, 3-5 its edges ab, bc, ca).
 FACE_INTERIOR = 6
 
 
-@numba.njit(cache=True, fastmath=False)
-def trilinear(
-    flat_values,
-    strides,
-    last_cell,
-    last_node,
-    origin_m,
-    inv_voxel,
-    points_m,
-    out_value,
-    out_gradient,
-    on_grid,
-):
-    """Trilinear interpolation of a grid and its exact gradient, at the points on the grid.
+class GridArrays(NamedTuple):
+    """A regular grid of signed distances, as the trilinear kernels take it (read-only).
 
-    Args:
+    Attributes:
         flat_values: (nx * ny * nz,) float32 grid values, C order, m.
         strides: (2,) int64 index strides of x and y (z's is 1).
         last_cell: (3,) int64 index of the last cell along each axis.
         last_node: (3,) float64 index of the last node along each axis.
-        origin_m: (3,) position of node (0, 0, 0).
+        origin_m: (3,) float64 position of node (0, 0, 0), m.
         inv_voxel: 1 / voxel size, 1/m.
+    """
+
+    flat_values: np.ndarray
+    strides: np.ndarray
+    last_cell: np.ndarray
+    last_node: np.ndarray
+    origin_m: np.ndarray
+    inv_voxel: float
+
+
+class MeshArrays(NamedTuple):
+    """A watertight mesh, as the brute-force kernels take it (read-only).
+
+    Attributes:
+        vertices_m: (V, 3) float64 vertices, m.
+        faces: (F, 3) int64 vertex indices, outward winding.
+        feature_normals: (F, 7, 3) float64 unit normals per face: the pseudonormals of its
+            vertices a, b, c and of its edges ab, bc, ca, then its own outward normal
+            (:func:`estimation.geometry.sdf.feature_normals`).
+        on_surface_m: Distance under which a point counts as on the surface, where the
+            closest face's normal is the gradient, m.
+    """
+
+    vertices_m: np.ndarray
+    faces: np.ndarray
+    feature_normals: np.ndarray
+    on_surface_m: float
+
+
+@compiled.njit
+def trilinear(grid, points_m, out_value, out_gradient, on_grid):
+    """Trilinear interpolation of a grid and its exact gradient, at the points on the grid.
+
+    Args:
+        grid: The grid (:class:`GridArrays`, or the plain tuple of its fields).
         points_m: (N, 3) query points.
         out_value: (N,) written with the interpolated value where on the grid.
         out_gradient: (N, 3) written with its gradient, 1 (m/m), or a (0, 3) array to skip.
@@ -56,7 +86,9 @@ def trilinear(
     Returns:
         The number of points on the grid.
     """
+    grid = GridArrays(*grid)
     with_gradient = out_gradient.shape[0] > 0
+    origin_m, last_node, inv_voxel = grid.origin_m, grid.last_node, grid.inv_voxel
     count = 0
     for n in range(points_m.shape[0]):
         gx = (points_m[n, 0] - origin_m[0]) * inv_voxel
@@ -74,19 +106,20 @@ def trilinear(
         if not inside:
             continue
         count += 1
-        _interpolate(flat_values, strides, last_cell, inv_voxel, gx, gy, gz, n, out_value,
-                     out_gradient, with_gradient)  # fmt: skip
+        _interpolate(grid, gx, gy, gz, n, out_value, out_gradient, with_gradient)
     return count
 
 
-@numba.njit(cache=True, inline="always")
-def _interpolate(
-    flat_values, strides, last_cell, inv_voxel, gx, gy, gz, n, out_value, out_gradient,
-    with_gradient,
-):  # fmt: skip
-    """Writes the trilinear value (and gradient) at grid coordinates (gx, gy, gz), on the
-    grid, to ``out_value[n]`` (and ``out_gradient[n]``).
+@compiled.njit(inline="always")
+def _interpolate(grid, gx, gy, gz, n, out_value, out_gradient, with_gradient):
+    """Writes the trilinear value (and gradient) at grid coordinates (gx, gy, gz) to row n.
+
+    The coordinates lie on the grid; the gradient goes to ``out_gradient[n]`` where
+    ``with_gradient``.
     """
+    flat_values, strides, last_cell, inv_voxel = (
+        grid.flat_values, grid.strides, grid.last_cell, grid.inv_voxel
+    )  # fmt: skip
     # g >= 0, so truncation is floor; the last node belongs to the last cell.
     ix = min(int(gx), last_cell[0])
     iy = min(int(gy), last_cell[1])
@@ -115,24 +148,24 @@ def _interpolate(
         out_gradient[n, 2] = (sz0 + tx * (sz1 - sz0)) * inv_voxel
 
 
-@numba.njit(cache=True, fastmath=False)
-def trilinear_bounded(
-    flat_values, strides, last_cell, last_node, origin_m, inv_voxel, points_m, out_value,
-    out_gradient,
-):  # fmt: skip
-    """:func:`trilinear` with a bound off the grid: the value at the nearest point of the
-    grid's box plus the distance to it, and that bound's gradient (the box's along the faces
-    the point is beyond zeroed, plus the unit vector from the nearest point). Every point gets
-    a value. Arguments as :func:`trilinear`'s, without ``on_grid``.
+@compiled.njit
+def trilinear_bounded(grid, points_m, out_value, out_gradient):
+    """:func:`trilinear` with an upper bound off the grid, so that every point gets a value.
+
+    Off the grid the value is the one at the nearest point of the grid's box plus the
+    distance to it, and the gradient that bound's: the box's, zeroed along the faces the
+    point is beyond, plus the unit vector from the nearest point. Arguments as
+    :func:`trilinear`'s, without ``on_grid``.
     """
+    grid = GridArrays(*grid)
     with_gradient = out_gradient.shape[0] > 0
+    origin_m, last_node, inv_voxel = grid.origin_m, grid.last_node, grid.inv_voxel
     voxel_m = 1.0 / inv_voxel
     for n in range(points_m.shape[0]):
         gx, bx = _clamp((points_m[n, 0] - origin_m[0]) * inv_voxel, last_node[0], voxel_m)
         gy, by = _clamp((points_m[n, 1] - origin_m[1]) * inv_voxel, last_node[1], voxel_m)
         gz, bz = _clamp((points_m[n, 2] - origin_m[2]) * inv_voxel, last_node[2], voxel_m)
-        _interpolate(flat_values, strides, last_cell, inv_voxel, gx, gy, gz, n, out_value,
-                     out_gradient, with_gradient)  # fmt: skip
+        _interpolate(grid, gx, gy, gz, n, out_value, out_gradient, with_gradient)
         distance = math.sqrt(bx * bx + by * by + bz * bz)
         if distance > 0.0:
             out_value[n] += distance
@@ -145,7 +178,7 @@ def trilinear_bounded(
                     out_gradient[n, 2] = bz / distance
 
 
-@numba.njit(cache=True, inline="always")
+@compiled.njit(inline="always")
 def _clamp(g, last, voxel_m):
     """A grid coordinate clamped to [0, last], and how far beyond that it was, m (signed)."""
     if g < 0.0:
@@ -155,11 +188,12 @@ def _clamp(g, last, voxel_m):
     return g, 0.0
 
 
-@numba.njit(cache=True, inline="always")
+@compiled.njit(inline="always")
 def _closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
-    """Closest point on triangle abc to p (Ericson, Real-Time Collision Detection, 5.1.5),
-    and the feature it lies on: 0, 1, 2 the vertices a, b, c; 3, 4, 5 the edges ab, bc, ca;
-    6 the face's interior (``FACE_INTERIOR``).
+    """Closest point on triangle abc to p, and the feature it lies on.
+
+    Ericson, Real-Time Collision Detection, 5.1.5. The feature is 0, 1, 2 for the vertices
+    a, b, c; 3, 4, 5 for the edges ab, bc, ca; 6 for the face's interior (``FACE_INTERIOR``).
     """
     abx, aby, abz = bx - ax, by - ay, bz - az
     acx, acy, acz = cx - ax, cy - ay, cz - az
@@ -196,7 +230,7 @@ def _closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, FACE_INTERIOR
 
 
-@numba.njit(cache=True, inline="always")
+@compiled.njit(inline="always")
 def _solid_angle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     """Signed solid angle of triangle abc seen from p (Van Oosterom and Strackee, 1983)."""
     ax, ay, az = ax - px, ay - py, az - pz
@@ -212,10 +246,8 @@ def _solid_angle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     return 2.0 * math.atan2(triple, la * lb * lc + dot_ab * lc + dot_ac * lb + dot_bc * la)
 
 
-@numba.njit(cache=True)
-def mesh_signed_distance(
-    vertices_m, faces, feature_normals, on_surface_m, points_m, out_value, out_gradient
-):
+@compiled.njit
+def mesh_signed_distance(mesh, points_m, out_value, out_gradient):
     """Exact signed distance to a watertight mesh by brute force over its faces.
 
     The sign is that of (x - closest) along the closest feature's normal: the face's, or the
@@ -223,62 +255,62 @@ def mesh_signed_distance(
     computation using the angle weighted pseudonormal", 2005: exact for a closed manifold).
     Where that projection is under half the distance (a sharp feature, or rounding) or the
     point is on the surface, the generalised winding number decides (inside above 1/2), as
-    in :class:`estimation.geometry.sdf.ExactSignedDistance`: exact too, but a pass over every face
-    (0.9 us a point on the 28-face environment, 5x the rest). The gradient is
-    ``sign (x - closest) / |x - closest|``, or the closest face's normal within
-    ``on_surface_m`` of the surface. O(N F): for meshes of a few dozen faces.
+    in :class:`estimation.geometry.sdf.ExactSignedDistance`: exact too, but a pass over every
+    face, so it is the fallback. The gradient is ``sign (x - closest) / |x - closest|``, or
+    the closest face's normal within ``mesh.on_surface_m`` of the surface. O(N F): for
+    meshes of a few dozen faces.
 
     Args:
-        vertices_m: (V, 3) float64.
-        faces: (F, 3) int64, outward winding.
-        feature_normals: (F, 7, 3) float64 unit normals per face: the pseudonormals of its
-            vertices a, b, c and of its edges ab, bc, ca, then its own outward normal
-            (:func:`estimation.geometry.sdf.feature_normals`).
-        on_surface_m: Distance under which the face normal is the gradient.
+        mesh: The mesh (:class:`MeshArrays`, or the plain tuple of its fields).
         points_m: (N, 3) query points.
         out_value: (N,) written: signed distances, m.
         out_gradient: (N, 3) written: unit gradients, or a (0, 3) array to skip.
     """
     first_faces = np.zeros(points_m.shape[0], dtype=np.int64)
-    mesh_signed_distance_from(vertices_m, faces, feature_normals, on_surface_m, points_m,
-                              first_faces, out_value, out_gradient,
-                              np.zeros(0, dtype=np.int64))  # fmt: skip
+    no_faces = np.zeros(0, dtype=np.int64)
+    mesh_signed_distance_from(mesh, points_m, first_faces, out_value, out_gradient, no_faces)
 
 
-@numba.njit(cache=True)
-def mesh_signed_distance_from(
-    vertices_m, faces, feature_normals, on_surface_m, points_m, first_faces, out_value,
-    out_gradient, out_faces,
-):  # fmt: skip
-    """:func:`mesh_signed_distance`, searching the faces from ``first_faces[n]`` on for point
-    n (the one closest to it a moment before, say): the distance to the first face tried
-    bounds the search, and the plane test then skips most of the others. The same distances
-    (a tie between faces goes to the one tried first); ``first_faces`` is (N,) int64, and
-    ``out_faces`` is written with each point's closest face ((N,) int64, or a (0,) array to
-    skip; with a (0,) ``out_value`` only the faces are computed). The one compiled body of
-    the brute force, which the other kernels call (numba takes seconds to compile it).
+@compiled.njit
+def mesh_signed_distance_from(mesh, points_m, first_faces, out_value, out_gradient, out_faces):
+    """:func:`mesh_signed_distance` with each point's search started at a given face.
+
+    Point n's faces are searched from ``first_faces[n]`` on (the one closest to it a moment
+    before, say): the distance to the first face tried bounds the search, and the plane test
+    then skips most of the others. The distances are the same whatever the start (a tie
+    between faces goes to the one tried first). This is the one compiled body of the brute
+    force, which the other mesh kernels call, so that numba compiles it once.
+
+    Args:
+        mesh: The mesh (:class:`MeshArrays`, or the plain tuple of its fields).
+        points_m: (N, 3) query points.
+        first_faces: (N,) int64 face each point's search starts at.
+        out_value: (N,) written: signed distances, m; or a (0,) array to compute the faces
+            only.
+        out_gradient: (N, 3) written: unit gradients, or a (0, 3) array to skip.
+        out_faces: (N,) int64 written: each point's closest face, or a (0,) array to skip.
     """
+    mesh = MeshArrays(*mesh)
     for n in range(points_m.shape[0]):
-        face = _point_signed_distance(
-            vertices_m, faces, feature_normals, on_surface_m, points_m, n, first_faces[n],
-            out_value, out_gradient,
-        )  # fmt: skip
+        face = _point_signed_distance(mesh, points_m, n, first_faces[n], out_value, out_gradient)
         if out_faces.shape[0] > 0:
             out_faces[n] = face
 
 
-@numba.njit(cache=True)
-def mesh_closest_faces(vertices_m, faces, feature_normals, points_m):
-    """The index of the face closest to each (N, 3) point: (N,) int64 (the first of ties)."""
+@compiled.njit
+def mesh_closest_faces(mesh, points_m):
+    """The index of the face closest to each (N, 3) point: (N,) int64 (the first of ties).
+
+    ``mesh`` as :func:`mesh_signed_distance` takes it.
+    """
     count = points_m.shape[0]
     closest = np.empty(count, dtype=np.int64)
-    mesh_signed_distance_from(vertices_m, faces, feature_normals, 0.0, points_m,
-                              np.zeros(count, dtype=np.int64), np.zeros(0),
+    mesh_signed_distance_from(mesh, points_m, np.zeros(count, dtype=np.int64), np.zeros(0),
                               np.zeros((0, 3)), closest)  # fmt: skip
     return closest
 
 
-@numba.njit(cache=True, inline="always")
+@compiled.njit(inline="always")
 def _face_distance(vertices_m, faces, f, px, py, pz):
     """Squared distance from p to face f, its closest point and the feature it lies on."""
     a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
@@ -291,11 +323,13 @@ def _face_distance(vertices_m, faces, f, px, py, pz):
     return (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2, x, y, z, feature
 
 
-@numba.njit(cache=True, inline="always")
-def _closest_face(vertices_m, faces, feature_normals, points_m, n, first_face):
-    """(squared distance, face, feature, closest point) of point n, the faces searched in
-    turn from ``first_face`` on.
+@compiled.njit(inline="always")
+def _closest_face(mesh, points_m, n, first_face):
+    """(squared distance, face, feature, closest point) of point n.
+
+    The faces are searched in turn from ``first_face`` on.
     """
+    vertices_m, faces, feature_normals = mesh.vertices_m, mesh.faces, mesh.feature_normals
     px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
     best, best_face, best_feature = np.inf, first_face, FACE_INTERIOR
     qx = qy = qz = 0.0
@@ -320,18 +354,16 @@ def _closest_face(vertices_m, faces, feature_normals, points_m, n, first_face):
     return best, best_face, best_feature, qx, qy, qz
 
 
-@numba.njit(cache=True, inline="always")
-def _point_signed_distance(
-    vertices_m, faces, feature_normals, on_surface_m, points_m, n, first_face, out_value,
-    out_gradient,
-):  # fmt: skip
-    """Writes point n's signed distance (and gradient) unless ``out_value`` is empty;
-    returns its closest face.
+@compiled.njit(inline="always")
+def _point_signed_distance(mesh, points_m, n, first_face, out_value, out_gradient):
+    """Writes point n's signed distance (and gradient) and returns its closest face.
+
+    With an empty ``out_value`` it only finds the face.
     """
+    vertices_m, faces, feature_normals = mesh.vertices_m, mesh.faces, mesh.feature_normals
+    on_surface_m = mesh.on_surface_m
     px, py, pz = points_m[n, 0], points_m[n, 1], points_m[n, 2]
-    best, best_face, feature, qx, qy, qz = _closest_face(
-        vertices_m, faces, feature_normals, points_m, n, first_face
-    )
+    best, best_face, feature, qx, qy, qz = _closest_face(mesh, points_m, n, first_face)
     if out_value.shape[0] == 0:  # only the face asked for
         return best_face
     distance = math.sqrt(best)

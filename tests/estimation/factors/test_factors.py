@@ -15,16 +15,19 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative33,
 )
 
-from estimation.factors.residuals import (
-    contact_kinematics_error,
+from estimation.factors.gtsam_factors import (
     contact_kinematics_factor,
     contact_step_factor,
-    force_balance_error,
     force_balance_factor,
-    geometric_consistency_error,
     geometric_consistency_factor,
-    non_penetration_error,
     non_penetration_factor,
+)
+from estimation.factors.residuals import (
+    contact_kinematics_error,
+    force_balance_error,
+    geometric_consistency_error,
+    huber_residual,
+    non_penetration_error,
 )
 from estimation.geometry.se3 import make_pose, pose_from_rotvec
 
@@ -217,8 +220,6 @@ def test_custom_factors_report_the_same_jacobians_as_the_error_functions():
 
 
 def test_huber_residual_gives_the_huber_cost_and_its_derivative():
-    from estimation.factors.residuals import huber_residual
-
     residual = np.array([0.5, -2.0, 3.0])
     jacobian = np.ones((3, 2))
     robust, robust_jac = huber_residual(residual, jacobian, threshold=1.0)

@@ -439,19 +439,18 @@ def test_a_search_started_at_any_face_finds_the_same_distance():
 
     mesh = load_object("rectangle").mesh
     exact = ExactSignedDistance(mesh)
-    vertices_m, faces, normals, on_surface_m = exact.kernel_arrays(1)  # (F, 7, 3) normals
+    mesh_arrays = exact.kernel_arrays(1)
     rng = np.random.default_rng(5)
     surface_m = np.asarray(mesh.sample(300, seed=2))
     points_m = np.vstack([surface_m + rng.normal(0, s, surface_m.shape) for s in (1e-5, 2e-3)])
     value_m, gradient = exact.value_and_gradient(points_m)
-    closest = sdf_kernels.mesh_closest_faces(vertices_m, faces, normals, points_m)
-    for first_faces in (closest, rng.integers(0, len(faces), len(points_m))):
+    closest = sdf_kernels.mesh_closest_faces(tuple(mesh_arrays), points_m)
+    for first_faces in (closest, rng.integers(0, len(mesh.faces), len(points_m))):
         hinted_m, hinted_gradient = np.empty(len(points_m)), np.empty((len(points_m), 3))
         found = np.empty(len(points_m), dtype=np.int64)
         sdf_kernels.mesh_signed_distance_from(
-            vertices_m, faces, normals, on_surface_m, points_m, first_faces, hinted_m,
-            hinted_gradient, found,
-        )  # fmt: skip
+            tuple(mesh_arrays), points_m, first_faces, hinted_m, hinted_gradient, found
+        )
         np.testing.assert_allclose(hinted_m, value_m, rtol=0, atol=1e-15)
         # The face it reports is at that distance (a tie may name another face than the plain
         # search's).
@@ -509,11 +508,10 @@ def test_the_pseudonormal_sign_agrees_with_the_winding_number_at_edges_and_corne
         [anchors + rng.normal(0, scale, anchors.shape) for scale in (2e-4, 1e-3, 3e-3)]
     )
     exact = ExactSignedDistance(mesh)
-    vertices_m, faces, feature_normals, on_surface_m = exact.kernel_arrays(1)
+    mesh_arrays = exact.kernel_arrays(1)
+    feature_normals = mesh_arrays.feature_normals
     value_m = np.empty(len(points_m))
-    sdf_kernels.mesh_signed_distance(
-        vertices_m, faces, feature_normals, on_surface_m, points_m, value_m, np.zeros((0, 3))
-    )
+    sdf_kernels.mesh_signed_distance(tuple(mesh_arrays), points_m, value_m, np.zeros((0, 3)))
     inside = igl.winding_number(np.asarray(mesh.vertices), np.asarray(mesh.faces), points_m) > 0.5
     np.testing.assert_array_equal(value_m < 0, inside)
     assert 0.2 < inside.mean() < 0.8
