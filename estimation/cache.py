@@ -11,6 +11,9 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import IO, Any
+
+__all__ = ["atomic_write", "cache_dir"]
 
 
 def cache_dir(kind: str) -> Path:
@@ -19,7 +22,7 @@ def cache_dir(kind: str) -> Path:
     return Path(root) / kind
 
 
-def atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
+def atomic_write(path: Path, write: Callable[[IO[Any]], object], binary: bool = True) -> None:
     """Calls ``write(handle)`` on a temporary file beside ``path``, then renames it to ``path``.
 
     Raises:

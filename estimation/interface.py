@@ -40,7 +40,7 @@ class Observation:
     gripper_gap_m: float
     vision_points_world: np.ndarray | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         check_rigid_transform("Observation.world_T_gripper", self.world_T_gripper)
         check_rigid_transform("Observation.in_hand_T", self.in_hand_T)
         check_finite("Observation.points_gripper", self.points_gripper, (-1, 3))
@@ -106,7 +106,7 @@ class Scene:
     object_mesh: trimesh.Trimesh
     environment_mesh: trimesh.Trimesh
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("object_mesh", "environment_mesh"):
             mesh = getattr(self, name)
             if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
@@ -124,7 +124,7 @@ class Estimator(abc.ABC):
     #: Short name used on the command line and in tables.
     name: str = "estimator"
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._estimate: Estimate | None = None
 
     def reset(self, scene: Scene, observation: Observation, rng: np.random.Generator) -> Estimate:
@@ -152,6 +152,11 @@ class Estimator(abc.ABC):
 
     @property
     def estimate(self) -> Estimate:
+        """The latest estimate.
+
+        Raises:
+            RuntimeError: Before :meth:`reset`.
+        """
         if self._estimate is None:
             raise RuntimeError(f"{self.name}: no estimate before reset()")
         return self._estimate

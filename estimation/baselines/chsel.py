@@ -27,17 +27,20 @@ from __future__ import annotations
 import contextlib
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import trimesh
 
 from estimation.baselines.icp import closest_point_contact
 from estimation.geometry.metrics import surface_points
-from estimation.geometry.sdf import ExactSignedDistance, SdfConfig
+from estimation.geometry.sdf import ExactSignedDistance, SdfConfig, SignedDistanceField
 from estimation.geometry.se3 import invert_pose, transform_points
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.tacgraph.particles import ParticleConfig, initial_particles
-from estimation.validate import check_finite, check_positive_int
+from estimation.validate import check_number, check_positive_int
+
+__all__ = ["INSTALL_HINT", "Chsel", "ChselConfig"]
 
 INSTALL_HINT = 'pip install -e ".[baselines]"'
 #: The fewest transforms CHSEL is given (its re-initialisation needs two elites of a fifth).
@@ -57,7 +60,7 @@ class ChselConfig:
         free_radius_m: They are drawn within this distance of the object's estimated bounding
             sphere (the rest of the environment cannot touch it).
         resolution_m: CHSEL's voxel resolution (duplicate removal, free-space voxels, and its
-            surface threshold); None for CHSEL's default (a twentieth of the object's extent).
+            surface threshold).
         object_samples: Object surface samples searched for the contact point.
         object_sdf: Grid settings of the object's SDF (TacGraph's).
         particle: The initialisation's heuristic (TacGraph's).
@@ -69,12 +72,12 @@ class ChselConfig:
     max_points: int = 300
     free_points: int = 300
     free_radius_m: float = 0.01
-    resolution_m: float | None = 0.002
+    resolution_m: float = 0.002
     object_samples: int = 400
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in (
             "particles",
             "iterations",
@@ -84,11 +87,9 @@ class ChselConfig:
             "object_samples",
         ):
             check_positive_int(f"ChselConfig.{name}", getattr(self, name))
-        if check_finite("ChselConfig.free_radius_m", self.free_radius_m, ()) < 0:
-            raise ValueError("ChselConfig.free_radius_m must be >= 0")
-        if self.resolution_m is not None:
-            if check_finite("ChselConfig.resolution_m", self.resolution_m, ()) <= 0:
-                raise ValueError("ChselConfig.resolution_m must be positive (or None)")
+        check_number("ChselConfig.free_radius_m", self.free_radius_m, minimum=0.0)
+        if check_number("ChselConfig.resolution_m", self.resolution_m) <= 0:
+            raise ValueError(f"ChselConfig.resolution_m must be positive, got {self.resolution_m}")
 
 
 def _import_chsel():
@@ -105,9 +106,11 @@ def _import_chsel():
     return chsel, pytorch_volumetric, torch
 
 
-def _torch_sdf(pv, torch, field, mesh: trimesh.Trimesh):
-    """Our grid SDF of the object as a ``pytorch_volumetric.ObjectFrameSDF`` (values and
-    gradients from the grid; autograd through the gradient, as pytorch_volumetric's own).
+def _torch_sdf(pv: Any, torch: Any, field: SignedDistanceField, mesh: trimesh.Trimesh) -> Any:
+    """Our grid SDF of the object as a ``pytorch_volumetric.ObjectFrameSDF``.
+
+    Values and gradients come from the grid; autograd goes through the gradient, as in
+    pytorch_volumetric's own SDFs.
     """
     bounds = np.asarray(mesh.bounds, float)
 
@@ -195,7 +198,7 @@ class Chsel(Estimator):
         semantics = [chsel.SemanticsClass.SURFACE] * len(points)
         semantics += [chsel.SemanticsClass.FREE] * len(free)
         sdf = _torch_sdf(self._pv, torch, object_sdf, scene.object_mesh)
-        resolution = cfg.resolution_m or float(min(scene.object_mesh.extents) / 20)
+        resolution = cfg.resolution_m
         # CHSEL's default grid for the object's interior points pads its box by 0.1 m, most of
         # it off our SDF's grid (slow exact distances): two voxels of padding instead, the
         # bounds on whole voxels so that a thin object's mid-plane (the wrench is 6 mm thick)
@@ -233,8 +236,9 @@ class Chsel(Estimator):
         return self._estimate_from(observation)
 
     def _register(self) -> None:
-        """``iterations`` CHSEL iterations from the current transforms and archive elites;
-        keeps the finite results, best (lowest RMSE) first.
+        """Runs ``iterations`` CHSEL iterations from the current transforms and archive elites.
+
+        Keeps the finite results, best (lowest RMSE) first.
         """
         cfg = self.config
         chsel, torch = self._chsel, self._torch
@@ -299,10 +303,11 @@ class Chsel(Estimator):
 
     @contextlib.contextmanager
     def _seeded_globals(self):
-        """Numpy's and torch's global generators seeded from this estimator's generator, and
-        torch on one thread, for the duration; all restored afterwards. CHSEL and its CMA-ES
-        draw from the global generators; its many small tensor operations ran 10x slower on
-        two threads than on one on a shared two-core machine (thread contention).
+        """Numpy's and torch's global generators seeded from this estimator's, torch on one thread.
+
+        For the duration only; all restored afterwards. CHSEL and its CMA-ES draw from the
+        global generators, and its many small tensor operations run slower on several
+        threads than on one (thread contention).
         """
         torch = self._torch
         seed = int(self._rng.integers(2**31 - 1))

@@ -24,7 +24,17 @@ import trimesh
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
-from estimation.validate import check_finite
+from estimation.validate import check_finite, check_int, check_number, check_positive_int
+
+__all__ = [
+    "ContactFit",
+    "ContactParticleFilter",
+    "ContactParticleFilterConfig",
+    "ObjectSurface",
+    "fit_cone_wrench",
+    "low_variance_resample",
+    "object_surface",
+]
 
 
 @dataclass(frozen=True)
@@ -53,18 +63,18 @@ class ContactParticleFilterConfig:
     temperature: float = 20.0
     surface_samples: int = 2000
 
-    def __post_init__(self):
-        for name in ("particles", "cone_rays", "surface_samples"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"ContactParticleFilterConfig.{name} must be a positive int")
-        if self.cone_rays < 3:
-            raise ValueError("ContactParticleFilterConfig.cone_rays must be at least 3")
+    def __post_init__(self) -> None:
+        for name in ("particles", "surface_samples"):
+            check_positive_int(f"ContactParticleFilterConfig.{name}", getattr(self, name))
+        check_int("ContactParticleFilterConfig.cone_rays", self.cone_rays, minimum=3)
         for name in ("step_m", "force_sigma_n", "torque_sigma_nm", "temperature"):
-            if check_finite(f"ContactParticleFilterConfig.{name}", getattr(self, name), ()) <= 0:
+            if check_number(f"ContactParticleFilterConfig.{name}", getattr(self, name)) <= 0:
                 raise ValueError(f"ContactParticleFilterConfig.{name} must be positive")
-        if check_finite("friction_coefficient", self.friction_coefficient, ()) < 0:
-            raise ValueError("ContactParticleFilterConfig.friction_coefficient must be >= 0")
+        check_number(
+            "ContactParticleFilterConfig.friction_coefficient",
+            self.friction_coefficient,
+            minimum=0.0,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,7 +151,8 @@ def fit_cone_wrench(
         gripper_p_contacts: (N, 3) m, contact points, gripper frame.
         gripper_f_rays: (N, R, 3) unit cone rays at each, gripper frame.
         grasp_wrench: (6,) [N, N·m] measured grasp wrench, gripper frame.
-        force_sigma_n, torque_sigma_nm: Whitening sigmas.
+        force_sigma_n: Whitening sigma of the force rows, N.
+        torque_sigma_nm: Whitening sigma of the torque rows, N·m.
 
     Returns:
         (N,) χ² of the fits and (N, 3) N fitted forces, gripper frame.
@@ -185,8 +196,9 @@ class ContactParticleFilter:
         self.config = config
 
     def initial(self, batch: int, rng: np.random.Generator) -> np.ndarray:
-        """(batch, n) particles drawn uniformly from the surface samples, without replacement
-        within a row where there are enough samples.
+        """(batch, n) particles drawn uniformly from the surface samples.
+
+        Without replacement within a row where there are enough samples.
         """
         count = len(self.surface.object_p_points)
         replace = self.config.particles > count
@@ -206,8 +218,9 @@ class ContactParticleFilter:
     def measure(
         self, indices: np.ndarray, gripper_T_objects: np.ndarray, grasp_wrench: np.ndarray
     ) -> ContactFit:
-        """Measurement model: each particle's cone fit to the grasp wrench (see
-        :func:`fit_cone_wrench`) and its weight.
+        """Measurement model: each particle's cone fit to the grasp wrench, and its weight.
+
+        The fit is :func:`fit_cone_wrench`'s.
 
         Args:
             indices: (B, n) the particles.
@@ -241,9 +254,18 @@ class ContactParticleFilter:
     ) -> tuple[np.ndarray, ContactFit]:
         """One filter step: move, measure, resample.
 
+        Args:
+            indices: (B, n) the particles.
+            gripper_T_objects: (B, 4, 4) object pose in the gripper frame per hypothesis.
+            grasp_wrench: (6,) [N, N·m] measured grasp wrench, gripper frame.
+            rng: Draws the motion.
+
         Returns:
             The moved particles (B, n) the fit scored, and the fit; resample with
-            :func:`low_variance_resample` row by row (the caller may still want the scored set).
+            :meth:`resample` (the caller may still want the scored set).
+
+        Raises:
+            ValueError: For a non-finite wrench or pose, or indices of another batch.
         """
         check_finite("grasp_wrench", grasp_wrench, (6,))
         gripper_T_objects = check_finite("gripper_T_objects", gripper_T_objects, (-1, 4, 4))
@@ -255,8 +277,10 @@ class ContactParticleFilter:
         moved = self.move(indices, rng)
         return moved, self.measure(moved, gripper_T_objects, grasp_wrench)
 
-    def resample(self, indices: np.ndarray, fit: ContactFit, rng: np.random.Generator):
-        """Low-variance resampling of every row by its weights."""
+    def resample(
+        self, indices: np.ndarray, fit: ContactFit, rng: np.random.Generator
+    ) -> np.ndarray:
+        """Low-variance resampling of every (B, n) row by its weights."""
         return np.stack(
             [
                 row[low_variance_resample(weights, rng)]
@@ -266,8 +290,10 @@ class ContactParticleFilter:
 
 
 def low_variance_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Indices drawn by systematic (low-variance) resampling (Thrun et al., Probabilistic
-    Robotics, table 4.4): one uniform offset, n evenly spaced pointers into the weights' CDF.
+    """Indices drawn by systematic (low-variance) resampling.
+
+    Thrun et al., Probabilistic Robotics, table 4.4: one uniform offset, n evenly spaced
+    pointers into the weights' CDF.
 
     Args:
         weights: (n,) non-negative, not all zero.

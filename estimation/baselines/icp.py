@@ -2,14 +2,14 @@
 
 The rest pose comes from the t = 0 point cloud alone: TacGraph's initial particles (the same
 grasp-direction heuristic and ICP, called the same way), each refined further by point-to-SDF
-Gauss-Newton (:func:`estimation.tacgraph.particles.icp_refine`), the best fit kept. Later steps never
-move it. When contact is detected, the contact point is the object point closest to the
-environment and the contact force is the tactile wrench's force, rotated to the world (the
-paper: "we select the point on the object closest to the environment as our contact point,
-assigning the predicted force from the tactile model").
+Gauss-Newton (:func:`estimation.tacgraph.particles.icp_refine_many`), the best fit kept.
+Later steps never move it. When contact is detected, the contact point is the object point
+closest to the environment and the contact force is the tactile wrench's force, rotated to
+the world (the paper: "we select the point on the object closest to the environment as our
+contact point, assigning the predicted force from the tactile model").
 
-The helpers here (the t = 0 cloud, the initial particles, the closest-point contact) are
-shared by the other baselines, which the paper initialised and labelled the same way.
+The closest-point contact (:func:`closest_point_contact`) is shared with CHSEL, which the
+paper labelled the same way.
 """
 
 from __future__ import annotations
@@ -21,11 +21,13 @@ import numpy as np
 
 from estimation.factors.residuals import geometric_consistency_error, huber_residual
 from estimation.geometry.metrics import surface_points
-from estimation.geometry.sdf import ExactSignedDistance, SdfConfig
+from estimation.geometry.sdf import ExactSignedDistance, SdfConfig, SignedDistanceField
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.tacgraph.particles import ParticleConfig, icp_refine_many, initial_particles
-from estimation.validate import check_finite, check_positive_int
+from estimation.validate import check_finite, check_int, check_number, check_positive_int
+
+__all__ = ["Contact", "Icp", "IcpConfig", "closest_point_contact"]
 
 
 @dataclass(frozen=True)
@@ -57,16 +59,14 @@ class IcpConfig:
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("particles", "max_points", "object_samples"):
             check_positive_int(f"IcpConfig.{name}", getattr(self, name))
-        if isinstance(self.iterations, bool) or self.iterations < 0:
-            raise ValueError(f"IcpConfig.iterations must be >= 0, got {self.iterations!r}")
+        check_int("IcpConfig.iterations", self.iterations, minimum=0)
         for name in ("point_sigma_m", "damping"):
-            if check_finite(f"IcpConfig.{name}", getattr(self, name), ()) <= 0:
+            if check_number(f"IcpConfig.{name}", getattr(self, name)) <= 0:
                 raise ValueError(f"IcpConfig.{name} must be positive")
-        if check_finite("IcpConfig.huber_m", self.huber_m, ()) < 0:
-            raise ValueError("IcpConfig.huber_m must be >= 0")
+        check_number("IcpConfig.huber_m", self.huber_m, minimum=0.0)
         if np.any(check_finite("IcpConfig.prior_sigma", self.prior_sigma, (2,)) <= 0):
             raise ValueError("IcpConfig.prior_sigma must be positive")
 
@@ -87,11 +87,13 @@ class Contact(NamedTuple):
 def closest_point_contact(
     world_T_object: np.ndarray,
     object_p_samples: np.ndarray,
-    environment_sdf,
+    environment_sdf: ExactSignedDistance,
     observation: Observation,
 ) -> Contact:
-    """The paper's contact label for ICP and CHSEL: the object surface sample closest to (or
-    deepest into) the environment at this step, and the measured force rotated to the world.
+    """The paper's contact label for ICP and CHSEL.
+
+    The contact is the object surface sample closest to (or deepest into) the environment at
+    this step, and its force the measured force rotated to the world.
 
     Args:
         world_T_object: (4, 4) object pose o_t = g_t δ_t o_r.
@@ -159,13 +161,17 @@ class Icp(Estimator):
         self._t += 1
         return self._estimate_from(observation)
 
-    def _rest_covariance(self, points: np.ndarray, object_sdf) -> np.ndarray | None:
-        """Gauss-Newton covariance of o_r at the fit (tangent: rotation rad, then m), with the
-        weak prior so that directions the touch leaves open stay finite.
+    def _rest_covariance(
+        self, points: np.ndarray, object_sdf: SignedDistanceField
+    ) -> np.ndarray | None:
+        """Gauss-Newton covariance of o_r at the fit (tangent: rotation rad, then m).
+
+        The weak prior keeps the directions the touch leaves open finite.
         """
         cfg = self.config
         residual, jacobian = geometric_consistency_error(self._rest_T, points, object_sdf, True)
         _, jacobian = huber_residual(residual, jacobian, cfg.huber_m)
+        assert jacobian is not None  # asked for above
         rotation_sigma, translation_sigma = cfg.prior_sigma
         prior = np.array([rotation_sigma] * 3 + [translation_sigma] * 3) ** -2.0
         information = jacobian.T @ jacobian / cfg.point_sigma_m**2 + np.diag(prior)

@@ -29,7 +29,7 @@ count with an allowance becomes a smooth sum of squared penetration depths; (c) 
 filter restarts from scratch for 30 steps in every pose iteration; here it starts afresh once
 per update and persists across that update's iterations (``contact_steps`` per iteration: 30
 steps per update for v1, 40 for v2), which is the paper's dual filter at a cost the evaluation
-can afford (v2 as SCOPE runs it would take 7.7 M cone fits, over a minute, per update).
+can afford (v2 as SCOPE runs it takes millions of cone fits per update).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from estimation.baselines.contact_particle_filter import (
+    ContactFit,
     ContactParticleFilter,
     ContactParticleFilterConfig,
     low_variance_resample,
@@ -50,7 +51,9 @@ from estimation.geometry.sdf import ExactSignedDistance, SdfConfig
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.tacgraph.particles import ParticleConfig, initial_particles
-from estimation.validate import check_finite, check_positive_int
+from estimation.validate import check_number, check_positive_int
+
+__all__ = ["SCOPE_V1", "SCOPE_V2", "Scope", "ScopeConfig", "ScopeV1", "ScopeV2"]
 
 
 @dataclass(frozen=True)
@@ -97,7 +100,7 @@ class ScopeConfig:
     object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in (
             "pose_particles",
             "iterations",
@@ -109,11 +112,10 @@ class ScopeConfig:
         if not isinstance(self.contact, ContactParticleFilterConfig):
             raise ValueError("ScopeConfig.contact must be a ContactParticleFilterConfig")
         for name in ("penetration_sigma_m", "contact_sigma_m", "temperature", "grasp_tolerance_m"):
-            if check_finite(f"ScopeConfig.{name}", getattr(self, name), ()) <= 0:
+            if check_number(f"ScopeConfig.{name}", getattr(self, name)) <= 0:
                 raise ValueError(f"ScopeConfig.{name} must be positive")
         for name in ("rotation_step_rad", "translation_step_m"):
-            if check_finite(f"ScopeConfig.{name}", getattr(self, name), ()) < 0:
-                raise ValueError(f"ScopeConfig.{name} must be >= 0")
+            check_number(f"ScopeConfig.{name}", getattr(self, name), minimum=0.0)
 
 
 #: The paper's two versions (section VI-A).
@@ -200,9 +202,12 @@ class Scope(Estimator):
             self._contacts = self._contacts[chosen]
         return self._estimate_from(observation)
 
-    def _score(self, observation: Observation):
-        """Each pose particle's score (lower is better) at this step; steps the contact
-        filters on contact steps.
+    def _score(
+        self, observation: Observation
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ContactFit] | None]:
+        """Each pose particle's score (lower is better) at this step.
+
+        On a contact step, the contact filters step first.
 
         Returns:
             (K,) scores, and the contact filters' last fit (None without contact).
@@ -245,11 +250,12 @@ class Scope(Estimator):
         return point, force
 
     def _perturb(self, rest_T: np.ndarray) -> np.ndarray:
-        """SCOPE's motion model on (K, 4, 4) rest poses (gripper frame): a rotation about
-        gripper y through the object's centre of mass and a translation along gripper x, z,
-        redrawn until the object still touches both pads (SCOPE's validity check: the object
-        surface within ``grasp_tolerance_m`` of each pad's contact centre); a particle with no
-        valid draw in ``grasp_tries`` keeps its pose.
+        """SCOPE's motion model on (K, 4, 4) rest poses, gripper frame.
+
+        A rotation about gripper y through the object's centre of mass and a translation
+        along gripper x, z, redrawn until the object still touches both pads (SCOPE's
+        validity check: the object surface within ``grasp_tolerance_m`` of each pad's contact
+        centre); a particle with no valid draw in ``grasp_tries`` keeps its pose.
         """
         cfg = self.config
         moved = rest_T.copy()
@@ -278,8 +284,9 @@ class Scope(Estimator):
         return moved
 
     def _in_grasp(self, rest_T: np.ndarray) -> np.ndarray:
-        """(K,) whether each rest pose keeps the object's surface within the tolerance of
-        every pad's contact centre (gripper frame).
+        """(K,) whether each rest pose keeps the object's surface near every pad's contact centre.
+
+        Near is within ``grasp_tolerance_m``, gripper frame.
         """
         if len(self._pad_centers) == 0:  # no tactile points: nothing to stay in touch with
             return np.ones(len(rest_T), bool)

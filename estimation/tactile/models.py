@@ -38,17 +38,19 @@ from __future__ import annotations
 
 import math
 import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
+from estimation.cache import atomic_write
 from estimation.tactile import WEIGHT_FILES, WEIGHTS_DIR
 
 __all__ = [
+    "CONTACT_THRESHOLD_N",
     "DEPTH_SCALE",
     "WEIGHTS_DIR",
     "DepthUNet",
@@ -79,8 +81,11 @@ REGENERATE = (
     "tacgraph make-tactile-data --samples 6000 --pokes-per-grasp 0 --deltas-per-grasp 4 "
     "--end-in-pad 0.75 --out data/tactile_ends --seed 1 && "
     "tacgraph train-tactile --data data/tactile,data/tactile_ends "
-    "--out estimation/weights --depth-epochs 10"
+    "--out estimation/tactile/weights --depth-epochs 10"
 )
+#: Contact when the predicted force's norm exceeds this, N; training stores it with the wrench
+#: model, and :meth:`TactileModels.load` reads it from there.
+CONTACT_THRESHOLD_N = 0.5
 _MARKER_CHANNELS = 10
 _MARKER_GLOBALS = 3
 _RAD_TO_DEG = 180.0 / math.pi
@@ -116,6 +121,15 @@ class PadGeometry:
                 f"got {self.pool}"
             )
 
+    @classmethod
+    def from_plain(cls, plain: dict[str, Any]) -> PadGeometry:
+        """The geometry from its JSON form (lists for tuples), as model and data files hold it.
+
+        Raises:
+            ValueError: For a field the class does not have.
+        """
+        return _from_plain(cls, plain)
+
     @property
     def pooled_px(self) -> tuple[int, int]:
         """(h, w) of the pooled images the models see."""
@@ -142,8 +156,13 @@ class PadGeometry:
         return np.stack([mu.ravel(), mv.ravel()], axis=1)
 
     def marker_index(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, cols) of the pixel under each marker's rest centre in an image of ``shape``
-        (h, w) that pools the native one by a whole factor, (M,) each.
+        """(rows, cols), (M,) each, of the pixel under each marker's rest centre.
+
+        Args:
+            shape: (h, w) of an image that pools the native one by a whole factor.
+
+        Raises:
+            ValueError: If ``shape`` does not pool the native resolution evenly.
         """
         uv = self.marker_rest_px()
         h, w = shape
@@ -202,8 +221,11 @@ def depth_inputs(rgb_pooled: np.ndarray, background_pooled: np.ndarray) -> np.nd
 
 
 def depth_at_markers(depth_mm: np.ndarray, geometry: PadGeometry) -> np.ndarray:
-    """(..., h, w) depth maps (mm, any resolution that divides the native one) sampled under
-    each marker's rest centre: (..., M) mm.
+    """Depth maps sampled under each marker's rest centre: (..., M) mm.
+
+    Args:
+        depth_mm: (..., h, w) depth maps, mm, at any resolution that divides the native one.
+        geometry: The pad.
     """
     depth_mm = np.asarray(depth_mm)
     rows, cols = geometry.marker_index(depth_mm.shape[-2:])
@@ -312,8 +334,11 @@ def deproject(depth_m: np.ndarray, gripper_T_pad: np.ndarray, geometry: PadGeome
 # --------------------------------------------------------------------------------- models
 @dataclass(frozen=True)
 class DepthUNetConfig:
-    """A three-level U-Net. ``channels`` per level, finest first; ``in_channels`` those of
-    :func:`depth_inputs`.
+    """A three-level U-Net.
+
+    Attributes:
+        channels: Channels per level, finest first.
+        in_channels: Input channels: those of :func:`depth_inputs`.
     """
 
     channels: tuple[int, int, int] = (16, 32, 64)
@@ -363,6 +388,7 @@ class DepthUNet(nn.Module):
         return project(nn.functional.interpolate(features, size=like.shape[-2:], mode="nearest"))
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        """(B, 6, h, w) inputs -> (B, h / 2, w / 2) depth, mm."""
         e0 = self.enc0(inputs)
         e1 = self.enc1(nn.functional.max_pool2d(e0, 2))
         e2 = self.enc2(nn.functional.max_pool2d(e1, 2))
@@ -393,6 +419,9 @@ class MarkerNet(nn.Module):
     targets and :meth:`forward` returns physical ones.
     """
 
+    target_mean: torch.Tensor
+    target_std: torch.Tensor
+
     def __init__(self, config: MarkerNetConfig = MarkerNetConfig()):
         super().__init__()
         self.config = config
@@ -420,6 +449,7 @@ class MarkerNet(nn.Module):
         return self.mlp(torch.cat([features, globals_], dim=1))
 
     def forward(self, grid: torch.Tensor, globals_: torch.Tensor) -> torch.Tensor:
+        """(B, 6) prediction in physical units."""
         return self.normalised(grid, globals_) * self.target_std + self.target_mean
 
 
@@ -431,7 +461,8 @@ _MODEL_CLASSES = {
 }
 
 
-def _config_to_plain(config) -> dict:
+def _config_to_plain(config: Any) -> dict[str, Any]:
+    """A dataclass as JSON-ready values (tuples as lists)."""
     return {
         key: list(value) if isinstance(value, tuple) else value
         for key, value in asdict(config).items()
@@ -444,8 +475,6 @@ def save_model(path: Path, kind: str, model: nn.Module, geometry: PadGeometry, m
     ``meta`` must hold only plain values (numbers, strings, lists, dicts) so the file loads
     with ``weights_only=True``.
     """
-    from estimation.cache import atomic_write
-
     payload = {
         "format": FORMAT_VERSION,
         "kind": kind,
@@ -457,9 +486,9 @@ def save_model(path: Path, kind: str, model: nn.Module, geometry: PadGeometry, m
     atomic_write(Path(path), lambda handle: torch.save(payload, handle))
 
 
-def _from_plain(cls, plain: dict):
-    fields_ = cls.__dataclass_fields__
-    unknown = set(plain) - set(fields_)
+def _from_plain(cls: Any, plain: dict[str, Any]) -> Any:
+    """A dataclass ``cls`` from its JSON form (lists back to tuples)."""
+    unknown = set(plain) - {item.name for item in fields(cls)}
     if unknown:
         raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in plain.items()})
@@ -556,28 +585,34 @@ class TactileModels:
     displacement: MarkerNet
     wrench: MarkerNet
     geometry: PadGeometry = field(default_factory=PadGeometry)
-    contact_threshold_n: float = 0.5
+    contact_threshold_n: float = CONTACT_THRESHOLD_N
 
     @classmethod
-    def load(cls, folder: Path = WEIGHTS_DIR, contact_threshold_n: float | None = None):
+    def load(cls, folder: Path = WEIGHTS_DIR) -> TactileModels:
         """Loads the three model files from ``folder`` (default: the shipped weights).
+
+        The contact threshold is the one stored with the wrench model.
 
         Raises:
             TactileWeightsError: See :func:`load_model`; also if the three disagree on the pad.
         """
         folder = Path(folder)
-        models, geometries, metas = {}, set(), {}
-        for kind, name in WEIGHT_FILES.items():
-            models[kind], geometry, metas[kind] = load_model(folder / name, kind)
-            geometries.add(geometry)
+        loaded = {kind: load_model(folder / name, kind) for kind, name in WEIGHT_FILES.items()}
+        geometries = {geometry for _, geometry, _ in loaded.values()}
         if len(geometries) != 1:
             raise TactileWeightsError(
                 f"the tactile models in {folder} were trained for different pads "
                 f"{sorted(map(str, geometries))}; regenerate them with: {REGENERATE}"
             )
-        if contact_threshold_n is None:
-            contact_threshold_n = float(metas["wrench"].get("contact_threshold_n", 0.5))
-        return cls(**models, geometry=geometries.pop(), contact_threshold_n=contact_threshold_n)
+        depth, displacement, wrench = (
+            loaded[kind][0] for kind in ("depth", "displacement", "wrench")
+        )
+        # load_model builds each kind's own class (_MODEL_CLASSES).
+        assert isinstance(depth, DepthUNet)
+        assert isinstance(displacement, MarkerNet) and isinstance(wrench, MarkerNet)
+        stored = loaded["wrench"][2].get("contact_threshold_n", CONTACT_THRESHOLD_N)
+        contact_threshold_n = float(stored)
+        return cls(depth, displacement, wrench, geometries.pop(), contact_threshold_n)
 
     @torch.inference_mode()
     def predict_batch(
@@ -605,7 +640,7 @@ class TactileModels:
             raise ValueError(f"rgb_pooled must be (N, 2, {h}, {w}, 3), got {rgb_pooled.shape}")
         # One thread, always: torch's CPU kernels sum in an order that depends on the thread
         # count, and the evaluation's worker processes must give the serial run's results
-        # bit for bit (one thread is also the fastest for these small models: 5.5 ms a pair).
+        # bit for bit (one thread is also the fastest for these small models).
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:

@@ -25,6 +25,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ from torch import nn
 
 from estimation.cache import atomic_write
 from estimation.tactile.models import (
+    CONTACT_THRESHOLD_N,
     WEIGHT_FILES,
     DepthUNet,
     DepthUNetConfig,
@@ -44,10 +46,17 @@ from estimation.tactile.models import (
     pool_depth,
     save_model,
 )
+from estimation.validate import check_number, check_positive_int
 
-__all__ = ["TactileTrainConfig", "train_tactile"]
+__all__ = ["SAMPLE_FIELDS", "TactileTrainConfig", "load_shards", "train_tactile"]
 
 _RAD_TO_DEG = 180.0 / math.pi
+# Adam learning rates of the depth model, and of the displacement and wrench models.
+_DEPTH_LR = 2e-3
+_MARKER_LR = 1e-3
+# A held-out loss counts as better when it is below the best by more than this fraction of
+# it (tiny gains at a decayed learning rate do not).
+_MIN_IMPROVEMENT = 0.003
 #: Sample kinds whose contact label is a real contact (rest and poke frames, not deltas).
 _REAL_CONTACT_KINDS = (0, 1)
 
@@ -60,20 +69,14 @@ class TactileTrainConfig:
         depth_epochs: Upper bound on the depth model's epochs.
         marker_epochs: Upper bound on the displacement and wrench models' epochs (each).
         patience: Stop a model after this many epochs without a better held-out loss.
-        min_improvement: A held-out loss counts as better when it is below the best by more
-            than this fraction of it (tiny gains at a decayed learning rate do not).
         batch_size: Samples per step (a depth step sees both pads of each).
         val_fraction: Share of the grasps held out, in (0, 1).
         seed: Seeds the split, the initial weights and the shuffling.
         threads: torch CPU threads.
         max_steps: Stop each model after this many optimiser steps (None: no limit).
-        depth_lr: Adam learning rate of the depth model.
-        marker_lr: Adam learning rate of the displacement and wrench models.
-        marker_weight_decay: Their decoupled weight decay (AdamW). Their first layer holds
-            most of their 288k weights, and without it they overfit the 9k training samples
-            (held-out loss 5x the training loss); 0.3 took the held-out torque error from
-            7.4 to 6.7 N·mm on the same data.
-        contact_threshold_n: The contact flag's force-norm threshold, N.
+        marker_weight_decay: The displacement and wrench models' decoupled weight decay
+            (AdamW; Adam at 0). Their first layer holds most of their weights, which overfit
+            the training samples without it.
         depth: The depth model's architecture.
         marker: The displacement and wrench models' architecture.
     """
@@ -81,31 +84,22 @@ class TactileTrainConfig:
     depth_epochs: int = 12
     marker_epochs: int = 60
     patience: int = 6
-    min_improvement: float = 0.003
     batch_size: int = 32
     val_fraction: float = 0.15
     seed: int = 0
     threads: int = 2
     max_steps: int | None = None
-    depth_lr: float = 2e-3
-    marker_lr: float = 1e-3
     marker_weight_decay: float = 0.3
-    contact_threshold_n: float = 0.5
     depth: DepthUNetConfig = DepthUNetConfig()
     marker: MarkerNetConfig = MarkerNetConfig()
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("depth_epochs", "marker_epochs", "patience", "batch_size", "threads"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ValueError(
-                    f"--{name.replace('_', '-')} must be a positive integer, got {value}"
-                )
-        if not self.marker_weight_decay >= 0.0:
-            raise ValueError(f"--marker-weight-decay must be >= 0, got {self.marker_weight_decay}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"--max-steps must be positive, got {self.max_steps}")
-        if not 0.0 < self.val_fraction < 1.0:
+            check_positive_int(f"--{name.replace('_', '-')}", getattr(self, name))
+        check_number("--marker-weight-decay", self.marker_weight_decay, minimum=0.0)
+        if self.max_steps is not None:
+            check_positive_int("--max-steps", self.max_steps)
+        if not 0.0 < check_number("--val-fraction", self.val_fraction) < 1.0:
             raise ValueError(f"--val-fraction must be in (0, 1), got {self.val_fraction}")
 
 
@@ -119,16 +113,23 @@ def _split(groups: np.ndarray, fraction: float, rng: np.random.Generator) -> np.
 
 
 def _geometry_from_manifest(folder: Path) -> PadGeometry:
+    """The pad a data folder was made for (its ``manifest.json``)."""
     manifest = json.loads((folder / "manifest.json").read_text())
-    plain = manifest["geometry"]
-    return PadGeometry(**{k: tuple(v) if isinstance(v, list) else v for k, v in plain.items()})
+    return PadGeometry.from_plain(manifest["geometry"])
 
 
 class _Run:
     """The epoch loop shared by the three models: checkpoints, logs, early stopping."""
 
     def __init__(
-        self, kind: str, index: int, model: nn.Module, lr: float, config, out: Path, decay=0.0
+        self,
+        kind: str,
+        index: int,
+        model: nn.Module,
+        lr: float,
+        config: TactileTrainConfig,
+        out: Path,
+        decay: float = 0.0,
     ):
         self.kind, self.index, self.model, self.config, self.out = kind, index, model, config, out
         self.max_epochs = config.depth_epochs if kind == "depth" else config.marker_epochs
@@ -143,7 +144,9 @@ class _Run:
         self.checkpoint = out / "checkpoints" / f"{kind}.pt"
         self.log = out / f"{kind}_log.csv"
         self.epoch, self.steps, self.bad_epochs, self.seconds = 0, 0, 0, 0.0
-        self.best_loss, self.best_state, self.best_metrics = math.inf, None, {}
+        self.best_loss = math.inf
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.best_metrics: dict[str, float] = {}
         self.finished = False
         if self.checkpoint.is_file():
             state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
@@ -164,11 +167,14 @@ class _Run:
         order = torch.randperm(count, generator=generator)
         return list(order.split(self.config.batch_size))
 
-    def end_epoch(self, train_loss: float, val_loss: float, metrics: dict, seconds: float) -> None:
+    def end_epoch(
+        self, train_loss: float, val_loss: float, metrics: dict[str, float], seconds: float
+    ) -> None:
+        """Books one epoch: the learning rate, the best weights, the log and the checkpoint."""
         self.epoch += 1
         self.seconds += seconds
         self.scheduler.step(val_loss)
-        if val_loss < self.best_loss * (1.0 - self.config.min_improvement):
+        if val_loss < self.best_loss * (1.0 - _MIN_IMPROVEMENT):
             self.best_loss, self.bad_epochs = val_loss, 0
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
             self.best_metrics = metrics
@@ -207,13 +213,16 @@ class _Run:
         atomic_write(self.checkpoint, lambda handle: torch.save(state, handle))
 
     def best_model(self) -> nn.Module:
+        """The model with the best epoch's weights, in eval mode."""
         if self.best_state is not None:
             self.model.load_state_dict(self.best_state)
         self.model.eval()
         return self.model
 
 
-def _depth_batch(rgb, depth_mm, background, index: torch.Tensor):
+def _depth_batch(
+    rgb: np.ndarray, depth_mm: np.ndarray, background: np.ndarray, index: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(2B, 6, h, w) inputs and (2B, h, w) mm labels of the samples ``index``."""
     idx = index.numpy()
     x = depth_inputs(rgb[idx], background)  # (B, 2, 6, h, w)
@@ -235,7 +244,9 @@ def _depth_loss(prediction: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
     return error.mean() + (error * contact).sum() / contact.sum().clamp_min(1)
 
 
-def _predict_depth(model: DepthUNet, rgb, background, batch: int = 64) -> np.ndarray:
+def _predict_depth(
+    model: nn.Module, rgb: np.ndarray, background: np.ndarray, batch: int = 64
+) -> np.ndarray:
     """(N, 2, h, w) mm predicted depth of every sample."""
     out = []
     with torch.inference_mode():
@@ -246,11 +257,17 @@ def _predict_depth(model: DepthUNet, rgb, background, batch: int = 64) -> np.nda
     return np.concatenate(out)
 
 
-def _train_depth(data, val, config, out, progress) -> DepthUNet:
+def _train_depth(
+    data: dict[str, np.ndarray],
+    val: np.ndarray,
+    config: TactileTrainConfig,
+    out: Path,
+    progress: bool,
+) -> _Run:
     from tqdm import tqdm
 
     torch.manual_seed(int(np.random.default_rng([config.seed, 0]).integers(2**62)))
-    run = _Run("depth", 0, DepthUNet(config.depth), config.depth_lr, config, out)
+    run = _Run("depth", 0, DepthUNet(config.depth), _DEPTH_LR, config, out)
     rgb, depth_mm, background = data["rgb"], data["depth_mm"], data["background"]
     train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
     while not run.finished:
@@ -286,7 +303,7 @@ def _train_depth(data, val, config, out, progress) -> DepthUNet:
     return run
 
 
-def _targets(data, kind: str) -> np.ndarray:
+def _targets(data: dict[str, np.ndarray], kind: str) -> np.ndarray:
     """(N, 6) float32 targets: displacement [mm, deg] or wrench [N, N·mm]."""
     if kind == "displacement":
         values = data["in_hand"].astype(np.float64)
@@ -298,7 +315,9 @@ def _targets(data, kind: str) -> np.ndarray:
     return np.column_stack([values[:, :3], 1e3 * values[:, 3:]]).astype(np.float32)
 
 
-def _marker_metrics(kind: str, prediction: np.ndarray, target: np.ndarray, data_val, config):
+def _marker_metrics(
+    kind: str, prediction: np.ndarray, target: np.ndarray, data_val: dict[str, np.ndarray]
+) -> dict[str, float]:
     """Held-out errors in physical units (per-sample vector norms, then the mean)."""
     error = prediction - target
     if kind == "displacement":
@@ -307,7 +326,7 @@ def _marker_metrics(kind: str, prediction: np.ndarray, target: np.ndarray, data_
             "rotation_mae_deg": float(np.linalg.norm(error[:, 3:], axis=1).mean()),
         }
     real = np.isin(data_val["kind"], _REAL_CONTACT_KINDS)
-    detected = np.linalg.norm(prediction[real, :3], axis=1) > config.contact_threshold_n
+    detected = np.linalg.norm(prediction[real, :3], axis=1) > CONTACT_THRESHOLD_N
     truth = data_val["in_contact"][real]
     tp = float(np.sum(detected & truth))
     precision = tp / max(1.0, float(detected.sum()))
@@ -321,7 +340,16 @@ def _marker_metrics(kind: str, prediction: np.ndarray, target: np.ndarray, data_
     }
 
 
-def _train_marker(kind, index, inputs, data, val, config, out, progress) -> _Run:
+def _train_marker(
+    kind: str,
+    index: int,
+    inputs: tuple[np.ndarray, np.ndarray],
+    data: dict[str, np.ndarray],
+    val: np.ndarray,
+    config: TactileTrainConfig,
+    out: Path,
+    progress: bool,
+) -> _Run:
     from tqdm import tqdm
 
     torch.manual_seed(int(np.random.default_rng([config.seed, index]).integers(2**62)))
@@ -331,9 +359,9 @@ def _train_marker(kind, index, inputs, data, val, config, out, progress) -> _Run
     train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
     model.target_mean.copy_(torch.from_numpy(target[train_idx].mean(axis=0)))
     model.target_std.copy_(torch.from_numpy(target[train_idx].std(axis=0) + 1e-6))
-    run = _Run(kind, index, model, config.marker_lr, config, out, config.marker_weight_decay)
+    run = _Run(kind, index, model, _MARKER_LR, config, out, config.marker_weight_decay)
     target_t = torch.from_numpy(target)
-    normal = (target_t - run.model.target_mean) / run.model.target_std
+    normal = (target_t - model.target_mean) / model.target_std
     data_val = {key: data[key][val_idx] for key in ("kind", "in_contact")}
     while not run.finished:
         start = time.perf_counter()
@@ -344,7 +372,7 @@ def _train_marker(kind, index, inputs, data, val, config, out, progress) -> _Run
         for batch in bar:
             rows = torch.from_numpy(train_idx)[batch]
             loss = nn.functional.mse_loss(
-                run.model.normalised(grid[rows], globals_[rows]), normal[rows]
+                model.normalised(grid[rows], globals_[rows]), normal[rows]
             )
             run.optimizer.zero_grad()
             loss.backward()
@@ -357,10 +385,10 @@ def _train_marker(kind, index, inputs, data, val, config, out, progress) -> _Run
         with torch.inference_mode():
             rows = torch.from_numpy(val_idx)
             val_loss = nn.functional.mse_loss(
-                run.model.normalised(grid[rows], globals_[rows]), normal[rows]
+                model.normalised(grid[rows], globals_[rows]), normal[rows]
             ).item()
-            prediction = run.model(grid[rows], globals_[rows]).numpy()
-        metrics = _marker_metrics(kind, prediction, target[val_idx], data_val, config)
+            prediction = model(grid[rows], globals_[rows]).numpy()
+        metrics = _marker_metrics(kind, prediction, target[val_idx], data_val)
         run.end_epoch(float(np.mean(losses)), val_loss, metrics, time.perf_counter() - start)
         if progress:
             print(f"{kind} epoch {run.epoch}: {metrics}", flush=True)
@@ -386,17 +414,19 @@ _GROUP_STRIDE = 10**9
 
 
 def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
-    """Concatenates every shard in one or more folders (see ``tacgraph_gym.tactile.data``),
-    plus the ``background`` (h, w, 3) uint8 pooled no-contact image and the ``objects``
-    names (which must agree across folders, as must the backgrounds).
+    """Concatenates every shard in one or more folders (see ``tacgraph_gym.tactile.data``).
+
+    Besides the :data:`SAMPLE_FIELDS`, the result holds the ``background`` (h, w, 3) uint8
+    pooled no-contact image and the ``objects`` names, which must agree across folders.
 
     Raises:
         FileNotFoundError: If a folder has no shard.
-        ValueError: If the folders disagree on the objects or the pad.
+        ValueError: If no folder is given, or the folders disagree on the objects or the pad.
     """
     folders = [Path(folders)] if isinstance(folders, str | Path) else [Path(f) for f in folders]
     parts: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_FIELDS}
-    background = objects = None
+    background: np.ndarray | None = None
+    objects: np.ndarray | None = None
     for index, folder in enumerate(folders):
         paths = sorted(folder.glob("shard_*.npz"))
         if not paths:
@@ -411,12 +441,14 @@ def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
                     if name == "group":
                         values = values.astype(np.int64) + index * _GROUP_STRIDE
                     parts[name].append(values)
-                if background is not None and (
+                if (background is not None and objects is not None) and (
                     not np.array_equal(background, shard["background"])
                     or not np.array_equal(objects, shard["objects"])
                 ):
                     raise ValueError(f"{path} has other objects or another pad than {folders[0]}")
                 background, objects = shard["background"], shard["objects"]
+    if background is None or objects is None:
+        raise ValueError("no tactile data folder given")
     data = {name: np.concatenate(values) for name, values in parts.items()}
     data["background"], data["objects"] = background, objects
     return data
@@ -430,10 +462,15 @@ def train_tactile(
     data_dir: Path | list[Path],
     out: Path,
     config: TactileTrainConfig = TactileTrainConfig(),
-    progress=True,
-) -> dict:
-    """Trains (or resumes) the three models on ``data_dir`` (one folder or several); writes
-    them to ``out``.
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Trains (or resumes) the three models on ``data_dir``; writes them to ``out``.
+
+    Args:
+        data_dir: One data folder or several (``tacgraph make-tactile-data``).
+        out: Where the weights, logs, checkpoints and summary go.
+        config: The run.
+        progress: Show progress bars and per-epoch metrics.
 
     Returns:
         The summary written to ``out/summary.json``: per model its held-out errors (best
@@ -478,7 +515,7 @@ def train_tactile(
         )
         for index, kind in enumerate(("displacement", "wrench"), start=1):
             run = _train_marker(kind, index, inputs, data, val, config, out, progress)
-            extra = {"contact_threshold_n": config.contact_threshold_n} if kind == "wrench" else {}
+            extra = {"contact_threshold_n": CONTACT_THRESHOLD_N} if kind == "wrench" else {}
             save_model(
                 out / WEIGHT_FILES[kind], kind, run.best_model(), geometry, {**meta, **extra}
             )

@@ -1,1 +1,1 @@
-"""The simulated world: PyBullet, the objects, the known environment, the grasp, pokes, insertion."""
+"""The simulated world: PyBullet, objects, environment, fixture, grasp, pokes, insertion."""

@@ -8,6 +8,7 @@ Bodies are added by name; poses are 4x4 ``world_T_body`` arrays of the body's *o
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,15 @@ import trimesh
 
 from estimation.cache import atomic_write, cache_dir
 from estimation.geometry.se3 import invert_pose, make_pose, pose_from_pos_quat, pose_to_pos_quat
+
+__all__ = ["COLLISION_MARGIN_M", "BulletSim", "ContactSummary"]
+
+#: Bullet inflates convex shapes by a margin (1 mm by default, far too much for 3 mm
+#: clearances); this one keeps contacts within 0.1 mm of the true surfaces while the solver
+#: still sees contacts coming, m.
+COLLISION_MARGIN_M = 5e-5
+# Contact solver iterations per step.
+_SOLVER_ITERATIONS = 50
 
 
 def _write_compound_obj(parts: tuple[np.ndarray, ...]) -> Path:
@@ -51,8 +61,8 @@ class ContactSummary:
             of the two bodies' witness points), or None when there is no contact.
         force_world: (3,) N, total force on body A from body B (normal plus friction).
         torque_world: (3,) N·m, total torque on A from B about the world origin.
-        max_penetration_m: deepest penetration (>= 0).
-        count: number of contact points.
+        max_penetration_m: Deepest penetration, m (>= 0).
+        count: Number of contact points.
     """
 
     point_world: np.ndarray | None
@@ -63,28 +73,18 @@ class ContactSummary:
 
 
 class BulletSim:
-    """A headless PyBullet world without gravity (the grasp spring balances it, see design).
+    """A headless PyBullet world without gravity (the grasp spring balances the object).
 
     Args:
         time_step_s: Simulator step, s.
-        solver_iterations: Contact solver iterations per step.
-        collision_margin_m: Bullet inflates convex shapes by a margin (1 mm by default, far
-            too much for 3 mm clearances); a small one keeps contacts within 0.1 mm of the
-            true surfaces while the solver still sees contacts coming.
     """
 
-    def __init__(
-        self,
-        time_step_s: float = 1e-3,
-        solver_iterations: int = 50,
-        collision_margin_m: float = 5e-5,
-    ):
-        self.collision_margin_m = collision_margin_m
-        self._client = pb.connect(pb.DIRECT)
+    def __init__(self, time_step_s: float = 1e-3):
+        self._client: int | None = pb.connect(pb.DIRECT)
         pb.setGravity(0.0, 0.0, 0.0, physicsClientId=self._client)
         pb.setPhysicsEngineParameter(
             fixedTimeStep=time_step_s,
-            numSolverIterations=solver_iterations,
+            numSolverIterations=_SOLVER_ITERATIONS,
             deterministicOverlappingPairs=1,
             physicsClientId=self._client,
         )
@@ -94,7 +94,9 @@ class BulletSim:
         self._inertial_T_body: dict[str, np.ndarray] = {}
 
     # ----------------------------------------------------------------------------- bodies
-    def _collision_shape(self, convex_parts, mesh=None) -> int:
+    def _collision_shape(
+        self, convex_parts: Sequence[np.ndarray], mesh: trimesh.Trimesh | None = None
+    ) -> int:
         if convex_parts:
             path = _write_compound_obj(tuple(np.asarray(p, float) for p in convex_parts))
             return pb.createCollisionShape(
@@ -110,7 +112,7 @@ class BulletSim:
             physicsClientId=self._client,
         )
 
-    def _visual_shape(self, mesh, rgba) -> int:
+    def _visual_shape(self, mesh: trimesh.Trimesh | None, rgba: Sequence[float]) -> int:
         if mesh is None:
             return -1
         return pb.createVisualShape(
@@ -129,13 +131,23 @@ class BulletSim:
         self._body_T_inertial[name] = body_T_inertial
         self._inertial_T_body[name] = invert_pose(body_T_inertial)
 
-    def add_static(self, name, convex_parts, mesh=None, rgba=(0.6, 0.6, 0.6, 1.0), friction=0.4):
+    def add_static(
+        self,
+        name: str,
+        convex_parts: Sequence[np.ndarray],
+        mesh: trimesh.Trimesh | None = None,
+        rgba: Sequence[float] = (0.6, 0.6, 0.6, 1.0),
+        friction: float = 0.4,
+    ) -> None:
         """Adds a fixed body whose frame is the world frame.
 
         Args:
+            name: The body's name.
             convex_parts: (V_i, 3) vertex arrays of convex pieces; empty to use ``mesh`` as a
                 concave triangle mesh (fine for static bodies in Bullet).
             mesh: Optional trimesh used for drawing (and collision when no parts are given).
+            rgba: Its colour, 0-1.
+            friction: Its Coulomb friction coefficient.
         """
         collision = self._collision_shape(convex_parts, mesh)
         body = pb.createMultiBody(
@@ -145,22 +157,22 @@ class BulletSim:
             body,
             -1,
             lateralFriction=friction,
-            collisionMargin=self.collision_margin_m,
+            collisionMargin=COLLISION_MARGIN_M,
             physicsClientId=self._client,
         )
         self._register(name, body, np.eye(4))
 
     def add_dynamic(
         self,
-        name,
-        convex_parts,
-        mesh,
+        name: str,
+        convex_parts: Sequence[np.ndarray],
+        mesh: trimesh.Trimesh,
         mass_kg: float,
         inertia_kg_m2: float,
-        center_of_mass_m,
-        rgba=(0.85, 0.55, 0.2, 1.0),
-        friction=0.4,
-    ):
+        center_of_mass_m: Sequence[float] | np.ndarray,
+        rgba: Sequence[float] = (0.85, 0.55, 0.2, 1.0),
+        friction: float = 0.4,
+    ) -> None:
         """Adds a free rigid body with isotropic inertia about ``center_of_mass_m`` (body frame)."""
         collision = self._collision_shape(convex_parts, mesh)
         body = pb.createMultiBody(
@@ -174,7 +186,7 @@ class BulletSim:
             body,
             -1,
             lateralFriction=friction,
-            collisionMargin=self.collision_margin_m,
+            collisionMargin=COLLISION_MARGIN_M,
             localInertiaDiagonal=[inertia_kg_m2] * 3,
             linearDamping=0.0,
             angularDamping=0.0,
@@ -182,7 +194,9 @@ class BulletSim:
         )
         self._register(name, body, make_pose(translation_m=center_of_mass_m))
 
-    def add_visual_box(self, name: str, half_extents_m, rgba) -> None:
+    def add_visual_box(
+        self, name: str, half_extents_m: Sequence[float], rgba: Sequence[float]
+    ) -> None:
         """Adds a box that is drawn but never collides (fingers, palm)."""
         visual = pb.createVisualShape(
             pb.GEOM_BOX,
@@ -193,7 +207,7 @@ class BulletSim:
         body = pb.createMultiBody(0.0, -1, visual, physicsClientId=self._client)
         self._register(name, body, np.eye(4))
 
-    def add_visual_mesh(self, name: str, mesh, rgba) -> None:
+    def add_visual_mesh(self, name: str, mesh: trimesh.Trimesh, rgba: Sequence[float]) -> None:
         """Adds a mesh that is drawn but never collides (e.g. an estimated pose)."""
         body = pb.createMultiBody(
             0.0, -1, self._visual_shape(mesh, rgba), physicsClientId=self._client
@@ -204,7 +218,8 @@ class BulletSim:
         """The body's RGBA colour, 0-1."""
         return pb.getVisualShapeData(self._ids[name], physicsClientId=self._client)[0][7]
 
-    def set_color(self, name: str, rgba) -> None:
+    def set_color(self, name: str, rgba: Sequence[float]) -> None:
+        """Sets the body's RGBA colour, 0-1."""
         pb.changeVisualShape(
             self._ids[name], -1, rgbaColor=list(rgba), physicsClientId=self._client
         )
@@ -219,6 +234,7 @@ class BulletSim:
         pb.removeState(state, physicsClientId=self._client)
 
     def body_id(self, name: str) -> int:
+        """PyBullet's id of the body (what segmentation images hold)."""
         return self._ids[name]
 
     # ----------------------------------------------------------------------------- state
@@ -229,12 +245,12 @@ class BulletSim:
         )
         return pose_from_pos_quat(position, quaternion) @ self._inertial_T_body[name]
 
-    def set_pose(self, name: str, world_T_body: np.ndarray, zero_velocity: bool = True) -> None:
+    def set_pose(self, name: str, world_T_body: np.ndarray) -> None:
+        """Moves the body to the (4, 4) ``world_T_body`` of its own frame, at rest."""
         position, quaternion = pose_to_pos_quat(world_T_body @ self._body_T_inertial[name])
         body = self._ids[name]
         pb.resetBasePositionAndOrientation(body, position, quaternion, physicsClientId=self._client)
-        if zero_velocity:
-            pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._client)
+        pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._client)
 
     def velocity(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(linear velocity of the centre of mass, angular velocity), world frame, m/s, rad/s."""
@@ -242,14 +258,26 @@ class BulletSim:
         return np.asarray(linear), np.asarray(angular)
 
     def center_of_mass_world(self, name: str) -> np.ndarray:
+        """The body's (3,) centre of mass, m, world frame."""
         position, _ = pb.getBasePositionAndOrientation(
             self._ids[name], physicsClientId=self._client
         )
         return np.asarray(position)
 
-    def apply_wrench(self, name: str, force_world, torque_world, com_world_m) -> None:
-        """Applies a force at the centre of mass ``com_world_m`` and a torque, world frame,
-        for the next step.
+    def apply_wrench(
+        self,
+        name: str,
+        force_world: np.ndarray,
+        torque_world: np.ndarray,
+        com_world_m: np.ndarray,
+    ) -> None:
+        """Applies a force at the centre of mass and a torque, world frame, for the next step.
+
+        Args:
+            name: The body.
+            force_world: (3,) N.
+            torque_world: (3,) N·m.
+            com_world_m: (3,) m, the body's centre of mass, where the force acts.
         """
         body = self._ids[name]
         pb.applyExternalForce(
@@ -265,6 +293,7 @@ class BulletSim:
         )
 
     def step(self) -> None:
+        """Advances the simulation by one time step."""
         pb.stepSimulation(physicsClientId=self._client)
 
     def detect_collisions(self) -> None:
@@ -314,8 +343,14 @@ class BulletSim:
         return min((c[8] for c in points), default=float("inf"))
 
     # ----------------------------------------------------------------------------- camera
-    def camera_image(self, view, projection, width_px: int, height_px: int):
-        """Renders with the CPU TinyRenderer (no OpenGL context): rgb, depth buffer, seg ids."""
+    def camera_image(
+        self, view: Sequence[float], projection: Sequence[float], width_px: int, height_px: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Renders with the CPU TinyRenderer (no OpenGL context).
+
+        Returns:
+            (H, W, 3) uint8 RGB, (H, W) OpenGL depth buffer in [0, 1], (H, W) int body ids.
+        """
         _, _, rgba, depth, seg = pb.getCameraImage(
             width_px,
             height_px,
@@ -334,6 +369,7 @@ class BulletSim:
         )
 
     def close(self) -> None:
+        """Disconnects from PyBullet. Safe to call twice."""
         if self._client is not None:
             pb.disconnect(physicsClientId=self._client)
             self._client = None

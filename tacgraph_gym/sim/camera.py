@@ -9,11 +9,16 @@ square of the depth, and random dropout.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet as pb
 from scipy.ndimage import binary_erosion
+
+from tacgraph_gym.sim.bullet import BulletSim
+
+__all__ = ["CameraConfig", "deproject", "view_projection", "vision_point_cloud"]
 
 
 @dataclass(frozen=True)
@@ -25,9 +30,11 @@ class CameraConfig:
         yaw_deg, pitch_deg: Viewing direction (PyBullet's convention: pitch < 0 looks down).
         fov_deg: Vertical field of view.
         resolution_px: (H, W).
+        near_m: Near clipping plane.
+        far_m: Far clipping plane.
         depth_noise_m: Depth noise standard deviation at ``distance_m`` (scales with depth²).
         dropout: Fraction of valid pixels that return no depth.
-        max_points: Random subset size of the returned cloud (None for all).
+        max_points: The returned cloud is a random subset of at most this many points.
     """
 
     distance_m: float = 0.4
@@ -39,11 +46,16 @@ class CameraConfig:
     far_m: float = 2.0
     depth_noise_m: float = 0.0008
     dropout: float = 0.05
-    max_points: int | None = 2000
+    max_points: int = 2000
 
 
-def view_projection(config: CameraConfig, target_world_m) -> tuple[list, list]:
-    """PyBullet view and projection matrices for a camera looking at ``target_world_m``."""
+def view_projection(
+    config: CameraConfig, target_world_m: Sequence[float] | np.ndarray
+) -> tuple[list[float], list[float]]:
+    """PyBullet view and projection matrices for a camera looking at ``target_world_m``.
+
+    Both are 16-element lists, column-major, as PyBullet takes them.
+    """
     view = pb.computeViewMatrixFromYawPitchRoll(
         cameraTargetPosition=list(map(float, target_world_m)),
         distance=config.distance_m,
@@ -59,8 +71,10 @@ def view_projection(config: CameraConfig, target_world_m) -> tuple[list, list]:
     return view, projection
 
 
-def deproject(depth_buffer: np.ndarray, view, config: CameraConfig) -> np.ndarray:
-    """Turns an OpenGL depth buffer into (H, W, 3) world points and linear depth (H, W) m."""
+def deproject(
+    depth_buffer: np.ndarray, view: Sequence[float], config: CameraConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Turns an (H, W) OpenGL depth buffer into (H, W, 3) world points and (H, W) depth, m."""
     height, width = depth_buffer.shape
     near, far = config.near_m, config.far_m
     depth_m = far * near / (far - (far - near) * depth_buffer)
@@ -74,14 +88,20 @@ def deproject(depth_buffer: np.ndarray, view, config: CameraConfig) -> np.ndarra
     return (camera_points @ world_T_camera.T)[..., :3], depth_m
 
 
-def vision_point_cloud(sim, object_name: str, target_world_m, config, rng) -> np.ndarray:
+def vision_point_cloud(
+    sim: BulletSim,
+    object_name: str,
+    target_world_m: Sequence[float] | np.ndarray,
+    config: CameraConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """A noisy, segmented, partial point cloud of the object, (N, 3) m, world frame.
 
     Args:
-        sim: The :class:`~tacgraph_gym.sim.bullet.BulletSim` holding the scene.
+        sim: The simulator holding the scene.
         object_name: The body to segment.
-        target_world_m: (3,) where the camera looks.
-        config: A :class:`CameraConfig`.
+        target_world_m: (3,) m, world frame, where the camera looks.
+        config: The camera.
         rng: Draws the depth noise, the dropout and the subset.
     """
     view, projection = view_projection(config, target_world_m)
@@ -97,6 +117,6 @@ def vision_point_cloud(sim, object_name: str, target_world_m, config, rng) -> np
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     sigma = config.depth_noise_m * (depth_m / config.distance_m) ** 2
     points = points + rays * (sigma * rng.standard_normal(len(points)))[:, None]
-    if config.max_points is not None and len(points) > config.max_points:
+    if len(points) > config.max_points:
         points = points[np.sort(rng.choice(len(points), config.max_points, replace=False))]
     return points

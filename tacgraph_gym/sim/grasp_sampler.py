@@ -18,6 +18,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from estimation.geometry.se3 import make_pose, transform_points
+from tacgraph_gym.sim.objects import ObjectModel
+
+__all__ = ["Grasp", "GraspSampler", "GripperConfig"]
+
+# Spacing of the rays that find the object's surface under each pad, m.
+_PAD_GRID_STEP_M = 0.001
 
 
 @dataclass(frozen=True)
@@ -26,6 +32,22 @@ class GripperConfig:
 
     The pads' sensing area is centred on the gripper origin and spans ``pad_size_m`` along
     gripper (x, z); it must match the pad renderer's ``GelPadConfig.size_m`` (rows, cols).
+
+    Attributes:
+        max_opening_m: Widest finger opening.
+        pad_size_m: (along gripper x, along gripper z) of each pad's sensing area.
+        finger_width_m: Finger extent along gripper x.
+        finger_thickness_m: Finger extent along the closing axis, behind the gel.
+        fingertip_margin_m: Finger length beyond the sensing area's tip end.
+        finger_length_m: Finger length along gripper z, fingertip to palm.
+        palm_thickness_m: Palm extent along gripper z.
+        squeeze_range_m: (low, high) of how far each gel is pressed into the object.
+        tilt_range_rad: (low, high) of the gripper's tilt about its closing axis.
+        lateral_offset_m: Largest sideways offset of the grasp centre along gripper x.
+        height_span_m: Range of grasp heights along the object axis above the lowest one.
+        min_protrusion_m: How far the object must stick out past the fingertips.
+        min_patch_area_m2: Smallest contact patch a pad must touch.
+        max_attempts: Draws before the sampler gives up.
     """
 
     max_opening_m: float = 0.07
@@ -76,9 +98,10 @@ class Grasp:
 class GraspSampler:
     """Samples grasps of one object; all randomness comes from the Generator passed in."""
 
-    def __init__(self, obj, config: GripperConfig = GripperConfig(), grid_step_m: float = 0.001):
+    def __init__(self, obj: ObjectModel, config: GripperConfig = GripperConfig()):
         self.obj = obj
         self.config = config
+        grid_step_m = _PAD_GRID_STEP_M
         half_x, half_z = config.pad_size_m[0] / 2, config.pad_size_m[1] / 2
         xs = np.arange(-half_x + grid_step_m / 2, half_x, grid_step_m)
         zs = np.arange(-half_z + grid_step_m / 2, half_z, grid_step_m)
@@ -155,9 +178,10 @@ class GraspSampler:
         center += lateral * object_x_gripper
 
         gripper_T_object = make_pose(object_R_gripper.T, -object_R_gripper.T @ center)
-        y_left, y_right = self._pad_profiles(gripper_T_object)
-        if y_left is None:
+        profiles = self._pad_profiles(gripper_T_object)
+        if profiles is None:
             return None
+        y_left, y_right = profiles
         left_m, right_m = y_left.min(), y_right.max()
         width_m = right_m - left_m
         gap_m = width_m - 2 * squeeze
@@ -172,8 +196,11 @@ class GraspSampler:
             return None
         return Grasp(gripper_T_object, float(gap_m), squeeze, tilt, angle)
 
-    def _pad_profiles(self, gripper_T_object):
-        """Object surface y under each pad: first hits of rays cast along ±y, gripper frame."""
+    def _pad_profiles(self, gripper_T_object: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Object surface y under each pad: first hits of rays cast along ±y, gripper frame.
+
+        None where a pad's rays miss the object.
+        """
         far = self.obj.mesh.extents.max() + 0.1
         n = len(self._pad_grid)
         origins = np.zeros((2 * n, 3))
@@ -188,14 +215,14 @@ class GraspSampler:
             multiple_hits=False,
         )
         if len(hits) == 0:
-            return None, None
+            return None
         y_hits = transform_points(gripper_T_object, hits)[:, 1]
         left, right = y_hits[ray_ids < n], y_hits[ray_ids >= n]
         if len(left) == 0 or len(right) == 0:
-            return None, None
+            return None
         return left, right
 
-    def _clears_fingers(self, gripper_T_object, gap_m) -> bool:
+    def _clears_fingers(self, gripper_T_object: np.ndarray, gap_m: float) -> bool:
         """True if no object point is inside a finger (behind its gel) or the palm."""
         cfg = self.config
         points = transform_points(gripper_T_object, self._surface_points)

@@ -49,10 +49,12 @@ class ElasticGraspConfig:
 
     @property
     def sim_mass_kg(self) -> float:
+        """The simulated mass, kg: the stiffest translation at ``natural_frequency_rad_s``."""
         return max(self.stiffness_n_per_m) / self.natural_frequency_rad_s**2
 
     @property
     def sim_inertia_kg_m2(self) -> float:
+        """The simulated inertia, kg·m²: the stiffest rotation at ``natural_frequency_rad_s``."""
         return max(self.stiffness_nm_per_rad) / self.natural_frequency_rad_s**2
 
 

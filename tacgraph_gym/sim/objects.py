@@ -52,7 +52,7 @@ import sys
 import tempfile
 import warnings
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +65,20 @@ from shapely.geometry import MultiPolygon, Polygon, box
 
 from estimation.cache import atomic_write, cache_dir
 from estimation.geometry.sdf import mesh_hash
+from estimation.validate import check_number
+
+__all__ = [
+    "INSERTION_OBJECTS",
+    "OBJECT_NAMES",
+    "TEST_OBJECTS",
+    "TRAIN_OBJECTS",
+    "ObjectModel",
+    "cross_section_of",
+    "freeze_parts",
+    "load_mesh_file",
+    "load_object",
+    "min_grasp_width_m",
+]
 
 OBJECT_NAMES = (
     "cylinder",
@@ -81,7 +95,7 @@ INSERTION_OBJECTS = ("cylinder", "rectangle", "quarter_cylinder", "wrench")
 _MIN_EXTENT_M = 1e-3
 _MIN_VOLUME_M3 = 1e-9
 # V-HACD voxel budget: 1e5 voxels resolve features of a few percent of the object size,
-# enough for contact, in well under a second (PyBullet's own default, 1e6, takes ~10x longer).
+# enough for contact, in a fraction of the time PyBullet's own default (1e6) takes.
 _VHACD_RESOLUTION = 100_000
 # Slivers between projected triangles are merged by growing and shrinking the union by this.
 _SLIVER_M = 1e-6
@@ -142,8 +156,8 @@ def load_object(
             usable mesh (not a mesh, empty, not watertight, degenerate, in millimetres), or if
             the object is wider than ``max_width_m`` in every closing direction.
     """
-    max_width_m = _positive("max_width_m", max_width_m)
-    insertion_depth_m = _positive("insertion_depth_m", insertion_depth_m)
+    max_width_m = _positive_length("max_width_m", max_width_m)
+    insertion_depth_m = _positive_length("insertion_depth_m", insertion_depth_m)
     if isinstance(spec, str) and spec in OBJECT_NAMES:
         model = _builtin_object(spec, insertion_depth_m)
         _check_graspable(model.mesh, f"object {spec!r}", max_width_m)
@@ -207,12 +221,11 @@ def load_mesh_file(path: str | os.PathLike, *, max_extent_m: float = 1.0) -> tri
         raise ValueError(
             f"{path} could not be read as a mesh (expected STL/OBJ/PLY): {error}"
         ) from error
+    mesh: trimesh.Geometry = loaded
     if isinstance(loaded, trimesh.Scene):
         geometries = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
         mesh = trimesh.util.concatenate(geometries) if geometries else trimesh.Trimesh()
-    elif isinstance(loaded, trimesh.Trimesh):
-        mesh = loaded
-    else:
+    if not isinstance(mesh, trimesh.Trimesh):
         raise ValueError(f"{path} is a {type(loaded).__name__}, not a triangle mesh")
     if len(mesh.faces) == 0:
         raise ValueError(f"{path} contains no faces (empty, a point cloud, or not a mesh file)")
@@ -328,6 +341,8 @@ def _vhacd_parts(mesh: trimesh.Trimesh) -> tuple[np.ndarray, ...]:
         if not os.path.exists(out_path):
             raise RuntimeError("pybullet.vhacd wrote no output for the mesh")
         result = trimesh.load(out_path, force="mesh", process=False)
+    if not isinstance(result, trimesh.Trimesh):
+        raise RuntimeError("pybullet.vhacd wrote no triangle mesh for the mesh")
     bodies = result.split(only_watertight=False)
     parts = tuple(np.array(body.convex_hull.vertices) for body in bodies if len(body.vertices) >= 4)
     if not parts:
@@ -375,7 +390,7 @@ def _builtin_object(name: str, insertion_depth_m: float) -> ObjectModel:
     )
 
 
-def _z_cylinder(radius_m: float, z_min_m: float, z_max_m: float, sections: int):
+def _z_cylinder(radius_m: float, z_min_m: float, z_max_m: float, sections: int) -> trimesh.Trimesh:
     cylinder = trimesh.creation.cylinder(
         radius=radius_m, height=z_max_m - z_min_m, sections=sections
     )
@@ -383,7 +398,7 @@ def _z_cylinder(radius_m: float, z_min_m: float, z_max_m: float, sections: int):
     return cylinder
 
 
-def _z_box(size_x_m: float, size_y_m: float, z_min_m: float, z_max_m: float):
+def _z_box(size_x_m: float, size_y_m: float, z_min_m: float, z_max_m: float) -> trimesh.Trimesh:
     return trimesh.creation.box(
         bounds=[[-size_x_m / 2, -size_y_m / 2, z_min_m], [size_x_m / 2, size_y_m / 2, z_max_m]]
     )
@@ -468,14 +483,14 @@ _BUILDERS: dict[str, Callable[[], list[trimesh.Trimesh]]] = {
 # ---------------------------------------------------------------- small helpers
 
 
-def _positive(name: str, value: float) -> float:
-    value = float(value)
-    if not np.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a positive finite length in m, got {value}")
-    return value
+def _positive_length(name: str, value: float) -> float:
+    length_m = check_number(name, value)
+    if length_m <= 0.0:
+        raise ValueError(f"{name} must be a positive length in m, got {length_m}")
+    return length_m
 
 
-def freeze_parts(parts) -> tuple[np.ndarray, ...]:
+def freeze_parts(parts: Iterable[np.ndarray]) -> tuple[np.ndarray, ...]:
     """Read-only float copies of (V_i, 3) vertex arrays, safe to share between models."""
     frozen = []
     for part in parts:

@@ -56,9 +56,11 @@ CANONICAL_POKES: tuple[NamedPoke, ...] = (
 
 
 def _grid_pokes() -> tuple[Poke, ...]:
-    """The info-gain grid: tilts of 15 and 30 deg onto the plate 15 mm in front of the step's wall, leaning away
+    """The info-gain grid of pokes, world frame, built-in environment.
+
+    Tilts of 15 and 30 deg onto the plate 15 mm in front of the step's wall, leaning away
     from it (azimuth 180 deg), and onto the step's top 15 mm behind the wall, toward +x, +y,
-    -x and -y (world frame, built-in environment).
+    -x and -y.
 
     None on the plate leans toward the wall or along it (azimuth 0 and ±90 deg): there an
     object can touch the plate and the wall at once, which breaks the estimator's one-contact

@@ -8,7 +8,8 @@ It stops when the grasp force reaches ``force_threshold_n`` or after ``travel_li
 :func:`free_travel` predicts, from the meshes alone, how far a held object moves along a
 poke before it first touches the environment, and where: :meth:`TactileWorld.poke` uses it
 to skip the free-space part of the approach, and the ``info-gain`` policy to predict what a
-poke would feel for each rest-pose hypothesis.
+poke would feel for each rest-pose hypothesis. The named sets of pokes are in
+:mod:`tacgraph_gym.sim.poke_catalogue`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,18 @@ from scipy.spatial.transform import Rotation
 
 from estimation.validate import check_finite
 from tacgraph_gym.sim.environment import EnvironmentConfig
+
+__all__ = [
+    "DEFAULT_POKE_REGION_M",
+    "MAX_TILT_RAD",
+    "POKE_ACTION_DIM",
+    "POKE_START_DISTANCE_M",
+    "WORLD_R_GRIPPER_HOME",
+    "FreeTravel",
+    "Poke",
+    "free_travel",
+    "free_travel_m",
+]
 
 #: Largest tilt a poke may have, rad.
 MAX_TILT_RAD = np.deg2rad(35.0)
@@ -47,6 +60,13 @@ class Poke:
     the grasp force reaches ``force_threshold_n`` or after ``travel_limit_m`` past it. Where
     the held object touches, and after how much travel, depends on the object's true pose in
     hand: that is what a poke measures. Angles in rad, lengths in m, world frame.
+
+    Attributes:
+        tilt_rad: Tilt of the approach axis from vertical, in [0, MAX_TILT_RAD].
+        azimuth_rad: Direction of the tilt in the world xy-plane, from +x toward +y.
+        target_xy_m: (x, y) of the environment point the approach axis is aimed at.
+        force_threshold_n: The poke stops when the grasp force's norm reaches this.
+        travel_limit_m: The poke stops this far past the target at most.
     """
 
     tilt_rad: float
@@ -83,10 +103,12 @@ class Poke:
         axis = axis / norm if norm > 1e-12 else np.array([1.0, 0.0, 0.0])
         return Rotation.from_rotvec(axis * self.tilt_rad).as_matrix() @ WORLD_R_GRIPPER_HOME
 
-    def start_pose(self, target_world_m) -> np.ndarray:
-        """(4, 4) world_T_gripper where the poke starts, given the (3,) target point on the
-        environment surface: the approach axis through the target, ``POKE_START_DISTANCE_M``
-        back from it. A pure function of the poke, so a policy can predict it.
+    def start_pose(self, target_world_m: np.ndarray) -> np.ndarray:
+        """(4, 4) world_T_gripper where the poke starts, given its target on the environment.
+
+        The approach axis runs through the (3,) target point (m, world frame),
+        ``POKE_START_DISTANCE_M`` back from it. A pure function of the poke, so a policy can
+        predict it.
         """
         start = np.eye(4)
         start[:3, :3] = self.world_R_gripper()
@@ -98,14 +120,15 @@ class Poke:
     @classmethod
     def from_action(
         cls,
-        action,
-        region_m=DEFAULT_POKE_REGION_M,
+        action: np.ndarray,
+        region_m: tuple[tuple[float, float], tuple[float, float]] = DEFAULT_POKE_REGION_M,
         force_threshold_n: float = 3.0,
     ) -> Poke:
         """Maps an action in [-1, 1]^4 to a poke.
 
         ``action = [tilt, azimuth, target_x, target_y]``: tilt from 0 (vertical) to
-        ``MAX_TILT_RAD``, azimuth from -pi to pi, the target over ``region_m``.
+        ``MAX_TILT_RAD``, azimuth from -pi to pi, the target over ``region_m``
+        (((x_min, x_max), (y_min, y_max)), m, world frame).
 
         Raises:
             ValueError: If the action has the wrong shape, is not finite, or leaves [-1, 1].
@@ -180,7 +203,8 @@ def free_travel(
             environment's bounding box is within ``tie_m`` of the best travel found so
             far, and the environment points whose ray meets the object's bounding box.
             The same result up to rounding, in several times fewer rays for a long object;
-            off by default, so that one pose rounds as :meth:`TactileWorld.poke` always has.
+            off by default, so that a single pose rounds as :meth:`TactileWorld.poke`
+            expects.
     """
     world_T_object = np.asarray(world_T_object, float).reshape(-1, 4, 4)
     count = len(world_T_object)
@@ -247,8 +271,11 @@ def free_travel_m(
     environment_mesh: trimesh.Trimesh,
     direction_world: np.ndarray,
 ) -> tuple[float, np.ndarray | None]:
-    """:func:`free_travel` for one pose: (travel in m, inf if never; the (3,) first-touch
-    point in m, world frame, or None).
+    """:func:`free_travel` for one pose.
+
+    Returns:
+        The travel, m (inf if never), and the (3,) first-touch point, m, world frame (None if
+        never).
     """
     result = free_travel(object_mesh, world_T_object, environment_mesh, direction_world)
     travel = float(result.travel_m[0])
@@ -271,9 +298,9 @@ class _Hits(NamedTuple):
 def _along(vectors: np.ndarray, pose: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Each (H, 3) row's component along its pose's direction in ``directions`` (P, 3).
 
-    For one pose, one matrix-vector product: how ``TactileWorld.poke`` has always rounded it
-    (a BLAS product rounds differently from an elementwise sum, and its physics starts from
-    this travel).
+    For one pose, one matrix-vector product: a BLAS product rounds differently from an
+    elementwise sum, and the physics of :meth:`TactileWorld.poke` starts from this travel,
+    so a single pose keeps the product's rounding.
     """
     if len(directions) == 1:
         return vectors @ directions[0]
@@ -281,16 +308,25 @@ def _along(vectors: np.ndarray, pose: np.ndarray, directions: np.ndarray) -> np.
 
 
 def _box_travel_m(origins: np.ndarray, directions: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """(P, N) m, how far each of the (P, N, 3) origins moves along its pose's (P, 3) direction
-    before it enters the box ``bounds`` (inf if never): a lower bound on its travel to
-    anything inside the box (a slab test, the box grown by a micrometre).
+    """How far each origin moves along its direction before it enters a box, m.
+
+    A lower bound on its travel to anything inside the box (a slab test, the box grown by a
+    micrometre).
+
+    Args:
+        origins: (P, N, 3) m, the ray origins of P poses.
+        directions: (P, 3) unit, each pose's direction.
+        bounds: (2, 3) m, the box's lower and upper corners.
+
+    Returns:
+        (P, N) m, inf where the ray never enters the box.
     """
     low, high = bounds[0] - 1e-6, bounds[1] + 1e-6
     near = np.zeros(origins.shape[:2])
     far = np.full(origins.shape[:2], np.inf)
-    # One (P, N) slab at a time: numpy reduces a last axis of 3 slowly (a third of info-gain's
-    # prediction went here). fmin and fmax skip the NaN of 0 * inf (a ray parallel to a slab,
-    # starting on it); min and max round nothing, so the order changes no bit.
+    # One (P, N) slab at a time: numpy reduces a last axis of 3 slowly. fmin and fmax skip
+    # the NaN of 0 * inf (a ray parallel to a slab, starting on it); min and max round
+    # nothing, so the order changes no bit.
     with np.errstate(divide="ignore", invalid="ignore"):
         for axis in range(3):
             inverse = 1.0 / directions[:, axis, None]
@@ -304,17 +340,26 @@ def _box_travel_m(origins: np.ndarray, directions: np.ndarray, bounds: np.ndarra
 def _rays_meeting_bounds(
     object_mesh: trimesh.Trimesh, points: np.ndarray, directions: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(pose, point) indices of the rays from the (P, M, 3) points (object frame) along their
-    pose's (P, 3) direction that meet the object's bounding box (the others cannot hit it; a
-    long object's box passes a few times fewer rays than its bounding sphere did).
+    """The rays that can hit the object: those that meet its bounding box.
+
+    Args:
+        object_mesh: The object, object frame, m.
+        points: (P, M, 3) m, the ray origins, object frame.
+        directions: (P, 3) unit, each pose's direction, object frame.
+
+    Returns:
+        The (pose, point) indices of those rays.
     """
-    return np.nonzero(np.isfinite(_box_travel_m(points, directions, object_mesh.bounds)))
+    pose, point = np.nonzero(np.isfinite(_box_travel_m(points, directions, object_mesh.bounds)))
+    return pose, point
 
 
 def _first_touch(count: int, *casts: _Hits, tie_m: float) -> FreeTravel:
-    """Per pose, the least travel over every cast's hits, and the touch: the mean of the hits
-    weighted by 1 - (their travel - the least) / tie_m, clipped at 0, so that the point moves
-    continuously with the pose when a face or an edge lands nearly flat.
+    """Per pose, the least travel over every cast's hits, and where the touch is.
+
+    The touch is the mean of the hits weighted by 1 - (their travel - the least) / tie_m,
+    clipped at 0, so that the point moves continuously with the pose when a face or an edge
+    lands nearly flat.
     """
     pose = np.concatenate([cast.pose for cast in casts])
     distance = np.concatenate([cast.distance_m for cast in casts])

@@ -9,15 +9,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from PIL import Image  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
+from PIL import Image
 
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
-from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig  # noqa: E402
+from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig
+
+__all__ = ["MAX_ARROW_SCALE", "render_episode"]
 
 #: Marker arrows are drawn at most this many times longer than the shift, so 1 px reads;
 #: large fields are drawn shorter so the longest arrow spans about one marker pitch.
@@ -57,7 +56,9 @@ def _save(rgb: np.ndarray, path: Path) -> Path:
 
 def _pad_panel(frame: Frame, name: str, path: Path) -> Path:
     """Each pad's RGB image, depth map and marker field, one row per pad."""
-    figure, axes = plt.subplots(2, 3, figsize=(12, 6.4), constrained_layout=True)
+    # A bare Figure draws with Agg and touches no pyplot state (no GUI backend, no globals).
+    figure = Figure(figsize=(12, 6.4), constrained_layout=True)
+    axes = figure.subplots(2, 3)
     max_depth_mm = max(frame.left.depth_m.max(), frame.right.depth_m.max(), 1e-4) * 1e3
     for row, side in enumerate(("left", "right")):
         reading = getattr(frame, side)
@@ -89,7 +90,7 @@ def _pad_panel(frame: Frame, name: str, path: Path) -> Path:
             axis.set_xticks([])
             axis.set_yticks([])
     truth = frame.truth
-    if frame.in_contact:
+    if truth.contact_force_world is not None:
         force = np.linalg.norm(truth.contact_force_world)
         status = f"contact, |f| = {force:.2f} N"
     else:
@@ -97,5 +98,4 @@ def _pad_panel(frame: Frame, name: str, path: Path) -> Path:
     delta_mm = np.linalg.norm(truth.in_hand_T[:3, 3]) * 1e3
     figure.suptitle(f"{name}, t = {frame.t}: {status}; in-hand displacement {delta_mm:.2f} mm")
     figure.savefig(path, dpi=90)
-    plt.close(figure)
     return path

@@ -8,67 +8,46 @@ This is the public API that the estimator, the env and the evaluation use::
     result = world.insert(gripper_T_object_rest)   # open loop from a rest-pose estimate
     world.close()
 
-Physics (see ``elastic_grasp.py``): the object is a free PyBullet body held by a 6-D
-spring-damper at its rest pose in hand; gravity is off (the grasp balances it); the gripper is
-kinematic and never collides (the spring is the grasp). Motions are slow and every
+Physics (see :mod:`tacgraph_gym.sim.grasp_spring`): the object is a free PyBullet body held
+by a 6-D spring-damper at its rest pose in hand; gravity is off (the grasp balances it); the
+gripper is kinematic and never collides (the spring is the grasp). Motions are slow and every
 observation is taken after the object has settled, so frames are quasi-static equilibria.
+The insertion protocol's geometry and verdict are in :mod:`tacgraph_gym.sim.insertion`, the
+figure overlay of an estimate in :mod:`tacgraph_gym.sim.overlay`.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import shapely
-from scipy.ndimage import binary_dilation, binary_erosion
 
 from estimation.geometry.se3 import invert_pose, make_pose, transform_points
 from estimation.validate import check_finite, check_rigid_transform
 from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection, vision_point_cloud
-from tacgraph_gym.sim.environment import (
-    EnvironmentConfig,
-    build_environment,
-    build_fixture,
-    load_environment,
-)
+from tacgraph_gym.sim.environment import EnvironmentConfig, build_environment, load_environment
+from tacgraph_gym.sim.fixture import build_fixture
 from tacgraph_gym.sim.grasp_sampler import Grasp, GraspSampler, GripperConfig
-from tacgraph_gym.sim.grasp_spring import ElasticGrasp, ElasticGraspConfig
+from tacgraph_gym.sim.grasp_spring import ElasticGrasp, ElasticGraspConfig, SpringState
+from tacgraph_gym.sim.insertion import (
+    InsertionConfig,
+    InsertionResult,
+    insertion_result,
+    start_pose,
+)
 from tacgraph_gym.sim.objects import load_object
+from tacgraph_gym.sim.overlay import ESTIMATE_RGB, TRUTH_RGB, CameraView, compose, rgba
 from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, WORLD_R_GRIPPER_HOME, Poke, free_travel_m
 from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
 
-__all__ = [
-    "ESTIMATE_CONTACT_RGB",
-    "ESTIMATE_RGB",
-    "TRUTH_CONTACT_RGB",
-    "TRUTH_RGB",
-    "Frame",
-    "InsertionConfig",
-    "InsertionResult",
-    "MotionConfig",
-    "Poke",
-    "TactileWorld",
-    "Truth",
-    "WorldConfig",
-]
+__all__ = ["Frame", "MotionConfig", "TactileWorld", "Truth", "WorldConfig"]
 
-
-#: The paper's figure colours (RGB, 0-255) for :meth:`TactileWorld.render_scene` with an
-#: estimate: predicted pose yellow-olive, true pose green, predicted contact purple, true
-#: contact red.
-ESTIMATE_RGB = (184, 183, 89)
-TRUTH_RGB = (83, 123, 42)
-ESTIMATE_CONTACT_RGB = (122, 5, 114)
-TRUTH_CONTACT_RGB = (250, 76, 80)
 #: Where the estimate's visual-only copy of the object waits between renders: far below the
 #: plate, out of every camera's view (the external camera's far plane is 2 m).
 _PARKED_T = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -10.0], [0, 0, 0, 1.0]])
-#: Opacity of the estimated object beside the true one and over it; outline width in pixels.
-_GHOST_ALPHA = 0.85
-_GHOST_ALPHA_OVER_TRUTH = 0.3
-_OUTLINE_PX = 2
 
 
 @dataclass(frozen=True)
@@ -80,6 +59,7 @@ class MotionConfig:
         poke_standoff_m: Distance from the leading point to the target when a poke starts.
         fast_speed_m_s: Speed in free space.
         slow_speed_m_s: Speed once the object is within ``slow_zone_m`` of a surface.
+        slow_zone_m: Distance from a surface within which the gripper slows down.
         settle_speed_m_s: The object is settled when its speed is below this ...
         settle_angular_rad_s: ... and its angular speed below this.
         max_settle_steps: Upper bound on settling steps.
@@ -96,24 +76,6 @@ class MotionConfig:
 
 
 @dataclass(frozen=True)
-class InsertionConfig:
-    """The paper's open-loop insertion protocol. SI units.
-
-    The gripper puts the *estimated* object over the hole, axis vertical, ``start_height_m``
-    above the fixture, and descends until the estimated tip is ``release_height_m`` above
-    the hole floor, or the fixture feels more than ``force_limit_n``. Success: the force
-    limit was never passed, and the true tip is inside the hole within ``depth_tolerance_m``
-    of the release depth.
-    """
-
-    start_height_m: float = 0.008
-    speed_m_s: float = 0.04
-    force_limit_n: float = 5.0
-    release_height_m: float = 0.005
-    depth_tolerance_m: float = 0.002
-
-
-@dataclass(frozen=True)
 class WorldConfig:
     """Everything that defines a world. Frozen: build a new world to change it.
 
@@ -124,6 +86,13 @@ class WorldConfig:
         vision: Render the external camera's point cloud at reset (vision+tactile regime).
         friction: Coulomb friction between object and environment.
         time_step_s: Simulator step.
+        env: Where the plate, the step and the fixture are.
+        gripper: The gripper and how it grasps.
+        grasp: The elastic grasp's stiffness.
+        pad: The gel pads.
+        camera: The external camera of the vision regime.
+        motion: How the gripper moves.
+        insertion: The insertion protocol.
     """
 
     object: str | os.PathLike = "cylinder"
@@ -189,22 +158,8 @@ class Frame:
 
     @property
     def in_contact(self) -> bool:
+        """Whether the object touches the environment (or the fixture) at this frame."""
         return self.truth.contact_point_world is not None
-
-
-@dataclass(frozen=True)
-class InsertionResult:
-    """Outcome of one open-loop insertion.
-
-    Attributes:
-        success: The object went in (see :class:`InsertionConfig`).
-        max_force_n: Largest force the fixture felt.
-        depth_m: How far the object's true tip went below the fixture's top surface.
-    """
-
-    success: bool
-    max_force_n: float
-    depth_m: float
 
 
 class TactileWorld:
@@ -230,6 +185,11 @@ class TactileWorld:
         self._spring = ElasticGrasp(config.grasp)
         self._vertices = np.asarray(self.object.mesh.vertices)
         self._seeds = np.random.SeedSequence()
+        # Set by every reset, before anything reads them.
+        self._world_T_gripper: np.ndarray
+        self._home_T: np.ndarray
+        self._gripper_velocity: tuple[np.ndarray, np.ndarray]
+        self._last_state: SpringState
 
         self._sim = BulletSim(config.time_step_s)
         try:
@@ -238,8 +198,9 @@ class TactileWorld:
             self._sim.close()  # nothing half-built is left connected
             raise
         self._closed = False
-        self._episode = None
-        self._object_rgba = None  # set when render_scene first draws an estimate
+        self._episode: _Episode | None = None
+        # The object's own colour, kept when render_scene first draws an estimate.
+        self._object_rgba: tuple[float, ...] | None = None
 
     def _build_scene(self) -> None:
         config = self.config
@@ -309,6 +270,11 @@ class TactileWorld:
         approach is done in one move to just short of the first contact (found by casting
         the object's and the environment's vertices at each other along the approach); that
         is what a slow approach through free space would reach, in a fraction of the steps.
+
+        Raises:
+            TypeError: If ``poke`` is not a :class:`~tacgraph_gym.sim.pokes.Poke`.
+            ValueError: If its target is not above the environment.
+            RuntimeError: Before :meth:`reset`, or if the start pose touches the environment.
         """
         self._check_episode()
         if not isinstance(poke, Poke):
@@ -337,7 +303,7 @@ class TactileWorld:
         guarded = self._guarded_move(
             direction,
             travel_max - skip,
-            stop=lambda s: np.linalg.norm(s.grasp_wrench[:3]) >= poke.force_threshold_n,
+            stop=lambda s: bool(np.linalg.norm(s.grasp_wrench[:3]) >= poke.force_threshold_n),
             obstacle="environment",
             force_scale_n=poke.force_threshold_n,
         )
@@ -349,43 +315,50 @@ class TactileWorld:
         return frame
 
     def _free_travel_m(self, direction: np.ndarray) -> float:
-        """How far the object can move along ``direction`` before it meets the environment
-        (m, inf if never): see :func:`tacgraph_gym.sim.pokes.free_travel_m`.
+        """How far the object can move along ``direction`` before it meets the environment.
+
+        In m, inf if never: see :func:`tacgraph_gym.sim.pokes.free_travel_m`.
         """
         travel_m, _ = free_travel_m(
             self.object.mesh, self._sim.pose("object"), self.environment.mesh, direction
         )
         return travel_m
 
-    def insert(self, gripper_T_object_rest) -> InsertionResult:
+    def insert(self, gripper_T_object_rest: np.ndarray) -> InsertionResult:
         """Open-loop insertion from a rest-pose estimate (the paper's protocol); ends the episode.
+
+        The gripper starts over the hole (:func:`~tacgraph_gym.sim.insertion.start_pose`),
+        raised until the true object clears the fixture, as a robot coming from above would,
+        and descends until the estimated tip reaches the release height or the fixture's
+        force passes the limit; :func:`~tacgraph_gym.sim.insertion.insertion_result` judges
+        where the object ended up.
 
         Args:
             gripper_T_object_rest: (4, 4) estimated rest pose o_r.
+
+        Raises:
+            ValueError: If the pose is not a rigid transform.
+            RuntimeError: Before :meth:`reset`.
         """
         self._check_episode()
         estimate = check_rigid_transform("gripper_T_object_rest", gripper_T_object_rest)
         cfg = self.config.insertion
-        fixture = self.fixture
-        world_T_object_start = fixture.world_T_hole.copy()
-        rise = fixture.top_z_m - fixture.floor_z_m + cfg.start_height_m
-        world_T_object_start[2, 3] += rise
-        world_T_gripper = world_T_object_start @ invert_pose(estimate)
+        world_T_gripper, rise = start_pose(self.fixture, estimate, cfg)
         self._teleport(world_T_gripper)
-        # The robot comes from above: raise the start until the true object is clear.
         lift = 0.0
         while self._sim.closest_distance("object", "fixture", 0.01) < 0.001 and lift < 0.1:
             world_T_gripper[2, 3] += 0.005
             lift += 0.005
             self._teleport(world_T_gripper)
         descent = rise + lift - cfg.release_height_m
-        max_force = [0.0]
+        max_force_n = 0.0
 
-        def over_force(_state) -> bool:
+        def over_force(_state: SpringState) -> bool:
+            nonlocal max_force_n
             contact = self._sim.contacts("object", "fixture")
             self._note_penetration(contact.max_penetration_m)
-            force = np.linalg.norm(contact.force_world)
-            max_force[0] = max(max_force[0], force)
+            force = float(np.linalg.norm(contact.force_world))
+            max_force_n = max(max_force_n, force)
             return force > cfg.force_limit_n
 
         self._guarded_move(
@@ -395,16 +368,9 @@ class TactileWorld:
             obstacle=None,
             speed_m_s=cfg.speed_m_s,
         )
-        points = transform_points(self._sim.pose("object"), self._vertices)
-        tip_z = points[:, 2].min()
-        depth = fixture.top_z_m - tip_z
-        inside = _inside_hole(points[points[:, 2] < fixture.top_z_m], fixture.hole_world)
-        required = (
-            fixture.top_z_m - fixture.floor_z_m - cfg.release_height_m - cfg.depth_tolerance_m
-        )
-        success = max_force[0] <= cfg.force_limit_n and inside and depth >= required
+        world_p_vertices = transform_points(self._sim.pose("object"), self._vertices)
         self._episode = None
-        return InsertionResult(bool(success), float(max_force[0]), float(depth))
+        return insertion_result(world_p_vertices, max_force_n, self.fixture, cfg)
 
     def render_scene(
         self,
@@ -412,17 +378,17 @@ class TactileWorld:
         width_px: int = 640,
         height_px: int = 480,
         camera: CameraConfig | None = None,
-        target_world_m=(-0.04, 0.0, 0.04),
-        estimate_world_T_object=None,
-        estimate_contact_world=None,
+        target_world_m: tuple[float, float, float] = (-0.04, 0.0, 0.04),
+        estimate_world_T_object: np.ndarray | None = None,
+        estimate_contact_world: np.ndarray | None = None,
     ) -> np.ndarray:
         """An RGB image (H, W, 3) uint8 of the cell, with the object and gripper as in ``frame``.
 
         Rendered on the CPU (TinyRenderer); the simulation state is left untouched.
 
         With an estimate (either keyword), it is drawn beside the truth in the paper's figure
-        colours: the true object green (:data:`TRUTH_RGB`, outlined), the estimated object a
-        yellow-olive copy (:data:`ESTIMATE_RGB`, outlined) drawn over the truth (nearly opaque
+        colours (:mod:`tacgraph_gym.sim.overlay`): the true object green, outlined, the
+        estimated object a yellow-olive copy, outlined, drawn over the truth (nearly opaque
         beside it, a tint over it, so both show where they overlap), the true contact
         (``frame.truth``; none without ``frame``) a red disc and the estimated contact a
         purple one, both on top. The estimate's copy of the object is visual only (no
@@ -431,7 +397,8 @@ class TactileWorld:
 
         Args:
             frame: The frame to show (default: the current state).
-            width_px, height_px: Image size.
+            width_px: Image width.
+            height_px: Image height.
             camera: Viewpoint (distance, yaw, pitch); its resolution and field of view are
                 replaced.
             target_world_m: (3,) m, world frame, where the camera looks.
@@ -465,9 +432,7 @@ class TactileWorld:
             if overlay:
                 truth_contact = None if frame is None else frame.truth.contact_point_world
                 rgb = self._render_with_estimate(
-                    view,
-                    projection,
-                    (width_px, height_px),
+                    CameraView(view, projection, (width_px, height_px)),
                     estimate_world_T_object,
                     estimate_contact_world,
                     truth_contact,
@@ -480,14 +445,19 @@ class TactileWorld:
         return rgb
 
     def _render_with_estimate(
-        self, view, projection, size_px, world_T_estimate, estimate_contact, truth_contact
+        self,
+        camera: CameraView,
+        world_T_estimate: np.ndarray | None,
+        estimate_contact: np.ndarray | None,
+        truth_contact: np.ndarray | None,
     ) -> np.ndarray:
-        """Two renders composed: the truth, then the estimate with the true object moved away
-        (TinyRenderer has no transparency, and coincident surfaces would z-fight).
-        """
-        sim, (width_px, height_px) = self._sim, size_px
+        """The truth, then the estimate with the true object moved away, composed in one image."""
+        sim, (width_px, height_px) = self._sim, camera.size_px
+        view, projection = camera.view, camera.projection
         object_id = sim.body_id("object")
-        sim.set_color("object", _rgba(TRUTH_RGB))
+        object_rgba = self._object_rgba
+        assert object_rgba is not None, "render_scene adds the estimate's visuals first"
+        sim.set_color("object", rgba(TRUTH_RGB))
         try:
             truth_rgb, _, truth_seg = sim.camera_image(view, projection, width_px, height_px)
             estimate_rgb, ghost = truth_rgb, np.zeros(truth_seg.shape, bool)
@@ -499,26 +469,16 @@ class TactileWorld:
                 )
                 ghost = estimate_seg == sim.body_id("estimate_object")
         finally:
-            sim.set_color("object", self._object_rgba)
-
-        truth = truth_seg == object_id
-        rgb = truth_rgb.astype(float)
-        # Where the estimate lies beside the truth it is nearly opaque; over the truth it is
-        # a tint, so the green shows through; both outlines are drawn solid on top.
-        alpha = np.where(truth, _GHOST_ALPHA_OVER_TRUTH, _GHOST_ALPHA)[ghost, None]
-        rgb[ghost] = (1 - alpha) * rgb[ghost] + alpha * estimate_rgb[ghost]
-        rgb[binary_dilation(truth, iterations=_OUTLINE_PX) & ~truth] = TRUTH_RGB
-        rgb[ghost & ~binary_erosion(ghost, iterations=_OUTLINE_PX)] = ESTIMATE_RGB
-        # The true contact's disc is larger, so it still shows under a close estimate.
-        radius_px = max(3.0, 0.01 * height_px)
-        for point, colour, scale in (
-            (truth_contact, TRUTH_CONTACT_RGB, 1.6),
-            (estimate_contact, ESTIMATE_CONTACT_RGB, 1.0),
-        ):
-            if point is not None:
-                center = _project(view, projection, point, size_px)
-                _draw_disc(rgb, center, scale * radius_px, colour)
-        return np.round(rgb).astype(np.uint8)
+            sim.set_color("object", object_rgba)
+        return compose(
+            camera,
+            truth_rgb,
+            truth_seg == object_id,
+            estimate_rgb,
+            ghost,
+            truth_contact,
+            estimate_contact,
+        )
 
     def current_truth(self) -> Truth:
         """Ground truth now, without rendering the pads (for tests and debugging)."""
@@ -534,22 +494,21 @@ class TactileWorld:
     def __enter__(self) -> TactileWorld:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     @property
     def max_penetration_m(self) -> float:
-        """Deepest penetration of the object into the environment or fixture since reset, m
-        (sampled every few steps of each move, and at every observation).
+        """Deepest penetration of the object into the environment or fixture since reset, m.
+
+        Sampled every few steps of each move, and at every observation.
         """
-        self._check_episode()
-        return self._episode.max_penetration_m
+        return self._check_episode().max_penetration_m
 
     @property
     def gap_m(self) -> float:
-        """Distance between the undeformed gels in the current grasp."""
-        self._check_episode()
-        return self._episode.grasp.gap_m
+        """Distance between the undeformed gels in the current grasp, m."""
+        return self._check_episode().grasp.gap_m
 
     # ------------------------------------------------------------------------- physics
     def _step(self) -> None:
@@ -559,13 +518,14 @@ class TactileWorld:
         self._sim.step()
         self._last_state = state
 
-    def _spring_state(self):
+    def _spring_state(self) -> tuple[SpringState, np.ndarray]:
+        """The spring now, and the object's (3,) centre of mass, m, world frame."""
         sim = self._sim
         com = sim.center_of_mass_world("object")
         state = self._spring.state(
             self._world_T_gripper,
             sim.pose("object"),
-            self._episode.grasp.gripper_T_object_rest,
+            self._check_episode().grasp.gripper_T_object_rest,
             com,
             sim.velocity("object"),
             self._gripper_velocity,
@@ -578,21 +538,27 @@ class TactileWorld:
         The object keeps its current in-hand displacement (pass ``in_hand_T`` to set it, as
         a new grasp does), so a poke that did not let the object return to rest shows.
         """
+        rest = self._check_episode().grasp.gripper_T_object_rest
         if in_hand_T is None:
             in_hand_T = invert_pose(self._world_T_gripper) @ self._sim.pose("object")
-            in_hand_T = in_hand_T @ invert_pose(self._episode.grasp.gripper_T_object_rest)
+            in_hand_T = in_hand_T @ invert_pose(rest)
         self._world_T_gripper = world_T_gripper.copy()
         self._gripper_velocity = (np.zeros(3), np.zeros(3))
-        rest = self._episode.grasp.gripper_T_object_rest
         self._sim.set_pose("object", world_T_gripper @ in_hand_T @ rest)
 
     def _guarded_move(
-        self, direction, distance_m, stop, obstacle, speed_m_s=None, force_scale_n=3.0
+        self,
+        direction: np.ndarray,
+        distance_m: float,
+        stop: Callable[[SpringState], bool],
+        obstacle: str | None,
+        speed_m_s: float | None = None,
+        force_scale_n: float = 3.0,
     ) -> float:
         """Translates the gripper along ``direction`` until ``stop(spring_state)`` or the distance.
 
         Near ``obstacle`` the speed drops to the slow speed as the grasp force approaches
-        ``force_scale_n``.
+        ``force_scale_n``; ``speed_m_s`` replaces the fast speed.
 
         Returns:
             The distance travelled, m.
@@ -627,7 +593,7 @@ class TactileWorld:
         self._gripper_velocity = (np.zeros(3), np.zeros(3))
         return travelled
 
-    def _move_to(self, position_m, speed_m_s) -> None:
+    def _move_to(self, position_m: np.ndarray, speed_m_s: float) -> None:
         delta = np.asarray(position_m) - self._world_T_gripper[:3, 3]
         distance = float(np.linalg.norm(delta))
         if distance > 0:
@@ -657,7 +623,7 @@ class TactileWorld:
 
     # ------------------------------------------------------------------------- observation
     def _note_penetration(self, depth_m: float) -> None:
-        episode = self._episode
+        episode = self._check_episode()
         episode.max_penetration_m = max(episode.max_penetration_m, float(depth_m))
 
     def _truth(self) -> Truth:
@@ -672,7 +638,7 @@ class TactileWorld:
             contact = fixture
         in_contact = contact.count > 0 and np.linalg.norm(contact.force_world) > 1e-6
         return Truth(
-            gripper_T_object_rest=self._episode.grasp.gripper_T_object_rest.copy(),
+            gripper_T_object_rest=self._check_episode().grasp.gripper_T_object_rest.copy(),
             world_T_object=self._sim.pose("object"),
             in_hand_T=state.in_hand_T,
             contact_point_world=contact.point_world if in_contact else None,
@@ -680,17 +646,18 @@ class TactileWorld:
             grasp_wrench=state.grasp_wrench if in_contact else np.zeros(6),
         )
 
-    def _observe(self, poke, travel_m, vision) -> Frame:
+    def _observe(self, poke: Poke | None, travel_m: float, vision: np.ndarray | None) -> Frame:
+        episode = self._check_episode()
         truth = self._truth()
         gripper_T_object = invert_pose(self._world_T_gripper) @ truth.world_T_object
         left, right = self._pads.render(
             gripper_T_object,
             truth.in_hand_T,
-            self._episode.grasp.gap_m,
-            self._frame_rng(self._episode.t, "pads"),
+            episode.grasp.gap_m,
+            self._frame_rng(episode.t, "pads"),
         )
         frame = Frame(
-            t=self._episode.t,
+            t=episode.t,
             world_T_gripper=self._world_T_gripper.copy(),
             left=left,
             right=right,
@@ -698,23 +665,27 @@ class TactileWorld:
             truth=truth,
             poke=poke,
             travel_m=float(travel_m),
-            gripper_gap_m=float(self._episode.grasp.gap_m),
+            gripper_gap_m=float(episode.grasp.gap_m),
         )
-        self._episode.t += 1
+        episode.t += 1
         return frame
 
     def _frame_rng(self, t: int, stream: str) -> np.random.Generator:
-        """Sensor noise: its own stream per (episode seed, step, sensor), so rendering more
-        or less never changes the grasp or the physics.
+        """The sensor noise of one (episode seed, step, sensor).
+
+        Each has its own stream, so rendering more or less never changes the grasp or the
+        physics.
         """
         code = {"pads": 1, "camera": 2}[stream]
-        return np.random.default_rng([self._episode.seed, t, code])
+        return np.random.default_rng([self._check_episode().seed, t, code])
 
     # ------------------------------------------------------------------------- helpers
-    def _object_points_world(self, world_T_gripper, gripper_T_object) -> np.ndarray:
+    def _object_points_world(
+        self, world_T_gripper: np.ndarray, gripper_T_object: np.ndarray
+    ) -> np.ndarray:
         return transform_points(world_T_gripper @ gripper_T_object, self._vertices)
 
-    def _surface_point(self, xy) -> np.ndarray:
+    def _surface_point(self, xy: tuple[float, float]) -> np.ndarray:
         """The environment's top surface under (x, y), world frame."""
         top = self.environment.mesh.bounds[1, 2] + 0.05
         hits, _, _ = self.environment.mesh.ray.intersects_location(
@@ -735,19 +706,20 @@ class TactileWorld:
         )
 
     def _add_estimate_visuals(self) -> None:
-        """Creates, once, the visual-only copy of the object that draws an estimate (a body
-        without a collision shape never enters the physics).
+        """Creates, once, the visual-only copy of the object that draws an estimate.
+
+        A body without a collision shape never enters the physics.
         """
         if self._object_rgba is not None:
             return
         self._object_rgba = self._sim.color("object")  # put back after each such render
-        self._sim.add_visual_mesh("estimate_object", self.object.mesh, _rgba(ESTIMATE_RGB))
+        self._sim.add_visual_mesh("estimate_object", self.object.mesh, rgba(ESTIMATE_RGB))
         self._sim.set_pose("estimate_object", _PARKED_T)
 
     def _place_gripper_visuals(self) -> None:
         """Puts fingers and palm where the gripper is (only needed for images)."""
         cfg = self.config.gripper
-        gap = self._episode.grasp.gap_m
+        gap = self._check_episode().grasp.gap_m
         z_mid = cfg.fingertip_z_m - cfg.finger_length_m / 2
         for side, sign in (("left", -1.0), ("right", 1.0)):
             y = sign * (gap / 2 + cfg.finger_thickness_m / 2)
@@ -761,10 +733,12 @@ class TactileWorld:
         if self._closed:
             raise RuntimeError("this TactileWorld is closed; create a new one")
 
-    def _check_episode(self) -> None:
+    def _check_episode(self) -> _Episode:
+        """The current episode; refuses a closed world or one without a grasp."""
         self._check_open()
         if self._episode is None:
             raise RuntimeError("no grasp: call reset() first (an insertion ends the episode too)")
+        return self._episode
 
 
 @dataclass
@@ -775,38 +749,3 @@ class _Episode:
     grasp: Grasp
     t: int = 0
     max_penetration_m: float = 0.0
-
-
-def _rgba(rgb: tuple[int, int, int]) -> list[float]:
-    """An opaque PyBullet colour from 0-255 RGB."""
-    return [channel / 255.0 for channel in rgb] + [1.0]
-
-
-def _project(view, projection, world_p, size_px) -> np.ndarray | None:
-    """Pixel (column, row) of a (3,) world point in a PyBullet camera, None behind it."""
-    view_m = np.asarray(view, float).reshape(4, 4).T  # PyBullet matrices are column-major
-    projection_m = np.asarray(projection, float).reshape(4, 4).T
-    clip = projection_m @ view_m @ np.append(np.asarray(world_p, float), 1.0)
-    if clip[3] <= 0:
-        return None
-    ndc = clip[:3] / clip[3]
-    width_px, height_px = size_px
-    return np.array([(ndc[0] + 1) / 2 * width_px, (1 - ndc[1]) / 2 * height_px])
-
-
-def _draw_disc(rgb: np.ndarray, center_px, radius_px: float, colour) -> None:
-    """Paints a filled disc with a dark rim into an (H, W, 3) image, in place."""
-    if center_px is None:
-        return
-    rows, cols = np.ogrid[: rgb.shape[0], : rgb.shape[1]]
-    distance = np.hypot(cols + 0.5 - center_px[0], rows + 0.5 - center_px[1])
-    rgb[distance <= radius_px + 1.0] = (20, 20, 20)
-    rgb[distance <= radius_px] = colour
-
-
-def _inside_hole(points_world: np.ndarray, hole) -> bool:
-    """True if every point's (x, y) lies inside the hole outline (0.2 mm tolerance)."""
-    if len(points_world) == 0:
-        return False
-    inside = shapely.contains_xy(hole.buffer(2e-4), points_world[:, 0], points_world[:, 1])
-    return bool(np.all(inside))

@@ -28,10 +28,12 @@ happened to write.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +41,7 @@ from estimation.cache import atomic_write
 from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
 from estimation.tactile.models import PadGeometry, pool_depth, pool_rgb
 from estimation.tactile.training import SAMPLE_FIELDS
+from estimation.validate import check_int, check_number, check_positive_int
 from tacgraph_gym.sim.grasp_spring import ElasticGrasp
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.pokes import Poke
@@ -84,21 +87,21 @@ class TactileDataConfig:
     force_range_n: tuple[float, float] = (0.5, 5.0)
     end_in_pad_probability: float = 0.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not self.objects:
             raise ValueError("--objects must name at least one object")
         for name in ("samples", "shard_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ValueError(f"--{name} must be a positive integer, got {value}")
-        if self.pokes_per_grasp < 0 or self.deltas_per_grasp < 0:
-            raise ValueError("pokes_per_grasp and deltas_per_grasp must be >= 0")
+            check_positive_int(f"--{name.replace('_', '-')}", getattr(self, name))
+        for name in ("pokes_per_grasp", "deltas_per_grasp"):
+            check_int(f"--{name.replace('_', '-')}", getattr(self, name), minimum=0)
+        check_number("--end-in-pad", self.end_in_pad_probability, minimum=0.0, maximum=1.0)
         low, high = self.force_range_n
         if not 0 < low <= high:
             raise ValueError(f"force_range_n must be 0 < low <= high, got {self.force_range_n}")
 
     @property
     def shards(self) -> int:
+        """How many shard files the data set has."""
         return math.ceil(self.samples / self.shard_size)
 
     def shard_samples(self, index: int) -> int:
@@ -110,9 +113,9 @@ def pad_geometry(pad: GelPadConfig | None = None, pool: int = 2) -> PadGeometry:
     """The :class:`PadGeometry` of a renderer's pad config (default ``GelPadConfig()``)."""
     pad = GelPadConfig() if pad is None else pad
     return PadGeometry(
-        resolution_px=tuple(pad.resolution_px),
-        size_m=tuple(pad.size_m),
-        marker_grid=tuple(pad.marker_grid),
+        resolution_px=pad.resolution_px,
+        size_m=pad.size_m,
+        marker_grid=pad.marker_grid,
         pool=pool,
         contact_threshold_m=pad.contact_threshold_m,
     )
@@ -126,9 +129,10 @@ class _Collector:
         self.geometry = geometry
         self.worlds: dict[str, TactileWorld] = {}
         self.renderers: dict[str, PadRenderer] = {}
-        self.rows: list[dict] = []
+        self.rows: list[dict[str, np.ndarray | bool]] = []
 
     def world(self, name: str) -> TactileWorld:
+        """The open world of object ``name``, opened on first use."""
         if name not in self.worlds:
             world = TactileWorld(WorldConfig(object=name))
             self.worlds[name] = world
@@ -136,6 +140,7 @@ class _Collector:
         return self.worlds[name]
 
     def close(self) -> None:
+        """Closes every world."""
         for world in self.worlds.values():
             world.close()
 
@@ -143,14 +148,15 @@ class _Collector:
         self,
         left: PadReading,
         right: PadReading,
-        gap_m,
-        in_hand_T,
-        wrench,
-        contact,
-        kind,
-        obj,
-        group,
-    ):
+        gap_m: float,
+        in_hand_T: np.ndarray,
+        wrench: np.ndarray,
+        contact: bool,
+        kind: str,
+        obj: int,
+        group: int,
+    ) -> None:
+        """Appends one sample: both pads' readings and their labels (see the module docstring)."""
         rotvec, translation = pose_to_rotvec(in_hand_T)
         pool = self.geometry.pool
         self.rows.append(
@@ -173,6 +179,7 @@ class _Collector:
         )
 
     def add_frame(self, frame: Frame, kind: str, obj: int, group: int) -> None:
+        """Appends one simulated frame, labelled with its truth."""
         self.add(
             frame.left,
             frame.right,
@@ -232,10 +239,13 @@ class _Collector:
             )
 
 
-def _slide_to_end(gripper_T_rest: np.ndarray, bounds: np.ndarray, rng) -> np.ndarray:
-    """The rest pose slid along the object's z axis so that its lower or upper end (object z
-    ``bounds[0, 2]`` or ``bounds[1, 2]``) lies between 6 mm short of and 10 mm past the
-    grasp centre, i.e. inside the 24 mm long pads.
+def _slide_to_end(
+    gripper_T_rest: np.ndarray, bounds: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """The rest pose slid along the object's z axis until one of its ends is under the pads.
+
+    The lower or upper end (object z ``bounds[0, 2]`` or ``bounds[1, 2]``) ends up between
+    6 mm short of and 10 mm past the grasp centre, i.e. inside the 24 mm long pads.
     """
     center_z = (np.linalg.inv(gripper_T_rest) @ np.array([0.0, 0.0, 0.0, 1.0]))[2]
     past_m = rng.uniform(-0.006, 0.010)
@@ -306,10 +316,12 @@ def make_tactile_data(config: TactileDataConfig, out: Path, progress: bool = Tru
             if background is None:
                 renderer = next(iter(collector.renderers.values()))
                 background = pool_rgb(renderer.background_rgb("left"), geometry.pool)
-            arrays = {name: np.stack([row[name] for row in rows]) for name in _FIELDS}
+            arrays: dict[str, Any] = {
+                name: np.stack([row[name] for row in rows]) for name in _FIELDS
+            }
             arrays["background"] = background
             arrays["objects"] = np.array([str(name) for name in config.objects])
-            atomic_write(paths[index], lambda handle, a=arrays: np.savez_compressed(handle, **a))
+            atomic_write(paths[index], functools.partial(np.savez_compressed, **arrays))
     finally:
         bar.close()
         collector.close()

@@ -25,14 +25,27 @@ that follow the object's in-hand displacement inside the contact patch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 from scipy import ndimage
+from trimesh.ray import ray_triangle
 
 from estimation.geometry.se3 import invert_pose, make_pose, rotate_vectors, transform_points
-from estimation.validate import check_finite, check_rigid_transform
+from estimation.validate import (
+    check_choice,
+    check_number,
+    check_positive_int,
+    check_rigid_transform,
+)
 
+if TYPE_CHECKING:
+    from trimesh.ray import ray_pyembree
+
+__all__ = ["SIDES", "GelPadConfig", "PadReading", "PadRenderer"]
+
+#: The two pads, in the order they are rendered.
 SIDES = ("left", "right")
 
 # Columns are the pad axes (x, y, z) in gripper coordinates; see the module docstring.
@@ -102,22 +115,27 @@ class GelPadConfig:
     marker_rgb: tuple[float, float, float] = (38.0, 38.0, 44.0)
     marker_opacity: float = 0.9
 
-    def __post_init__(self):
-        positive = {
-            "size_m": self.size_m,
-            "resolution_px": self.resolution_px,
-            "gel_thickness_m": (self.gel_thickness_m,),
-            "marker_grid": self.marker_grid,
-            "contact_threshold_m": (self.contact_threshold_m,),
-            "marker_fade_m": (self.marker_fade_m,),
-            "marker_radius_m": (self.marker_radius_m,),
-            "led_falloff_m": (self.led_falloff_m,),
-            "led_elevation_rad": (self.led_elevation_rad,),
-            "led_distance_m": (self.led_distance_m,),
-        }
-        for name, values in positive.items():
-            if len(values) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in values):
-                raise ValueError(f"GelPadConfig.{name} must be positive, got {values}")
+    def __post_init__(self) -> None:
+        for name in ("size_m", "resolution_px", "marker_grid"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"GelPadConfig.{name} must be a pair, got {getattr(self, name)}")
+        for name in ("resolution_px", "marker_grid"):
+            for count in getattr(self, name):
+                check_positive_int(f"GelPadConfig.{name}", count)
+        lengths = (
+            "gel_thickness_m",
+            "contact_threshold_m",
+            "marker_fade_m",
+            "marker_radius_m",
+            "led_falloff_m",
+            "led_elevation_rad",
+            "led_distance_m",
+        )
+        for name, value in [("size_m", v) for v in self.size_m] + [
+            (name, getattr(self, name)) for name in lengths
+        ]:
+            if check_number(f"GelPadConfig.{name}", value) <= 0:
+                raise ValueError(f"GelPadConfig.{name} must be positive, got {value}")
         if len(self.led_rgb) != 3 or len(self.led_azimuth_rad) != 3:
             raise ValueError("GelPadConfig needs exactly three LEDs (led_rgb, led_azimuth_rad)")
         led_height_m = self.led_distance_m * np.tan(self.led_elevation_rad)
@@ -128,8 +146,8 @@ class GelPadConfig:
                 f"{self.gel_thickness_m} m (a fully pressed membrane would pass them); raise "
                 "led_distance_m or led_elevation_rad"
             )
-        if self.image_noise_std < 0 or self.blur_sigma_m < 0:
-            raise ValueError("GelPadConfig.image_noise_std and blur_sigma_m must be >= 0")
+        check_number("GelPadConfig.image_noise_std", self.image_noise_std, minimum=0.0)
+        check_number("GelPadConfig.blur_sigma_m", self.blur_sigma_m, minimum=0.0)
 
     @property
     def pixel_pitch_m(self) -> tuple[float, float]:
@@ -165,25 +183,22 @@ class PadReading:
     gripper_T_pad: np.ndarray
 
 
-def _check_side(side: str) -> None:
-    if side not in SIDES:
-        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
-
-
-def _check_gap(gap_m) -> float:
-    gap = check_finite("gap_m", gap_m, ())
+def _check_gap(gap_m: float) -> float:
+    gap = check_number("gap_m", gap_m)
     if gap <= 0:
-        raise ValueError(f"gap_m must be > 0, got {float(gap)}")
-    return float(gap)
+        raise ValueError(f"gap_m must be > 0, got {gap}")
+    return gap
 
 
-def _make_intersector(mesh: trimesh.Trimesh):
+def _make_intersector(
+    mesh: trimesh.Trimesh,
+) -> ray_pyembree.RayMeshIntersector | ray_triangle.RayMeshIntersector:
     """Embree ray intersector for ``mesh``, or trimesh's pure-numpy one without embreex."""
     try:
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
+        from trimesh.ray import ray_pyembree
     except ImportError:  # pragma: no cover - embreex is a dependency; this is the slow path
-        from trimesh.ray.ray_triangle import RayMeshIntersector
-    return RayMeshIntersector(mesh)
+        return ray_triangle.RayMeshIntersector(mesh)
+    return ray_pyembree.RayMeshIntersector(mesh)
 
 
 class PadRenderer:
@@ -266,7 +281,7 @@ class PadRenderer:
         Raises:
             ValueError: On an unknown side or a gap that is not finite and positive.
         """
-        _check_side(side)
+        check_choice("side", side, SIDES)
         gap = _check_gap(gap_m)
         sign = -1.0 if side == "left" else 1.0
         return make_pose(_GRIPPER_R_PAD[side], [0.0, sign * gap / 2, 0.0])
@@ -304,12 +319,15 @@ class PadRenderer:
         self._background = self._ambient_field + self._led_field @ self._led_rgb
         self._blur_sigma_px = cfg.blur_sigma_m / self._pitch_m
 
-    def _incidence(self, height_m: np.ndarray, slope_x, slope_y) -> np.ndarray:
+    def _incidence(
+        self, height_m: np.ndarray, slope_x: np.ndarray | float, slope_y: np.ndarray | float
+    ) -> np.ndarray:
         """(H, W, 3 lights) cosine of incidence of each LED's light on the membrane.
 
         Args:
             height_m: (H, W) how far the membrane is pressed toward the camera, m.
-            slope_x, slope_y: (H, W) or scalar d height / d pad x, y.
+            slope_x: (H, W) or scalar d height / d pad x.
+            slope_y: (H, W) or scalar d height / d pad y.
         """
         # The membrane is at pad z = -height; its normal toward the camera is
         # (-dh/dx, -dh/dy, -1) / norm, so a pressed area's rim faces outward, into the lights.
@@ -329,7 +347,7 @@ class PadRenderer:
         Both pads are the same sensor, so both sides share one background; markers are drawn
         at rest.
         """
-        _check_side(side)
+        check_choice("side", side, SIDES)
         image = self._background.copy()
         self._draw_markers(image, self._marker_rest_px)
         return np.clip(np.rint(image), 0, 255).astype(np.uint8)
@@ -356,9 +374,9 @@ class PadRenderer:
         distance = np.hypot(cols - centres_px[:, :1], rows - centres_px[:, 1:])
         coverage = np.clip(self._marker_radius_px + 0.5 - distance, 0.0, 1.0)
         inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & (coverage > 0)
-        alpha = np.zeros(height * width, dtype=np.float32)
-        np.maximum.at(alpha, rows[inside] * width + cols[inside], coverage[inside])
-        alpha = (self.config.marker_opacity * alpha).reshape(height, width, 1)
+        coverage_px = np.zeros(height * width, dtype=np.float32)
+        np.maximum.at(coverage_px, rows[inside] * width + cols[inside], coverage[inside])
+        alpha = (self.config.marker_opacity * coverage_px).reshape(height, width, 1)
         image *= 1.0 - alpha
         image += alpha * np.asarray(self.config.marker_rgb, dtype=np.float32)
 
@@ -392,9 +410,9 @@ class PadRenderer:
         gap = _check_gap(gap_m)
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        return tuple(
-            self._render_pad(side, gripper_T_object, in_hand_T, gap, rng) for side in SIDES
-        )
+        left = self._render_pad("left", gripper_T_object, in_hand_T, gap, rng)
+        right = self._render_pad("right", gripper_T_object, in_hand_T, gap, rng)
+        return left, right
 
     def _cast(self, pad_T_object: np.ndarray, first_ray: int = 0) -> np.ndarray:
         """Casts the pad rays from ``first_ray`` on against the object.

@@ -1,13 +1,12 @@
-"""Tactile sources: what turns a simulated :class:`~tacgraph_gym.sim.world.Frame` into the
-estimator's tactile inputs ``(P^T, δ_t, w_t, b_t)`` (an :class:`estimation.interface.Observation`).
+"""Tactile sources: what turns a simulated frame into the estimator's tactile inputs.
 
-Two sources are planned (design: "interchangeable sources of the estimator's tactile inputs"):
+A tactile source turns a :class:`~tacgraph_gym.sim.world.Frame` into ``(P^T, δ_t, w_t, b_t)``,
+an :class:`estimation.interface.Observation`. Two are interchangeable, by name:
 
-- ``oracle`` (here): the simulator's ground truth with configurable Gaussian noise; fast, and
-  it isolates the estimator from the tactile models. Its defaults are about as good as a
-  trained model, not perfect.
-- ``learned`` (a later issue): the paper's neural depth, displacement and wrench models run on
-  the simulated pad images.
+- ``oracle`` (:mod:`tacgraph_gym.tactile.oracle`): the simulator's ground truth with
+  configurable Gaussian noise;
+- ``learned`` (:mod:`tacgraph_gym.tactile.learned`): the paper's neural depth, displacement
+  and wrench models run on the simulated pad images.
 
 Proprioception (the gripper pose and opening) and the external camera's cloud are passed
 through as the world gives them: they are not tactile.
@@ -15,24 +14,21 @@ through as the world gives them: they are not tactile.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from estimation.interface import Observation
 from estimation.lazy import import_object
 from estimation.tactile import shipped_weights_present
+from estimation.validate import check_choice
 from tacgraph_gym.sim.world import Frame
 
 __all__ = [
     "TACTILE_SOURCES",
-    "default_tactile_source",
-    "OracleNoiseConfig",
-    "OracleTactileSource",
     "TactileSource",
+    "default_tactile_source",
+    "frame_observation",
     "make_tactile_source",
     "subsample_rows",
 ]
@@ -43,145 +39,54 @@ class TactileSource(Protocol):
 
     name: str
 
-    def observe(self, frame: Frame, rng: np.random.Generator) -> Observation: ...
-
-
-@dataclass(frozen=True)
-class OracleNoiseConfig:
-    """Noise of the ``oracle`` tactile source. SI units; every sigma is one standard deviation.
-
-    The defaults are the shipped learned models' errors on the test objects they never saw
-    (``tacgraph eval-tactile``, README), so that oracle results predict learned ones: mean
-    error norms of 0.036 mm (points to the surface), 0.090 mm and 0.35° (δ), 0.22 N and
-    5.8 N·mm (wrench), turned into per-axis sigmas (a 3-D Gaussian's mean norm is 1.60 σ, a
-    point's distance to the surface 0.80 σ). The learned errors are not isotropic (the force
-    error lies mostly along the closing axis), so these are a summary, not a model. All
-    zeros (and a large ``max_points_per_pad``) gives the ground truth itself.
-
-    Attributes:
-        points_sigma_m: Isotropic Gaussian noise added to each tactile point, per axis.
-        max_points_per_pad: Each pad's contact points are subsampled to at most this many
-            (uniformly, without replacement); a 120 x 160 pad gives ~10^4.
-        displacement_sigma_m: Noise on the translation of the in-hand displacement δ_t, per
-            axis, gripper frame.
-        displacement_sigma_rad: Noise on the rotation of δ_t: a rotation vector with this
-            standard deviation per axis, gripper frame (0.0035 rad is about 0.2°).
-        force_sigma_n: Noise on the grasp wrench's force, per axis, gripper frame.
-        torque_sigma_nm: Noise on the grasp wrench's torque, per axis, gripper frame.
-        contact_threshold_n: Contact is detected (b_t) when the *measured* force's norm is
-            above this, as the paper detects contact from the wrench.
-    """
-
-    points_sigma_m: float = 4.4e-5
-    max_points_per_pad: int = 800
-    displacement_sigma_m: float = 5.7e-5
-    displacement_sigma_rad: float = 0.0038
-    force_sigma_n: float = 0.14
-    torque_sigma_nm: float = 0.0036
-    contact_threshold_n: float = 0.5
-
-    def __post_init__(self):
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if item.name == "max_points_per_pad":
-                if isinstance(value, bool) or not isinstance(value, int | np.integer):
-                    raise ValueError(
-                        f"OracleNoiseConfig.max_points_per_pad must be an integer, got {value!r}"
-                    )
-                if value < 1:
-                    raise ValueError(
-                        f"OracleNoiseConfig.max_points_per_pad must be at least 1, got {value}"
-                    )
-                continue
-            if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-                raise ValueError(f"OracleNoiseConfig.{item.name} must be a number, got {value!r}")
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(
-                    f"OracleNoiseConfig.{item.name} must be finite and non-negative, got {value}"
-                )
-
-
-class OracleTactileSource:
-    """Ground truth turned into estimator inputs, with the noise of :class:`OracleNoiseConfig`.
-
-    At every step:
-
-    - ``points_gripper``: both pads' ``points_gripper`` (left then right), each subsampled to
-      ``max_points_per_pad`` and perturbed by ``points_sigma_m``; given at every step,
-      although estimators use them at t = 0 only.
-    - ``in_hand_T``: ``truth.in_hand_T`` with its rotation perturbed on the left by a random
-      rotation vector (``displacement_sigma_rad``) and its translation by
-      ``displacement_sigma_m``, both in the gripper frame.
-    - ``grasp_wrench``: ``truth.grasp_wrench`` plus noise (force, then torque).
-    - ``in_contact``: the noisy force's norm above ``contact_threshold_n``.
-    - ``world_T_gripper``, ``gripper_gap_m`` (proprioception) and ``vision_points_world``
-      (the camera) are the frame's own, exactly.
-
-    The rest grasp (``frame.t == 0``) is the reference of the tactile models: the
-    displacement and the wrench are measured relative to the rest images, so at t = 0 they
-    are exactly the identity and zero, and ``in_contact`` is False, whatever the noise. (A
-    zero wrench plus noise could pass the threshold, and the t = 0 observation must show no
-    contact.) Only the points are noisy at t = 0.
-
-    The generator is consumed in a fixed order that does not depend on the sigmas (standard
-    normals scaled by them; displacement and wrench before the points), so changing one
-    sigma never changes the other noises' draws.
-
-    Args:
-        config: The noise levels.
-    """
-
-    name = "oracle"
-
-    def __init__(self, config: OracleNoiseConfig = OracleNoiseConfig()):
-        if not isinstance(config, OracleNoiseConfig):
-            raise TypeError(f"config must be an OracleNoiseConfig, got {type(config).__name__}")
-        self.config = config
-
     def observe(self, frame: Frame, rng: np.random.Generator) -> Observation:
-        """The estimator's inputs for one frame.
+        """The estimator's inputs for one frame."""
+        ...
 
-        Args:
-            frame: A frame from :class:`~tacgraph_gym.sim.world.TactileWorld`.
-            rng: The only source of noise.
 
-        Returns:
-            The observation; see the class docstring for what is noisy.
-        """
-        cfg = self.config
-        truth = frame.truth
-        if frame.t == 0:
-            in_hand_T = np.eye(4)
-            grasp_wrench = np.zeros(6)
-            in_contact = False
-        else:
-            # δ' = [R_n R, t + t_n]: rotation noise about the gripper axes, translation
-            # noise on δ's own translation (both gripper frame).
-            rotvec_rad = cfg.displacement_sigma_rad * rng.standard_normal(3)
-            shift_m = cfg.displacement_sigma_m * rng.standard_normal(3)
-            in_hand_T = np.array(truth.in_hand_T, dtype=float)
-            in_hand_T[:3, :3] = Rotation.from_rotvec(rotvec_rad).as_matrix() @ in_hand_T[:3, :3]
-            in_hand_T[:3, 3] += shift_m
-            sigmas = np.repeat([cfg.force_sigma_n, cfg.torque_sigma_nm], 3)
-            grasp_wrench = truth.grasp_wrench + sigmas * rng.standard_normal(6)
-            in_contact = bool(np.linalg.norm(grasp_wrench[:3]) > cfg.contact_threshold_n)
-        points = [self._pad_points(pad.points_gripper, rng) for pad in (frame.left, frame.right)]
-        return frame_observation(frame, points, in_hand_T, grasp_wrench, in_contact)
+#: Tactile sources by name, as ``"module:Class"`` (imported on first use, so the learned
+#: source's torch is only needed when asked for).
+TACTILE_SOURCES: dict[str, str] = {
+    "oracle": "tacgraph_gym.tactile.oracle:OracleTactileSource",
+    "learned": "tacgraph_gym.tactile.learned:LearnedTactileSource",
+}
 
-    def _pad_points(self, points_gripper: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """One pad's (N, 3) m cloud, gripper frame: a random subset plus noise."""
-        cfg = self.config
-        points = np.asarray(points_gripper, dtype=float).reshape(-1, 3)
-        points = subsample_rows(points, cfg.max_points_per_pad, rng)
-        return points + cfg.points_sigma_m * rng.standard_normal(points.shape)
+
+def default_tactile_source() -> str:
+    """The default tactile source of the env, the evaluation and the CLI.
+
+    ``"learned"`` where the trained models are present (the shipped weights), else
+    ``"oracle"``.
+    """
+    return "learned" if shipped_weights_present() else "oracle"
+
+
+def make_tactile_source(name: str, **kwargs: Any) -> TactileSource:
+    """Builds the tactile source called ``name`` (see :data:`TACTILE_SOURCES`).
+
+    Raises:
+        ValueError: For an unknown name; the message lists the known ones.
+    """
+    check_choice("tactile source", name, TACTILE_SOURCES)
+    return import_object(TACTILE_SOURCES[name])(**kwargs)
 
 
 def frame_observation(
-    frame: Frame, pad_points: list, in_hand_T: np.ndarray, grasp_wrench: np.ndarray, in_contact
+    frame: Frame,
+    pad_points: list[np.ndarray],
+    in_hand_T: np.ndarray,
+    grasp_wrench: np.ndarray,
+    in_contact: bool,
 ) -> Observation:
-    """The estimator's input at ``frame``: what every tactile source measured (each pad's
-    (N, 3) m cloud in the gripper frame, δ_t, w_t, b_t) beside what the robot knows itself
-    (gripper pose and gap, the camera's cloud).
+    """The estimator's input at ``frame``, from what a tactile source measured.
+
+    Args:
+        frame: The frame, for what the robot knows itself (gripper pose and gap, the
+            camera's cloud).
+        pad_points: Each pad's (N, 3) m cloud, gripper frame.
+        in_hand_T: (4, 4) the measured in-hand displacement δ_t, gripper frame.
+        grasp_wrench: (6,) [N, N·m] the measured grasp wrench w_t, gripper frame.
+        in_contact: The detected contact b_t.
     """
     return Observation(
         world_T_gripper=frame.world_T_gripper.copy(),
@@ -195,37 +100,10 @@ def frame_observation(
 
 
 def subsample_rows(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """At most ``count`` rows of ``points``, drawn uniformly without replacement, in their
-    original order (every tactile source subsamples a pad's cloud this way).
+    """At most ``count`` rows of ``points``, drawn uniformly without replacement, in order.
+
+    Every tactile source subsamples a pad's cloud this way.
     """
     if len(points) <= count:
         return points
     return points[np.sort(rng.choice(len(points), size=count, replace=False))]
-
-
-#: Tactile sources by name, as ``"module:Class"`` (imported on first use, so the learned
-#: source's torch is only needed when asked for).
-TACTILE_SOURCES: dict[str, str] = {
-    "oracle": "tacgraph_gym.tactile.source:OracleTactileSource",
-    "learned": "tacgraph_gym.tactile.learned_source:LearnedTactileSource",
-}
-
-
-def default_tactile_source() -> str:
-    """``"learned"`` where the trained models are present (the shipped weights), else
-    ``"oracle"``: the default tactile source of the env, the evaluation and the CLI.
-    """
-    return "learned" if shipped_weights_present() else "oracle"
-
-
-def make_tactile_source(name: str, **kwargs) -> TactileSource:
-    """Builds the tactile source called ``name`` (see :data:`TACTILE_SOURCES`).
-
-    Raises:
-        ValueError: For an unknown name; the message lists the known ones.
-    """
-    if name not in TACTILE_SOURCES:
-        raise ValueError(
-            f"unknown tactile source {name!r}; choose one of {', '.join(TACTILE_SOURCES)}"
-        )
-    return import_object(TACTILE_SOURCES[name])(**kwargs)

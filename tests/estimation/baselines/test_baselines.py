@@ -25,7 +25,7 @@ from estimation.interface import Observation, Scene
 from estimation.registry import make_estimator
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
-from tacgraph_gym.tactile.source import OracleNoiseConfig, OracleTactileSource
+from tacgraph_gym.tactile.oracle import OracleNoiseConfig, OracleTactileSource
 
 # The mechanics tests run on light, fixed input noise (every sigma spelled out, so that the
 # oracle's defaults, which follow the tactile models, do not move them): what they check is
@@ -230,7 +230,7 @@ def test_bad_configs_and_misuse_are_refused(wrench):
         (lambda: ScopeConfig(pose_particles=0), "pose_particles"),
         (lambda: ScopeConfig(temperature=-1.0), "temperature"),
         (lambda: ContactParticleFilterConfig(cone_rays=2), "cone_rays"),
-        (lambda: ContactParticleFilterConfig(step_m=float("nan")), "NaN"),
+        (lambda: ContactParticleFilterConfig(step_m=float("nan")), "step_m must be finite"),
         (lambda: IcpConfig(particles=0), "particles"),
         (lambda: Scope(config="v1"), "ScopeConfig"),
         (lambda: Icp(config=ScopeConfig()), "IcpConfig"),

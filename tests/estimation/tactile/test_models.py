@@ -29,7 +29,7 @@ from policies.cli import main
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 from tacgraph_gym.tactile.data import TactileDataConfig, make_tactile_data
-from tacgraph_gym.tactile.learned_source import LearnedTactileSource
+from tacgraph_gym.tactile.learned import LearnedTactileSource
 from tacgraph_gym.tactile.source import make_tactile_source
 
 TINY_DATA = TactileDataConfig(
@@ -205,7 +205,7 @@ def test_the_env_runs_with_the_learned_source():
     import gymnasium as gym
 
     import tacgraph_gym  # noqa: F401  (registers the envs)
-    from estimation.tacgraph.estimator import TacGraphConfig
+    from estimation.tacgraph.config import TacGraphConfig
 
     env = gym.make(
         "TacGraph/PegInsertion-v0",

@@ -1,4 +1,4 @@
-"""The simulated world: physics invariants, sensors, determinism, insertion and bad input."""
+"""The simulated world: physics invariants, sensors, determinism and bad input."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from estimation.geometry.se3 import invert_pose, rotation_angle_rad, transform_points
-from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
+from tacgraph_gym.sim.objects import OBJECT_NAMES
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig
@@ -262,75 +262,6 @@ def test_vision_cloud_is_a_noisy_partial_view_occluded_by_the_fingers():
         )
         assert len(revealed) > len(occluded) * 1.05 or len(occluded) == config.camera.max_points
     assert TactileWorld(WorldConfig(object="rectangle")).reset(seed=2).vision_points_world is None
-
-
-# ----------------------------------------------------------------------------- insertion
-def _insertion_rates(world: TactileWorld, seeds) -> tuple[float, float]:
-    true_ok, shifted_ok = [], []
-    rng = np.random.default_rng(0)
-    for seed in seeds:
-        rest = world.reset(seed=seed).truth.gripper_T_object_rest
-        true_ok.append(world.insert(rest).success)
-        world.reset(seed=seed)
-        angle = rng.uniform(0, 2 * np.pi)
-        shifted = rest.copy()
-        shifted[:3, 3] += rest[:3, :3] @ (0.003 * np.array([np.cos(angle), np.sin(angle), 0.0]))
-        shifted_ok.append(world.insert(shifted).success)
-    return float(np.mean(true_ok)), float(np.mean(shifted_ok))
-
-
-@pytest.mark.parametrize("name", INSERTION_OBJECTS)
-def test_insertion_discriminates_a_3mm_error(name):
-    with TactileWorld(WorldConfig(object=name)) as world:
-        true_rate, shifted_rate = _insertion_rates(world, range(10))
-    assert true_rate >= 0.98
-    assert shifted_rate <= 0.05
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", INSERTION_OBJECTS)
-def test_insertion_rates_over_fifty_grasps(name):
-    """The issue's rates: >= 98 % with the true rest pose, <= 5 % with a 3 mm error."""
-    with TactileWorld(WorldConfig(object=name)) as world:
-        true_rate, shifted_rate = _insertion_rates(world, range(100, 150))
-    assert true_rate >= 0.98
-    assert shifted_rate <= 0.05
-
-
-def test_insertion_works_for_a_custom_mesh(tmp_path):
-    hexagon = trimesh.creation.cylinder(radius=0.012, height=0.07, sections=6)
-    hexagon.apply_translation([0.0, 0.0, 0.035])
-    path = tmp_path / "hex_peg.stl"
-    hexagon.export(path)
-    with TactileWorld(WorldConfig(object=str(path))) as world:
-        assert world.object.name == "hex_peg"
-        true_rate, shifted_rate = _insertion_rates(world, range(8))
-        world.reset(seed=0)
-        assert world.poke(PAPER_POKES[0]).in_contact
-    assert true_rate >= 0.98 and shifted_rate <= 0.05
-
-
-def test_insertion_result_reports_force_and_depth():
-    with TactileWorld(WorldConfig(object="cylinder")) as world:
-        rest = world.reset(seed=0).truth.gripper_T_object_rest
-        ok = world.insert(rest)
-        assert ok.success and ok.max_force_n <= 5.0 and ok.depth_m > 0.018
-        world.reset(seed=0)
-        shifted = rest.copy()
-        shifted[:3, 3] += rest[:3, :3] @ np.array([0.0, 0.004, 0.0])
-        bad = world.insert(shifted)
-        assert not bad.success and bad.max_force_n > 5.0 and bad.depth_m < 0.005
-
-
-def test_a_jammed_insertion_leaves_no_contact_for_the_next_grasp():
-    with TactileWorld(WorldConfig(object="rectangle")) as world:
-        rest = world.reset(seed=1).truth.gripper_T_object_rest
-        shifted = rest.copy()
-        shifted[:3, 3] += rest[:3, :3] @ np.array([0.004, 0.0, 0.0])
-        assert not world.insert(shifted).success
-        frame = world.reset(seed=2)
-        assert not frame.in_contact
-        np.testing.assert_array_equal(frame.truth.grasp_wrench, np.zeros(6))
 
 
 # ----------------------------------------------------------------------------- bad input

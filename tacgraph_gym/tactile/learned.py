@@ -10,7 +10,7 @@ objects only) give, per frame:
   ``max_points_per_pad``;
 - ``in_hand_T``: the displacement model's δ_t;
 - ``grasp_wrench``: the wrench model's w_t, and ``in_contact`` its force norm above the
-  threshold.
+  threshold stored with the wrench model.
 
 As for the oracle, the rest grasp (``frame.t == 0``) is the reference of the displacement and
 the wrench: at t = 0 they are the identity and zero and there is no contact, whatever the
@@ -20,7 +20,6 @@ included). Proprioception and the camera cloud are passed through.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ import trimesh
 from estimation.geometry.se3 import pose_from_rotvec
 from estimation.interface import Observation
 from estimation.tactile.models import WEIGHTS_DIR, TactileModels, TactilePrediction, deproject
+from estimation.validate import check_positive_int
 from tacgraph_gym.sim.world import Frame
 from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
 from tacgraph_gym.tactile.source import frame_observation, subsample_rows
@@ -44,27 +44,19 @@ class LearnedSourceConfig:
 
     Attributes:
         weights: Folder of ``depth.pt``, ``displacement.pt`` and ``wrench.pt``; None for the
-            weights shipped in ``estimation/weights``.
+            weights shipped in ``estimation/tactile/weights``.
         max_points_per_pad: Each pad's predicted contact points are subsampled to at most
             this many (uniformly, without replacement), as the oracle does.
-        contact_threshold_n: Contact when the predicted force's norm exceeds this, N; None
-            for the threshold stored with the wrench model.
         pad: The pads' model; its lighting gives the no-contact image the depth model
             subtracts (a real sensor would take one with nothing touching).
     """
 
     weights: str | Path | None = None
     max_points_per_pad: int = 800
-    contact_threshold_n: float | None = None
     pad: GelPadConfig = field(default_factory=GelPadConfig)
 
-    def __post_init__(self):
-        if isinstance(self.max_points_per_pad, bool) or self.max_points_per_pad < 1:
-            raise ValueError(
-                f"max_points_per_pad must be a positive integer, got {self.max_points_per_pad}"
-            )
-        if self.contact_threshold_n is not None and not self.contact_threshold_n > 0:
-            raise ValueError(f"contact_threshold_n must be > 0, got {self.contact_threshold_n}")
+    def __post_init__(self) -> None:
+        check_positive_int("LearnedSourceConfig.max_points_per_pad", self.max_points_per_pad)
 
 
 def no_contact_image(pad: GelPadConfig | None = None) -> np.ndarray:
@@ -79,8 +71,10 @@ def no_contact_image(pad: GelPadConfig | None = None) -> np.ndarray:
 
 @functools.lru_cache(maxsize=4)
 def _load(folder: Path) -> TactileModels:
-    """The models in ``folder``, loaded once per process (an evaluation builds a source per
-    episode). Callers never modify them: a different threshold gets a copy.
+    """The models in ``folder``, loaded once per process.
+
+    An evaluation builds a source per episode; they all share these models, which nothing
+    modifies.
     """
     return TactileModels.load(folder)
 
@@ -89,26 +83,29 @@ class LearnedTactileSource:
     """The tactile models as a tactile source (see the module docstring).
 
     Args:
-        config: Which weights, how many points, the contact threshold.
+        config: Which weights, how many points, the pads.
         models: Already loaded models (then ``config.weights`` is ignored), e.g. to share
             one copy between sources.
 
     Raises:
+        TypeError: If ``config`` is not a :class:`LearnedSourceConfig`.
         estimation.tactile.models.TactileWeightsError: If a weights file is missing,
             truncated or does not fit; the message says how to regenerate it.
     """
 
     name = "learned"
 
-    def __init__(self, config: LearnedSourceConfig = LearnedSourceConfig(), models=None):
+    def __init__(
+        self,
+        config: LearnedSourceConfig = LearnedSourceConfig(),
+        models: TactileModels | None = None,
+    ):
         if not isinstance(config, LearnedSourceConfig):
             raise TypeError(f"config must be a LearnedSourceConfig, got {type(config).__name__}")
         self.config = config
         if models is None:
             folder = WEIGHTS_DIR if config.weights is None else Path(config.weights)
             models = _load(folder.resolve())
-        if config.contact_threshold_n is not None:
-            models = dataclasses.replace(models, contact_threshold_n=config.contact_threshold_n)
         self.models = models
         self._background = no_contact_image(config.pad)
 
