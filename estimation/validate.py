@@ -40,8 +40,8 @@ def check_finite(name: str, value: Any, shape: tuple[int, ...] | None = None) ->
                 if want != -1 and want != got:
                     matches = False
         if not matches:
-            want = "x".join("N" if s == -1 else str(s) for s in shape)
-            raise ValueError(f"{name} must have shape ({want}), got {array.shape}")
+            expected = "x".join("N" if s == -1 else str(s) for s in shape)
+            raise ValueError(f"{name} must have shape ({expected}), got {array.shape}")
     if not np.isfinite(array).all():
         raise ValueError(f"{name} contains NaN or inf: {array!r}")
     return array

@@ -1,32 +1,49 @@
 """``tacgraph bench``: how long the hot paths take, median over repeats, on one core.
 
-Rows (this grows with later issues): a grasp (``TactileWorld.reset``, which includes
-rendering the t = 0 pads), a poke (``TactileWorld.poke``: approach, settle, observe,
-retract), and rendering both pads alone; the estimator's update by K and T (TacGraph by K,
-the baselines with their own particle settings); the time the
-``info-gain`` policy takes to choose a poke (TacGraph, K = 16); and a whole episode
-(grasp, pokes, estimation, insertion: ``scripted``, TacGraph, K = 16).
+The tables: a grasp (``TactileWorld.reset``, which includes rendering the t = 0 pads), a
+poke (``TactileWorld.poke``: approach, settle, observe, retract) and rendering both pads
+alone, per object; the learned tactile models on both pads; the estimator's update by
+particle count K and step T (TacGraph by K, the baselines with their own particle
+settings); the time the ``info-gain`` policy takes to choose a poke (TacGraph, K = 16); and a
+whole episode (grasp, pokes, estimation, insertion: ``scripted``, TacGraph, K = 16). They
+are printed as Markdown, stamped (:class:`policies.stamp.Stamp`), beside :data:`TARGETS_MS`.
 """
 
 from __future__ import annotations
 
-import datetime
-import json
 import os
-import platform
 import time
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from estimation.geometry.se3 import invert_pose
+from estimation.interface import Observation, Scene
+from estimation.validate import check_positive_int
+from policies.markdown import section
+from policies.stamp import Stamp, machine_description
 from tacgraph_gym.sim.objects import OBJECT_NAMES
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 
-#: The issues' targets, ms.
+__all__ = [
+    "TARGETS_MS",
+    "BenchConfig",
+    "bench_episode",
+    "bench_estimator",
+    "bench_markdown",
+    "bench_object",
+    "bench_policy",
+    "bench_tactile_models",
+    "machine_description",
+    "run_benchmark",
+]
+
+#: Target wall times on one core, ms: what each operation may take.
 TARGETS_MS = {
     "reset_ms": 200.0,
     "poke_ms": 100.0,
@@ -44,18 +61,48 @@ ESTIMATOR_PARTICLES = (1, 4, 16, 64)
 ESTIMATOR_STEPS = (1, 3, 10, 30)
 
 
-def machine_description() -> str:
-    """CPU model, core count and Python, for the README's figures."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+@dataclass(frozen=True)
+class BenchConfig:
+    """What ``tacgraph bench`` times.
+
+    Attributes:
+        objects: Object names, or ``("all",)`` for every built-in object.
+        repeats: Grasps per object (at most :data:`POLICY_EPISODES` of them for the policy
+            and episode tables, at most 5 for the learned models').
+        one_core: Pin the process to one core (the budget the targets are for).
+        estimators: Estimators whose update time to measure (none: no estimator tables;
+            the policy and episode tables need ``tacgraph``).
+        particles: TacGraph's particle counts K in the estimator table.
+        steps: Steps T of the estimator table (each the median over updates T-2..T+2).
+
+    Raises:
+        ValueError: For no objects, or a count that is not a positive integer.
+    """
+
+    objects: tuple[str, ...] = ("all",)
+    repeats: int = 10
+    one_core: bool = True
+    estimators: tuple[str, ...] = ("tacgraph",)
+    particles: tuple[int, ...] = ESTIMATOR_PARTICLES
+    steps: tuple[int, ...] = ESTIMATOR_STEPS
+
+    def __post_init__(self):
+        if not self.objects:
+            raise ValueError("objects: name at least one object, or all")
+        check_positive_int("repeats", self.repeats)
+        for name in ("particles", "steps"):
+            values = getattr(self, name)
+            if not values:
+                raise ValueError(f"{name} must list at least one count")
+            for value in values:
+                check_positive_int(name, value)
+        for name in ("objects", "estimators", "particles", "steps"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        """The objects, ``all`` expanded."""
+        return OBJECT_NAMES if self.objects == ("all",) else self.objects
 
 
 def _pin_to_one_core() -> None:
@@ -63,7 +110,7 @@ def _pin_to_one_core() -> None:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 
-def bench_object(name: str, repeats: int) -> dict:
+def bench_object(name: str, repeats: int) -> dict[str, Any]:
     """Median timings for one object over ``repeats`` grasps and their paper pokes."""
     reset_s, poke_s, pads_s = [], [], []
     with TactileWorld(WorldConfig(object=name)) as world:
@@ -91,12 +138,12 @@ def bench_object(name: str, repeats: int) -> dict:
     }
 
 
-def _observations(name: str, steps: int, seed: int):
-    """The scene and ``steps + 1`` oracle observations of one grasp poked again and again
-    (the paper's three pokes in turn), so every K sees the same inputs.
+def _observations(name: str, steps: int, seed: int) -> tuple[Scene, list[Observation]]:
+    """The scene and ``steps + 1`` oracle observations of one grasp, poked again and again.
+
+    The pokes are the paper's three in turn, so every K sees the same inputs.
     """
-    from estimation.interface import Scene
-    from tacgraph_gym.tactile.source import OracleTactileSource
+    from tacgraph_gym.tactile.oracle import OracleTactileSource
 
     source = OracleTactileSource()
     rng = np.random.default_rng(seed)
@@ -111,11 +158,11 @@ def _observations(name: str, steps: int, seed: int):
 def bench_estimator(
     name: str = "tacgraph",
     object_name: str = "rectangle",
-    particles=ESTIMATOR_PARTICLES,
-    steps=ESTIMATOR_STEPS,
+    particles: Sequence[int] = ESTIMATOR_PARTICLES,
+    steps: Sequence[int] = ESTIMATOR_STEPS,
     episodes: int = 2,
-) -> list[dict]:
-    """Update time by particle count K and step T: rows of the issue's format.
+) -> list[dict[str, Any]]:
+    """Update time by particle count K and step T, one row per (K, T).
 
     TacGraph runs once per K in ``particles``; every other estimator runs once, with its own
     particle settings (its defaults), and its rows report the particle count it kept.
@@ -127,7 +174,7 @@ def bench_estimator(
     itself costs (plus, with step control, the LM redos, which are per step).
     """
     from estimation.registry import make_estimator
-    from estimation.tacgraph.estimator import TacGraphConfig
+    from estimation.tacgraph.config import TacGraphConfig
 
     horizon = max(steps) + 2
     inputs = [_observations(object_name, horizon, seed) for seed in range(episodes)]
@@ -138,12 +185,13 @@ def bench_estimator(
     warm_up.reset(scene, observations[0], np.random.default_rng(0))
     warm_up.update(observations[1])
     rows = []
-    for count in particles if name == "tacgraph" else [None]:
+    particle_counts: list[int | None] = list(particles) if name == "tacgraph" else [None]
+    for count in particle_counts:
         # Step -> (update ms, particles it worked on) of each episode.
         per_step: dict[int, list[tuple[float, int]]] = {t: [] for t in range(1, horizon + 1)}
         init_ms = []
         for scene, observations in inputs:
-            kwargs = {"config": TacGraphConfig(particles=count)} if name == "tacgraph" else {}
+            kwargs = {"config": TacGraphConfig(particles=count)} if count is not None else {}
             estimator = make_estimator(name, **kwargs)
             start = time.perf_counter()
             estimate = estimator.reset(scene, observations[0], np.random.default_rng(0))
@@ -174,12 +222,12 @@ def bench_estimator(
 
 
 def _episode_inputs(name: str, seed: int):
-    """A fresh world, TacGraph with K = 16, the default tactile source (the learned models
-    where present) and a generator.
+    """A fresh world, its scene, TacGraph with K = 16, the default tactile source, a generator.
+
+    The default tactile source is the learned models where they are present.
     """
-    from estimation.interface import Scene
     from estimation.registry import make_estimator
-    from estimation.tacgraph.estimator import TacGraphConfig
+    from estimation.tacgraph.config import TacGraphConfig
     from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
     world = TactileWorld(WorldConfig(object=name))
@@ -189,16 +237,19 @@ def _episode_inputs(name: str, seed: int):
     return world, scene, estimator, source, np.random.default_rng(seed)
 
 
-def bench_tactile_models(name: str, repeats: int) -> dict | None:
-    """The learned source on one object's frames (a grasp and its paper pokes per repeat):
-    the three models on both pads (``predict``), and the whole ``observe`` (with the point
-    cloud's de-projection), medians. None where the models are not present.
+def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
+    """The learned source on one object's frames (a grasp and its paper pokes per repeat).
+
+    Medians of the three models on both pads (``predict``) and of the whole ``observe``
+    (with the point cloud's de-projection); None where the models are not present.
     """
+    from tacgraph_gym.tactile.learned import LearnedTactileSource
     from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
     if default_tactile_source() != "learned":
         return None
     source = make_tactile_source("learned")
+    assert isinstance(source, LearnedTactileSource)  # it has predict()
     frames = []
     with TactileWorld(WorldConfig(object=name)) as world:
         for seed in range(repeats):
@@ -223,9 +274,10 @@ def bench_tactile_models(name: str, repeats: int) -> dict | None:
     }
 
 
-def bench_policy(name: str, episodes: int) -> dict:
-    """The ``info-gain`` policy's time to choose a poke (``next_poke``, the last decision,
-    to insert, included), median over every decision of ``episodes`` episodes.
+def bench_policy(name: str, episodes: int) -> dict[str, Any]:
+    """The ``info-gain`` policy's time to choose a poke, median over ``episodes`` episodes.
+
+    Every ``next_poke`` counts, the last decision (to insert) included.
     """
     from policies.info_gain import InfoGainPolicy
 
@@ -263,11 +315,12 @@ def bench_policy(name: str, episodes: int) -> dict:
 class _Stopwatch:
     """Wall time per named part of a run, summed over each part's calls, s."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
 
     @contextmanager
-    def part(self, name: str):
+    def part(self, name: str) -> Iterator[None]:
+        """Adds the wall time of the ``with`` block to ``name``'s."""
         start = time.perf_counter()
         try:
             yield
@@ -275,10 +328,11 @@ class _Stopwatch:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
 
-def bench_episode(name: str, episodes: int) -> dict:
-    """One whole ``scripted`` episode, TacGraph with K = 16, by part (grasp; pokes;
-    estimation, with the tactile source; insertion), median over ``episodes`` grasps (the
-    world's construction left out).
+def bench_episode(name: str, episodes: int) -> dict[str, Any]:
+    """One whole ``scripted`` episode, TacGraph with K = 16, by part, median over grasps.
+
+    The parts are the grasp, the pokes, the estimation (with the tactile source) and the
+    insertion; the world's construction is left out.
     """
     runs = []
     for seed in range(episodes):
@@ -304,44 +358,42 @@ def bench_episode(name: str, episodes: int) -> dict:
     return row
 
 
-def run_benchmark(
-    objects: list[str],
-    repeats: int = 10,
-    json_path: str | None = None,
-    one_core: bool = True,
-    estimators: list[str] | None = ("tacgraph",),
-    particles=ESTIMATOR_PARTICLES,
-    steps=ESTIMATOR_STEPS,
-) -> dict:
-    """Times every object, prints a table, optionally writes JSON; returns the result."""
-    if repeats < 1:
-        raise ValueError(f"--repeats must be at least 1, got {repeats}")
-    if not steps or min(steps) < 1 or not particles or min(particles) < 1:
-        raise ValueError(f"--steps and --particles must be positive, got {steps}, {particles}")
-    names = list(OBJECT_NAMES) if objects in (["all"], []) else objects
-    if one_core:
+def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, Any]:
+    """Times everything ``config`` asks for and returns the figures, stamped.
+
+    Args:
+        config: What to time.
+        command: The command line to stamp the result with (:meth:`Stamp.collect`).
+
+    Returns:
+        A JSON-ready dict: ``stamp``, ``one_core``, ``repeats``, ``targets_ms``, ``rows`` (per
+        object), ``median_over_objects``, ``tactile_models``, ``estimator``, ``policy`` and
+        ``episode`` (lists of rows, empty where not run).
+    """
+    stamp = Stamp.collect(command)
+    names = list(config.object_names)
+    if config.one_core:
         _pin_to_one_core()
-    rows = [bench_object(name, repeats) for name in tqdm(names, desc="bench", unit="object")]
+    rows = [bench_object(name, config.repeats) for name in tqdm(names, desc="bench", unit="object")]
     overall = {
         key: float(np.median([row[key] for row in rows]))
         for key in ("reset_ms", "poke_ms", "pads_ms")
     }
     tactile_rows = [
-        row for row in (bench_tactile_models(name, min(repeats, 5)) for name in names) if row
+        row for row in (bench_tactile_models(name, min(config.repeats, 5)) for name in names) if row
     ]
     estimator_rows = []
-    for name in estimators or []:
-        estimator_rows += bench_estimator(name, particles=particles, steps=steps)
+    for name in config.estimators:
+        estimator_rows += bench_estimator(name, particles=config.particles, steps=config.steps)
     policy_rows, episode_rows = [], []
-    if "tacgraph" in (estimators or []):
-        episodes = min(repeats, POLICY_EPISODES)
+    if "tacgraph" in config.estimators:
+        episodes = min(config.repeats, POLICY_EPISODES)
         policy_rows = [bench_policy(name, episodes) for name in names]
         episode_rows = [bench_episode(name, episodes) for name in names]
-    result = {
-        "machine": machine_description(),
-        "date": datetime.date.today().isoformat(),
-        "one_core": one_core,
-        "repeats": repeats,
+    return {
+        "stamp": stamp.to_json(),
+        "one_core": config.one_core,
+        "repeats": config.repeats,
         "targets_ms": TARGETS_MS,
         "rows": rows,
         "median_over_objects": overall,
@@ -350,72 +402,77 @@ def run_benchmark(
         "policy": policy_rows,
         "episode": episode_rows,
     }
-    print(f"{'object':<20}{'grasp ms':>10}{'poke ms':>10}{'poke p90':>10}{'pads ms':>10}")
-    for row in rows:
-        print(
-            f"{row['object']:<20}{row['reset_ms']:>10.1f}{row['poke_ms']:>10.1f}"
-            f"{row['poke_p90_ms']:>10.1f}{row['pads_ms']:>10.1f}"
-        )
-    print(
-        f"{'median':<20}{overall['reset_ms']:>10.1f}{overall['poke_ms']:>10.1f}{'':>10}"
-        f"{overall['pads_ms']:>10.1f}"
-    )
-    if tactile_rows:
-        print(
-            f"\n{'learned models':<20}{'frames':>7}{'predict ms':>12}{'p95 ms':>9}"
-            f"{'observe ms':>12}"
-        )
-        for row in tactile_rows:
-            print(
-                f"{row['object']:<20}{row['frames']:>7}{row['predict_ms_median']:>12.1f}"
-                f"{row['predict_ms_p95']:>9.1f}{row['observe_ms_median']:>12.1f}"
-            )
-    if estimator_rows:
-        print(
-            f"\n{'estimator':<12}{'K':>4}{'T':>5}{'update ms':>11}{'p95 ms':>9}{'init ms':>9}"
-            f"{'live K':>8}{'ms / particle':>15}"
-        )
-        for row in estimator_rows:
-            print(
-                f"{row['estimator']:<12}{row['particles']:>4}{row['steps']:>5}"
-                f"{row['update_ms_median']:>11.1f}{row['update_ms_p95']:>9.1f}"
-                f"{row['init_ms_median']:>9.0f}{row['particles_live_mean']:>8.1f}"
-                f"{row['update_ms_per_particle_median']:>15.2f}"
-            )
-    if policy_rows:
-        print(
-            f"\n{'info-gain choose':<20}{'K':>4}{'cands':>7}{'scored K':>10}{'decisions':>11}"
-            f"{'median ms':>11}{'max ms':>9}{'pokes':>7}"
-        )
-        for row in policy_rows:
-            print(
-                f"{row['object']:<20}{row['particles']:>4}{row['candidates']:>7}"
-                f"{row['scored_particles_mean']:>10.1f}{row['decisions']:>11}"
-                f"{row['choose_ms_median']:>11.1f}{row['choose_ms_max']:>9.1f}"
-                f"{row['pokes_mean']:>7.1f}"
-            )
-    if episode_rows:
-        print(
-            f"\n{'scripted episode':<20}{'K':>4}{'grasp ms':>10}{'pokes ms':>10}"
-            f"{'estim. ms':>11}{'insert ms':>11}{'total ms':>10}"
-        )
-        for row in episode_rows:
-            print(
-                f"{row['object']:<20}{row['particles']:>4}{row['grasp_ms']:>10.1f}"
-                f"{row['pokes_ms']:>10.1f}{row['estimation_ms']:>11.1f}"
-                f"{row['insertion_ms']:>11.1f}{row['episode_ms']:>10.1f}"
-            )
-    targets = TARGETS_MS
-    print(
-        f"targets: grasp <= {targets['reset_ms']:.0f} ms, poke <= {targets['poke_ms']:.0f} ms, "
+
+
+def bench_markdown(result: dict[str, Any]) -> str:
+    """The figures of :func:`run_benchmark` as Markdown tables under their stamp."""
+    stamp = Stamp(**result["stamp"])
+    parts = [
+        "## TacGraph-Gym benchmark",
+        "",
+        f"{stamp.markdown()}. Medians over {result['repeats']} grasp(s) per object; "
+        f"one core: {result['one_core']}.",
+    ]
+    rows = [
+        [row["object"], f"{row['reset_ms']:.1f}", f"{row['poke_ms']:.1f}",
+         f"{row['poke_p90_ms']:.1f}", f"{row['pads_ms']:.1f}"]
+        for row in result["rows"]
+    ]  # fmt: skip
+    overall = result["median_over_objects"]
+    rows.append(
+        ["median", f"{overall['reset_ms']:.1f}", f"{overall['poke_ms']:.1f}", "",
+         f"{overall['pads_ms']:.1f}"]
+    )  # fmt: skip
+    header = ["object", "grasp ms", "poke ms", "poke p90 ms", "pads ms"]
+    parts += section("Simulator: grasp, poke, both pads", header, rows)
+    if result["tactile_models"]:
+        header = ["object", "frames", "predict ms", "predict p95 ms", "observe ms"]
+        rows = [
+            [row["object"], str(row["frames"]), f"{row['predict_ms_median']:.1f}",
+             f"{row['predict_ms_p95']:.1f}", f"{row['observe_ms_median']:.1f}"]
+            for row in result["tactile_models"]
+        ]  # fmt: skip
+        parts += section("Learned tactile models, both pads", header, rows)
+    if result["estimator"]:
+        header = ["estimator", "K", "T", "update ms", "p95 ms", "init ms", "live K",
+                  "ms / particle"]  # fmt: skip
+        rows = [
+            [row["estimator"], str(row["particles"]), str(row["steps"]),
+             f"{row['update_ms_median']:.1f}", f"{row['update_ms_p95']:.1f}",
+             f"{row['init_ms_median']:.0f}", f"{row['particles_live_mean']:.1f}",
+             f"{row['update_ms_per_particle_median']:.2f}"]
+            for row in result["estimator"]
+        ]  # fmt: skip
+        parts += section("Estimator update by particles K and step T", header, rows)
+    if result["policy"]:
+        header = ["object", "K", "candidates", "scored K", "decisions", "median ms", "max ms",
+                  "pokes"]  # fmt: skip
+        rows = [
+            [row["object"], str(row["particles"]), str(row["candidates"]),
+             f"{row['scored_particles_mean']:.1f}", str(row["decisions"]),
+             f"{row['choose_ms_median']:.1f}", f"{row['choose_ms_max']:.1f}",
+             f"{row['pokes_mean']:.1f}"]
+            for row in result["policy"]
+        ]  # fmt: skip
+        parts += section("info-gain: choosing a poke", header, rows)
+    if result["episode"]:
+        header = ["object", "K", "grasp ms", "pokes ms", "estimation ms", "insertion ms",
+                  "total ms"]  # fmt: skip
+        rows = [
+            [row["object"], str(row["particles"]), f"{row['grasp_ms']:.1f}",
+             f"{row['pokes_ms']:.1f}", f"{row['estimation_ms']:.1f}",
+             f"{row['insertion_ms']:.1f}", f"{row['episode_ms']:.1f}"]
+            for row in result["episode"]
+        ]  # fmt: skip
+        parts += section("A scripted episode", header, rows)
+    targets = result["targets_ms"]
+    parts += [
+        "",
+        f"Targets: grasp <= {targets['reset_ms']:.0f} ms, poke <= {targets['poke_ms']:.0f} ms, "
         f"pads <= {targets['pads_ms']:.0f} ms, TacGraph update at K = 16 <= "
         f"{targets['update_ms_k16']:.0f} ms, info-gain choice at K = 16 <= "
         f"{targets['choose_ms_k16']:.0f} ms, learned models on both pads <= "
-        f"{targets['tactile_models_ms']:.0f} ms"
-    )
-    print(f"machine: {result['machine']}; one core: {one_core}; {result['date']}")
-    if json_path:
-        path = Path(json_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2) + "\n")
-    return result
+        f"{targets['tactile_models_ms']:.0f} ms, scripted episode <= "
+        f"{targets['episode_ms']:.0f} ms.",
+    ]
+    return "\n".join(parts) + "\n"

@@ -1,16 +1,38 @@
 """The ``tacgraph`` command: one entry point, one subcommand per job.
 
 Each subcommand is a plain function taking parsed arguments, so tests call them directly.
+Every flag's default is read from the field of the config dataclass it sets
+(:class:`~policies.evaluation.config.EvaluationConfig`, :class:`~policies.bench.BenchConfig`,
+:class:`~policies.train.TrainConfig`, :class:`~tacgraph_gym.tactile.data.TactileDataConfig`,
+:class:`~estimation.tactile.training.TactileTrainConfig`,
+:class:`~policies.evaluation.tactile.TactileEvalConfig`), so the two cannot disagree, and
+``--help`` shows it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import tacgraph_gym
+
+if TYPE_CHECKING:
+    from estimation.tactile.training import TactileTrainConfig
+    from policies.bench import BenchConfig
+    from policies.evaluation.config import EvaluationConfig
+    from policies.evaluation.tactile import TactileEvalConfig
+    from policies.train import TrainConfig
+    from tacgraph_gym.tactile.data import TactileDataConfig
+
+__all__ = ["build_parser", "main"]
 
 
+# ----------------------------------------------------------------------------- subcommands
 def _render(args: argparse.Namespace) -> int:
     from tacgraph_gym.sim.render import render_episode
 
@@ -21,40 +43,59 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench(args: argparse.Namespace) -> int:
-    from policies.bench import run_benchmark
+def _bench_config(args: argparse.Namespace) -> BenchConfig:
+    from policies.bench import BenchConfig
 
-    estimators = [] if args.estimators == "none" else _split(args.estimators)
-    run_benchmark(
-        objects=_split(args.objects),
+    return BenchConfig(
+        objects=tuple(_split(args.objects)),
         repeats=args.repeats,
-        json_path=args.json,
         one_core=not args.all_cores,
-        estimators=estimators,
+        estimators=() if args.estimators == "none" else tuple(_split(args.estimators)),
         particles=tuple(int(k) for k in _split(args.particles)),
         steps=tuple(int(t) for t in _split(args.steps)),
     )
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from policies.bench import bench_markdown, run_benchmark
+
+    config = _bench_config(args)
+    outputs = _prepare_outputs(args.json, args.markdown)
+    result = run_benchmark(config, command=args.command_line)
+    report = bench_markdown(result)
+    print(report)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    if args.markdown:
+        Path(args.markdown).write_text(report)
+    for path in outputs:
+        print(f"wrote {path}")
     return 0
 
 
-def _evaluate(args: argparse.Namespace) -> int:
-    from policies.evaluation.runner import EvaluationConfig, run_evaluation
+def _evaluation_config(args: argparse.Namespace) -> EvaluationConfig:
+    from policies.evaluation.config import EvaluationConfig
 
-    config = EvaluationConfig(
+    return EvaluationConfig(
         objects=tuple(_split(args.objects)),
         estimators=tuple(_split(args.estimators)),
         regimes=tuple(_split(args.regimes)),
-        **({"tactile": args.tactile} if args.tactile else {}),  # default: EvaluationConfig's
+        tactile=args.tactile,
         policies=tuple(_split(args.policies)),
         episodes=args.episodes,
         seed=args.seed,
         workers=args.workers,
     )
-    outputs = [Path(path) for path in (args.json, args.markdown) if path]
-    for path in outputs:  # fail before the run, not after it
-        path.parent.mkdir(parents=True, exist_ok=True)
-    result = run_evaluation(config)
-    report = result.markdown()
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from policies.evaluation.report import evaluation_markdown
+    from policies.evaluation.runner import run_evaluation
+
+    config = _evaluation_config(args)
+    outputs = _prepare_outputs(args.json, args.markdown)
+    result = run_evaluation(config, command=args.command_line)
+    report = evaluation_markdown(result)
     print(report)
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")
@@ -65,31 +106,64 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace) -> int:
-    from policies.train import TrainConfig, train
+def _headline(args: argparse.Namespace) -> int:
+    from policies.evaluation.headline import headline_diff, read_block, replace_block
+    from policies.evaluation.report import headline_markdown
+    from policies.evaluation.runner import run_evaluation
 
-    config = TrainConfig(
+    path = Path(args.check or args.write)
+    text = path.read_text()
+    read_block(text)  # fail before the run on a README without the markers
+    result = run_evaluation(_evaluation_config(args), command=args.command_line)
+    block = headline_markdown(result)
+    if args.write:
+        path.write_text(replace_block(text, block))
+        print(f"wrote the headline tables into {path}")
+        return 0
+    diff = headline_diff(read_block(text), block)
+    if diff:
+        print("\n".join(diff))
+        print(
+            f"{path}: the headline differs from the main job's results; "
+            f"update it with: tacgraph headline --write {path}",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"{path}: the headline matches the main job's results")
+    return 0
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    from policies.train import TrainConfig
+
+    return TrainConfig(
         algo=args.algo,
         timesteps=args.timesteps,
         n_envs=args.n_envs,
         out=args.out,
         seed=args.seed,
-        objects=args.object,
+        object=args.object,
         particles=args.particles,
         checkpoint_every=args.checkpoint_every,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         n_steps=args.n_steps,
     )
+
+
+def _train(args: argparse.Namespace) -> int:
+    from policies.train import train
+
+    config = _train_config(args)
     train(config, resume=args.resume)
     print(f"wrote {args.out}/model.zip, checkpoints/, tb/ (tensorboard --logdir {args.out}/tb)")
     return 0
 
 
-def _make_tactile_data(args: argparse.Namespace) -> int:
-    from tacgraph_gym.tactile.data import TactileDataConfig, make_tactile_data
+def _tactile_data_config(args: argparse.Namespace) -> TactileDataConfig:
+    from tacgraph_gym.tactile.data import TactileDataConfig
 
-    config = TactileDataConfig(
+    return TactileDataConfig(
         objects=tuple(_split(args.objects)),
         samples=args.samples,
         seed=args.seed,
@@ -98,15 +172,21 @@ def _make_tactile_data(args: argparse.Namespace) -> int:
         deltas_per_grasp=args.deltas_per_grasp,
         end_in_pad_probability=args.end_in_pad,
     )
+
+
+def _make_tactile_data(args: argparse.Namespace) -> int:
+    from tacgraph_gym.tactile.data import make_tactile_data
+
+    config = _tactile_data_config(args)
     paths = make_tactile_data(config, Path(args.out), progress=not args.quiet)
     print(f"wrote {len(paths)} shards ({config.samples} samples) to {args.out}")
     return 0
 
 
-def _train_tactile(args: argparse.Namespace) -> int:
-    from estimation.tactile.training import TactileTrainConfig, train_tactile
+def _tactile_train_config(args: argparse.Namespace) -> TactileTrainConfig:
+    from estimation.tactile.training import TactileTrainConfig
 
-    config = TactileTrainConfig(
+    return TactileTrainConfig(
         depth_epochs=args.depth_epochs,
         marker_epochs=args.marker_epochs,
         patience=args.patience,
@@ -117,6 +197,12 @@ def _train_tactile(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         marker_weight_decay=args.marker_weight_decay,
     )
+
+
+def _train_tactile(args: argparse.Namespace) -> int:
+    from estimation.tactile.training import train_tactile
+
+    config = _tactile_train_config(args)
     folders = [Path(folder) for folder in _split(args.data)]
     summary = train_tactile(folders, Path(args.out), config, progress=not args.quiet)
     print(json.dumps(summary, indent=1))
@@ -124,166 +210,301 @@ def _train_tactile(args: argparse.Namespace) -> int:
     return 0
 
 
-def _eval_tactile(args: argparse.Namespace) -> int:
-    from policies.evaluation.tactile import TactileEvalConfig, evaluate_tactile
+def _tactile_eval_config(args: argparse.Namespace) -> TactileEvalConfig:
+    from policies.evaluation.tactile import TactileEvalConfig
 
-    config = TactileEvalConfig(
+    return TactileEvalConfig(
         objects=tuple(_split(args.objects)),
         grasps=args.grasps,
         seed=args.seed,
         threads=args.threads,
         weights=args.weights,
     )
+
+
+def _eval_tactile(args: argparse.Namespace) -> int:
+    from policies.evaluation.tactile import evaluate_tactile
+
+    config = _tactile_eval_config(args)
+    outputs = _prepare_outputs(args.json)
     result = evaluate_tactile(config, progress=not args.quiet)
     print(json.dumps(result, indent=1))
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    for path in outputs:
         print(f"wrote {path}")
     return 0
+
+
+#: Each subcommand's config from its parsed flags (what the defaults test compares).
+CONFIG_OF = {
+    "bench": _bench_config,
+    "evaluate": _evaluation_config,
+    "headline": _evaluation_config,
+    "train": _train_config,
+    "make-tactile-data": _tactile_data_config,
+    "train-tactile": _tactile_train_config,
+    "eval-tactile": _tactile_eval_config,
+}
 
 
 def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
 
+def _joined(items: Iterable[object]) -> str:
+    """A tuple default as the comma-separated text its flag takes."""
+    return ",".join(str(item) for item in items)
+
+
+def _prepare_outputs(*paths: str | None) -> list[Path]:
+    """The output paths given, their folders made: fail before a run, not after it."""
+    outputs = [Path(path) for path in paths if path]
+    for path in outputs:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    return outputs
+
+
+# ----------------------------------------------------------------------------- the parser
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each flag's default, but not a "None" for flags that have none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of one evaluation run (``evaluate`` and ``headline``)."""
+    from policies.evaluation.config import EvaluationConfig
+
+    defaults = EvaluationConfig()
+    parser.add_argument(
+        "--objects",
+        default=_joined(defaults.objects),
+        help='object names, mesh paths (metres), "all" (the six) or "insertion" (the four)',
+    )
+    parser.add_argument(
+        "--estimators", default=_joined(defaults.estimators), help="estimator names"
+    )
+    parser.add_argument(
+        "--regimes", default=_joined(defaults.regimes), help="tactile and/or vision+tactile"
+    )
+    parser.add_argument(
+        "--tactile",
+        default=defaults.tactile,
+        help="tactile source: learned (the trained models; the default where they are "
+        "present) or oracle (the truth with the learned models' measured noise)",
+    )
+    parser.add_argument(
+        "--policies",
+        default=_joined(defaults.policies),
+        help="scripted, random, info-gain, or ALGO:PATH of a trained model",
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=defaults.episodes, help="grasps per object and regime"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=defaults.seed, help="episode i grasps with seed S + i"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=defaults.workers,
+        help="parallel processes (the results do not depend on it)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The ``tacgraph`` parser, every subcommand's defaults read from its config dataclass."""
+    from estimation.tactile.training import TactileTrainConfig
+    from policies.bench import BenchConfig
+    from policies.evaluation.tactile import TactileEvalConfig
+    from policies.train import TrainConfig
+    from tacgraph_gym.tactile.data import TactileDataConfig
+
     parser = argparse.ArgumentParser(
         prog="tacgraph",
         description="TacGraph-Gym: tactile peg insertion with the TacGraph estimator in the loop.",
     )
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {tacgraph_gym.__version__}"
+    )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    render = commands.add_parser(
+    def command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return commands.add_parser(name, formatter_class=_HelpFormatter, **kwargs)
+
+    render = command(
         "render",
         help="write PNGs of the scene, both pads (RGB, depth, markers) at rest and per paper poke",
     )
     render.add_argument(
         "--object", default="wrench", help="built-in object name or path to a mesh (metres)"
     )
-    render.add_argument("--seed", type=int, default=0, help="grasp seed (default 0)")
-    render.add_argument("--out", default="render", help="output folder (default ./render)")
+    render.add_argument("--seed", type=int, default=0, help="grasp seed")
+    render.add_argument("--out", default="render", help="output folder")
     render.set_defaults(func=_render)
 
-    bench = commands.add_parser(
-        "bench", help="time a grasp, a poke and rendering both pads (median, one core)"
+    bench_defaults = BenchConfig()
+    bench = command(
+        "bench",
+        help="time a grasp, a poke and rendering both pads (median, one core)",
+        description="Times the hot paths, median over repeats, and prints the tables as "
+        "Markdown, stamped with the command, version, commit, date and machine.",
     )
     bench.add_argument(
-        "--objects", default="all", help='comma-separated object names, or "all" (default)'
+        "--objects",
+        default=_joined(bench_defaults.objects),
+        help='comma-separated object names, or "all"',
     )
-    bench.add_argument("--repeats", type=int, default=10, help="grasps per object (default 10)")
+    bench.add_argument(
+        "--repeats", type=int, default=bench_defaults.repeats, help="grasps per object"
+    )
     bench.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    bench.add_argument("--markdown", default=None, help="also write the tables to this file")
     bench.add_argument(
         "--all-cores", action="store_true", help="do not pin the process to one core"
     )
     bench.add_argument(
         "--estimators",
-        default="tacgraph",
+        default=_joined(bench_defaults.estimators) or "none",
         help='estimators whose update time to measure (comma-separated), or "none"',
     )
     bench.add_argument(
         "--particles",
-        default="1,4,16,64",
+        default=_joined(bench_defaults.particles),
         help="particle counts K of TacGraph's rows (the baselines keep their own settings)",
     )
     bench.add_argument(
         "--steps",
-        default="1,3,10,30",
+        default=_joined(bench_defaults.steps),
         help="steps T of the estimator rows (each the median over updates T-2..T+2)",
     )
     bench.set_defaults(func=_bench)
 
-    evaluate = commands.add_parser(
+    evaluate = command(
         "evaluate",
         help="the paper's protocol (grasp, three pokes, insertion): Tables I-IV per estimator",
         description="Runs the paper's estimation and insertion protocol (section VI) and prints "
-        "its Tables I-IV beside the paper's real-robot figures. Lists are comma-separated.",
+        "its Tables I-IV beside the paper's real-robot figures, stamped with the command, "
+        "version, commit, date and machine. Lists are comma-separated. Without flags it runs "
+        "the README's main job.",
     )
+    _add_run_arguments(evaluate)
     evaluate.add_argument(
-        "--objects",
-        default="insertion",
-        help='object names, mesh paths (metres), "all" (the six) or "insertion" (the four; '
-        "default)",
+        "--json", default=None, help="write every episode and step here (with the stamp)"
     )
-    evaluate.add_argument(
-        "--estimators", default="tacgraph", help="estimator names (default tacgraph)"
-    )
-    evaluate.add_argument(
-        "--regimes",
-        default="tactile",
-        help="tactile and/or vision+tactile (default tactile)",
-    )
-    evaluate.add_argument(
-        "--tactile",
-        default=None,
-        help="tactile source: learned (the trained models; the default where they are "
-        "present) or oracle (the truth with the learned models' measured noise)",
-    )
-    evaluate.add_argument(
-        "--policies",
-        default="scripted,info-gain",
-        help="scripted, random, info-gain, or ALGO:PATH of a trained model "
-        "(default scripted,info-gain)",
-    )
-    evaluate.add_argument(
-        "--episodes", type=int, default=10, help="grasps per object and regime (default 10)"
-    )
-    evaluate.add_argument(
-        "--seed", type=int, default=0, help="episode i grasps with seed S + i (default 0)"
-    )
-    evaluate.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
-    evaluate.add_argument("--json", default=None, help="write every episode and step here")
     evaluate.add_argument("--markdown", default=None, help="write the tables here")
     evaluate.set_defaults(func=_evaluate)
-    train = commands.add_parser(
+
+    headline = command(
+        "headline",
+        help="run the main job and write or check the README's headline tables",
+        description="Runs the README's main job (plain tacgraph evaluate; the run flags are "
+        "evaluate's) and renders Table I (final ADD) and Table IV (insertion). --write puts "
+        "them between the <!-- headline:start --> and <!-- headline:end --> lines of the "
+        "file; --check exits 1 with a diff where the file's tables differ (the stamp line "
+        "with the date, commit and machine is not compared).",
+    )
+    target = headline.add_mutually_exclusive_group(required=True)
+    target.add_argument("--check", metavar="README", help="compare the file's headline")
+    target.add_argument("--write", metavar="README", help="replace the file's headline")
+    _add_run_arguments(headline)
+    headline.set_defaults(func=_headline)
+
+    train_defaults = TrainConfig()
+    train = command(
         "train", help="train a Stable-Baselines3 policy on TacGraph/PegInsertion (resumable)"
     )
-    train.add_argument("--algo", default="ppo", help="ppo, a2c, sac, td3, ddpg or dqn")
-    train.add_argument("--timesteps", type=int, default=20_000, help="total env steps")
-    train.add_argument("--n-envs", type=int, default=2, help="parallel envs (processes)")
-    train.add_argument("--out", default="runs/ppo", help="output folder")
-    train.add_argument("--seed", type=int, default=0, help="seed of envs and algorithm")
-    train.add_argument("--object", default="wrench", help="object name or mesh path")
-    train.add_argument("--particles", type=int, default=4, help="TacGraph particles in the env")
-    train.add_argument("--checkpoint-every", type=int, default=1_000, help="steps per checkpoint")
-    train.add_argument("--eval-every", type=int, default=1_000, help="steps per evaluation")
-    train.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
-    train.add_argument("--n-steps", type=int, default=None, help="on-policy rollout length")
+    train.add_argument(
+        "--algo", default=train_defaults.algo, help="ppo, a2c, sac, td3, ddpg or dqn"
+    )
+    train.add_argument(
+        "--timesteps", type=int, default=train_defaults.timesteps, help="total env steps"
+    )
+    train.add_argument(
+        "--n-envs", type=int, default=train_defaults.n_envs, help="parallel envs (processes)"
+    )
+    train.add_argument("--out", default=train_defaults.out, help="output folder")
+    train.add_argument(
+        "--seed", type=int, default=train_defaults.seed, help="seed of envs and algorithm"
+    )
+    train.add_argument("--object", default=train_defaults.object, help="object name or mesh path")
+    train.add_argument(
+        "--particles",
+        type=int,
+        default=train_defaults.particles,
+        help="TacGraph particles in the env",
+    )
+    train.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=train_defaults.checkpoint_every,
+        help="steps per checkpoint",
+    )
+    train.add_argument(
+        "--eval-every", type=int, default=train_defaults.eval_every, help="steps per evaluation"
+    )
+    train.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=train_defaults.eval_episodes,
+        help="episodes per evaluation",
+    )
+    train.add_argument(
+        "--n-steps",
+        type=int,
+        default=train_defaults.n_steps,
+        help="on-policy rollout length per env (default: from the budget)",
+    )
     train.add_argument(
         "--resume", action="store_true", help="continue from the newest checkpoint in --out"
     )
     train.set_defaults(func=_train)
 
-    data = commands.add_parser(
+    data_defaults = TactileDataConfig()
+    data = command(
         "make-tactile-data",
         help="labelled pad readings (random grasps, pokes, delta motions) for the tactile models",
         description="Generates the tactile models' training data as the paper collected it "
-        "(section V-B), in resumable, seeded shards. See tacgraph_gym/tactile_data.py.",
+        "(section V-B), in resumable, seeded shards. See tacgraph_gym/tactile/data.py.",
     )
     data.add_argument(
         "--objects",
-        default="cylinder,rectangle,quarter_cylinder",
-        help="comma-separated objects to grasp (default: the three train objects)",
+        default=_joined(data_defaults.objects),
+        help="comma-separated objects to grasp (the default: the three train objects)",
     )
-    data.add_argument("--samples", type=int, default=6000, help="total samples (default 6000)")
+    data.add_argument("--samples", type=int, default=data_defaults.samples, help="total samples")
     data.add_argument("--out", required=True, help="output folder (rerun to resume)")
-    data.add_argument("--seed", type=int, default=0, help="data set seed (default 0)")
-    data.add_argument("--shard-size", type=int, default=240, help="samples per shard file")
-    data.add_argument("--pokes-per-grasp", type=int, default=2, help="random pokes per grasp")
+    data.add_argument("--seed", type=int, default=data_defaults.seed, help="data set seed")
     data.add_argument(
-        "--deltas-per-grasp", type=int, default=3, help="random delta motions per grasp"
+        "--shard-size", type=int, default=data_defaults.shard_size, help="samples per shard file"
+    )
+    data.add_argument(
+        "--pokes-per-grasp",
+        type=int,
+        default=data_defaults.pokes_per_grasp,
+        help="random pokes per grasp",
+    )
+    data.add_argument(
+        "--deltas-per-grasp",
+        type=int,
+        default=data_defaults.deltas_per_grasp,
+        help="random delta motions per grasp",
     )
     data.add_argument(
         "--end-in-pad",
         type=float,
-        default=0.0,
+        default=data_defaults.end_in_pad_probability,
         help="share of delta motions with the grasp slid so an object end lies in the pads",
     )
     data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(func=_make_tactile_data)
 
-    train_tactile = commands.add_parser(
+    tactile_defaults = TactileTrainConfig()
+    train_tactile = command(
         "train-tactile",
         help="train the depth, displacement and wrench models (resumable, early stopping)",
         description="Trains the three tactile models on make-tactile-data shards, with a "
@@ -294,39 +515,58 @@ def build_parser() -> argparse.ArgumentParser:
         "--data", required=True, help="folder(s) of make-tactile-data shards, comma-separated"
     )
     train_tactile.add_argument(
-        "--out", required=True, help="output folder (estimation/weights to ship the models)"
+        "--out", required=True, help="output folder (estimation/tactile/weights ships them)"
     )
     train_tactile.add_argument(
-        "--depth-epochs", type=int, default=12, help="most epochs of the depth model (default 12)"
+        "--depth-epochs",
+        type=int,
+        default=tactile_defaults.depth_epochs,
+        help="most epochs of the depth model",
     )
     train_tactile.add_argument(
         "--marker-epochs",
         type=int,
-        default=60,
-        help="most epochs of the displacement and wrench models, each (default 60)",
+        default=tactile_defaults.marker_epochs,
+        help="most epochs of the displacement and wrench models, each",
     )
     train_tactile.add_argument(
         "--marker-weight-decay",
         type=float,
-        default=0.3,
-        help="AdamW weight decay of the displacement and wrench models (default 0.3)",
+        default=tactile_defaults.marker_weight_decay,
+        help="AdamW weight decay of the displacement and wrench models",
     )
     train_tactile.add_argument(
-        "--patience", type=int, default=6, help="stop after this many epochs without progress"
+        "--patience",
+        type=int,
+        default=tactile_defaults.patience,
+        help="stop after this many epochs without progress",
     )
-    train_tactile.add_argument("--batch-size", type=int, default=32, help="samples per step")
     train_tactile.add_argument(
-        "--val-fraction", type=float, default=0.15, help="share of grasps held out (0-1)"
+        "--batch-size", type=int, default=tactile_defaults.batch_size, help="samples per step"
     )
-    train_tactile.add_argument("--seed", type=int, default=0, help="split and init seed")
-    train_tactile.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     train_tactile.add_argument(
-        "--max-steps", type=int, default=None, help="stop each model after this many steps"
+        "--val-fraction",
+        type=float,
+        default=tactile_defaults.val_fraction,
+        help="share of grasps held out (0-1)",
+    )
+    train_tactile.add_argument(
+        "--seed", type=int, default=tactile_defaults.seed, help="split and init seed"
+    )
+    train_tactile.add_argument(
+        "--threads", type=int, default=tactile_defaults.threads, help="torch CPU threads"
+    )
+    train_tactile.add_argument(
+        "--max-steps",
+        type=int,
+        default=tactile_defaults.max_steps,
+        help="stop each model after this many steps (default: no limit)",
     )
     train_tactile.add_argument("--quiet", action="store_true", help="no progress bar")
     train_tactile.set_defaults(func=_train_tactile)
 
-    eval_tactile = commands.add_parser(
+    eval_defaults = TactileEvalConfig()
+    eval_tactile = command(
         "eval-tactile",
         help="the tactile models' errors on objects and grasps they never trained on",
         description="Grasps each object with unseen seeds, pokes it at random and with the "
@@ -335,16 +575,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     eval_tactile.add_argument(
         "--objects",
-        default="slanted_rectangle,wrench,screwdriver",
-        help="comma-separated objects (default: the three test objects)",
+        default=_joined(eval_defaults.objects),
+        help="comma-separated objects (the default: the three test objects)",
     )
-    eval_tactile.add_argument("--grasps", type=int, default=20, help="grasps per object")
     eval_tactile.add_argument(
-        "--seed", type=int, default=1_000_000, help="first grasp seed (default 1000000)"
+        "--grasps", type=int, default=eval_defaults.grasps, help="grasps per object"
     )
-    eval_tactile.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     eval_tactile.add_argument(
-        "--weights", default=None, help="folder of model files (default: the shipped weights)"
+        "--seed", type=int, default=eval_defaults.seed, help="first grasp seed"
+    )
+    eval_tactile.add_argument(
+        "--threads", type=int, default=eval_defaults.threads, help="torch CPU threads"
+    )
+    eval_tactile.add_argument(
+        "--weights",
+        default=eval_defaults.weights,
+        help="folder of model files (default: the shipped weights)",
     )
     eval_tactile.add_argument("--json", default=None, help="also write the results here")
     eval_tactile.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -353,10 +599,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Runs ``tacgraph ARGV``; returns the exit status (2 for a bad request, with a message)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv == ["--version"]:  # at once: the full parser imports every component's config
+        print(f"tacgraph {tacgraph_gym.__version__}")
+        return 0
     try:
         args = build_parser().parse_args(argv)
-    except SystemExit as exit_:  # argparse has printed the usage and the message
+    except SystemExit as exit_:  # argparse has printed the usage (or --version) and exits
         return exit_.code if isinstance(exit_.code, int) else 2
+    args.command_line = shlex.join(["tacgraph", *argv])
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError, RuntimeError) as error:

@@ -44,8 +44,8 @@ or None (insert) when that D is below ``stop_disagreement_m`` with at least
 the same poke.
 
 **Cost.** One batched ray cast over C candidates × K' particles (K' those above
-``min_weight``), culled to the rays that can touch first: about 2–20 ms for C = 17, K = 16
-on one core (``tacgraph bench``), against 40–60 ms for the poke itself.
+``min_weight``), culled to the rays that can touch first; ``tacgraph bench`` times it
+against the poke itself.
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from estimation.interface import Estimate, Scene
+from estimation.interface import Estimate, Observation, Scene
+from estimation.validate import check_int, check_number
 from tacgraph_gym.sim.poke_catalogue import CANDIDATE_POKES
 from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, Poke, free_travel
 
@@ -110,18 +111,13 @@ class InfoGainConfig:
         if not self.candidates or not all(isinstance(poke, Poke) for poke in self.candidates):
             raise ValueError("InfoGainConfig.candidates must be a non-empty tuple of Poke")
         object.__setattr__(self, "candidates", tuple(self.candidates))
-        if not self.stop_disagreement_m >= 0.0:
-            raise ValueError(
-                f"stop_disagreement_m must be non-negative, got {self.stop_disagreement_m}"
-            )
-        for name in ("stop_min_particles", "max_pokes"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
-        if not 0.0 <= self.min_weight < 1.0:
+        check_number("stop_disagreement_m", self.stop_disagreement_m, minimum=0.0)
+        check_int("stop_min_particles", self.stop_min_particles, 0)
+        check_int("max_pokes", self.max_pokes, 0)
+        if not 0.0 <= check_number("min_weight", self.min_weight) < 1.0:
             raise ValueError(f"min_weight must be in [0, 1), got {self.min_weight}")
         for name in ("contact_tie_m", "edge_spacing_m", "edge_margin_m"):
-            if not getattr(self, name) > 0.0:
+            if check_number(name, getattr(self, name)) <= 0.0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
 
@@ -162,8 +158,7 @@ def disagreement_m(features: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 class InfoGainPolicy:
-    """Active touch: the candidate poke with the largest predicted disagreement (see the
-    module docstring), until the particles agree.
+    """Active touch: the most disputed candidate poke, until the particles agree (module doc).
 
     Args:
         config: The candidates and the stopping rule.
@@ -249,7 +244,7 @@ class InfoGainPolicy:
         rest, weights = self.scored_particles(estimate)
         return disagreement_m(self.predict(rest).features(), weights)
 
-    def observe(self, observation) -> None:
+    def observe(self, observation: Observation) -> None:
         """Unused: the particles carry what the score needs."""
 
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
@@ -274,8 +269,9 @@ class InfoGainPolicy:
         return config.candidates[best]
 
     def scored_particles(self, estimate: Estimate) -> tuple[np.ndarray, np.ndarray]:
-        """(K, 4, 4) rest poses and (K,) renormalised weights of the particles above
-        ``min_weight`` (the estimate's rest pose, weight 1, if there are none).
+        """(K, 4, 4) rest poses and (K,) renormalised weights of the particles above ``min_weight``.
+
+        The estimate's rest pose alone, weight 1, where no particle is above it.
         """
         particles = [p for p in estimate.particles if p.weight > self.config.min_weight]
         if not particles:
@@ -286,8 +282,9 @@ class InfoGainPolicy:
 
 
 def _surface_points(environment_mesh, targets_xy) -> np.ndarray:
-    """(N, 3) the environment's top surface under each (x, y), world frame: the target
-    point :meth:`TactileWorld.poke` aims the approach axis at.
+    """(N, 3) m, world frame: the environment's top surface under each target (x, y).
+
+    That is the point :meth:`TactileWorld.poke` aims the approach axis at.
     """
     xy = np.asarray(targets_xy, float).reshape(-1, 2)
     top = environment_mesh.bounds[1, 2] + 0.05
@@ -303,8 +300,9 @@ def _surface_points(environment_mesh, targets_xy) -> np.ndarray:
 
 
 def _edge_points(mesh, spacing_m: float, min_angle_rad: float = np.deg2rad(30.0)) -> np.ndarray:
-    """(M, 3) points every ``spacing_m`` along the mesh's sharp convex edges, their ends
-    left out (they are vertices), world frame.
+    """(M, 3) m, world frame: points every ``spacing_m`` along the mesh's sharp convex edges.
+
+    The edges' ends are left out (they are vertices).
     """
     sharp = mesh.face_adjacency_convex & (mesh.face_adjacency_angles > min_angle_rad)
     ends = np.asarray(mesh.vertices)[mesh.face_adjacency_edges[sharp]]  # (E, 2, 3)

@@ -1,17 +1,23 @@
 """A trained Stable-Baselines3 policy as an evaluation policy: ``--policies ppo:PATH``.
 
-The model sees what the env's agent saw (``tacgraph_gym.envs.peg_insertion.estimate_observation`` of the
-latest estimate and tactile observation) and its action is decoded as the env decodes it.
+The model sees what the env's agent sees (:func:`tacgraph_gym.envs.observation.estimate_observation`
+of the latest estimate and tactile observation) and its action is decoded as the env decodes
+it, with the env's default ``max_pokes`` and poke force threshold.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from estimation.interface import Estimate, Observation, Scene
+from tacgraph_gym.envs.observation import estimate_observation, float_observation_space
+from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
 from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
+
+__all__ = ["LearnedPolicy"]
 
 
 class LearnedPolicy:
@@ -20,17 +26,14 @@ class LearnedPolicy:
     Args:
         algo: The SB3 algorithm that saved the model (``ppo``, ``sac``, ...).
         path: The model's ``.zip``.
-        max_pokes: Pokes before the insertion is forced (the env's default, 3).
-        force_threshold_n: The pokes' force threshold (the env's default).
 
     Raises:
         FileNotFoundError: If the file does not exist.
         ValueError: If the algorithm is unknown or the model does not fit the env's spaces.
     """
 
-    def __init__(self, algo: str, path, max_pokes: int = 3, force_threshold_n: float = 3.0):
-        from policies.train import ALGORITHMS, _import_sb3
-        from tacgraph_gym.envs.peg_insertion import float_observation_space
+    def __init__(self, algo: str, path: str | os.PathLike):
+        from policies.train import ALGORITHMS, import_sb3
 
         if algo not in ALGORITHMS or algo == "dqn":
             raise ValueError(
@@ -39,11 +42,12 @@ class LearnedPolicy:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no trained model at {path} (make one with tacgraph train)")
+        env = PegInsertionConfig()  # the defaults the model was trained with
         self.name = f"{algo}:{path}"
-        self.max_pokes = max_pokes
-        self.force_threshold_n = force_threshold_n
-        self._model = getattr(_import_sb3(), algo.upper()).load(path, device="cpu")
-        self._space = float_observation_space(max_pokes)
+        self.max_pokes = env.max_pokes
+        self.force_threshold_n = env.poke_force_threshold_n
+        self._model = getattr(import_sb3(), algo.upper()).load(path, device="cpu")
+        self._space = float_observation_space(self.max_pokes)
         if self._model.observation_space != self._space:
             raise ValueError(
                 f"{path} was trained on a different observation space; retrain it with this "
@@ -60,8 +64,11 @@ class LearnedPolicy:
         self._observation = observation
 
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
-        from tacgraph_gym.envs.peg_insertion import estimate_observation
+        """The model's poke for the latest estimate, or None (a commit, or ``max_pokes`` made).
 
+        Raises:
+            RuntimeError: Before :meth:`observe`.
+        """
         if self._observation is None:
             raise RuntimeError(
                 f"{self.name}: next_poke() before observe(); the evaluation calls it"

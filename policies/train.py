@@ -9,10 +9,18 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from estimation.validate import check_positive_int
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.callbacks import BaseCallback
 
 #: Algorithms by name, and the env id whose action space each fits.
 ALGORITHMS = {
@@ -37,12 +45,16 @@ class TrainConfig:
         out: Output folder: checkpoints/, tb/ (TensorBoard), eval/, model.zip, config.json,
             learning_curve.png.
         seed: Seeds the envs and the algorithm.
-        objects: The env's object (a name or a mesh path).
+        object: The env's object (a name or a mesh path).
         particles: TacGraph's K inside the env (small K trains faster).
         checkpoint_every: Steps between checkpoints (per run, over all envs).
         eval_every: Steps between evaluations of the current policy.
         eval_episodes: Episodes per evaluation.
-        n_steps: Rollout length per env for on-policy algorithms (None: chosen from the budget).
+        n_steps: Rollout length per env for on-policy algorithms (None: chosen from the
+            budget, ``timesteps // (4 n_envs)`` clipped to [8, 256]).
+
+    Raises:
+        ValueError: For an unknown algorithm or a count that is not a positive integer.
     """
 
     algo: str = "ppo"
@@ -50,13 +62,12 @@ class TrainConfig:
     n_envs: int = 2
     out: str = "runs/ppo"
     seed: int = 0
-    objects: str = "wrench"
+    object: str = "wrench"
     particles: int = 4
     checkpoint_every: int = 1_000
     eval_every: int = 1_000
     eval_episodes: int = 5
     n_steps: int | None = None
-    env_kwargs: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.algo not in ALGORITHMS:
@@ -69,14 +80,13 @@ class TrainConfig:
             "eval_episodes",
             "particles",
         ):
-            value = getattr(self, name)
-            if int(value) != value or value < 1:
-                raise ValueError(
-                    f"--{name.replace('_', '-')} must be a positive integer, got {value}"
-                )
+            check_positive_int(name, getattr(self, name))
+        if self.n_steps is not None:
+            check_positive_int("n_steps", self.n_steps)
 
 
-def _import_sb3():
+def import_sb3() -> ModuleType:
+    """The ``stable_baselines3`` package, or RuntimeError with the command that installs it."""
     try:
         import stable_baselines3
     except ImportError as error:  # optional dependency: say how to get it
@@ -84,15 +94,13 @@ def _import_sb3():
     return stable_baselines3
 
 
-def _env_kwargs(config: TrainConfig) -> dict:
-    from estimation.tacgraph.estimator import TacGraphConfig
+def _env_kwargs(config: TrainConfig) -> dict[str, Any]:
+    from estimation.tacgraph.config import TacGraphConfig
 
-    kwargs = {
-        "object": config.objects,
+    return {
+        "object": config.object,
         "estimator_kwargs": {"config": TacGraphConfig(particles=config.particles)},
     }
-    kwargs.update(config.env_kwargs)
-    return kwargs
 
 
 def latest_checkpoint(out: Path) -> tuple[Path, int] | None:
@@ -105,9 +113,18 @@ def latest_checkpoint(out: Path) -> tuple[Path, int] | None:
     return best
 
 
-def train(config: TrainConfig, resume: bool = False, progress: bool = True):
-    """Trains (or resumes) and returns the SB3 model. See the module docstring."""
-    sb3 = _import_sb3()
+def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> BaseAlgorithm:
+    """Trains (or resumes) and returns the SB3 model (see the module docstring).
+
+    Args:
+        config: The run.
+        resume: Continue from the newest checkpoint in ``config.out``.
+        progress: Show a tqdm progress bar over environment steps.
+
+    Raises:
+        RuntimeError: Without stable-baselines3, or for ``resume`` without a checkpoint.
+    """
+    sb3 = import_sb3()
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -134,11 +151,6 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True):
     algorithm = getattr(sb3, config.algo.upper())
 
     done_steps = 0
-    checkpoint = latest_checkpoint(out) if resume else None
-    if resume and checkpoint is None:
-        raise RuntimeError(
-            f"--resume: no checkpoint in {out / 'checkpoints'}; train without --resume"
-        )
     if checkpoint is not None:
         model = algorithm.load(checkpoint[0], env=env, tensorboard_log=str(out / "tb"))
         done_steps = checkpoint[1]
@@ -146,7 +158,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True):
         if buffer.exists() and hasattr(model, "load_replay_buffer"):
             model.load_replay_buffer(buffer)
     else:
-        kwargs = {}
+        kwargs: dict[str, int] = {}
         if config.algo in _ON_POLICY:
             n_steps = config.n_steps or int(
                 np.clip(config.timesteps // (4 * config.n_envs), 8, 256)
@@ -164,7 +176,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True):
         )
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str) + "\n")
 
-    callbacks = [
+    callbacks: list[BaseCallback] = [
         CheckpointCallback(
             save_freq=max(1, config.checkpoint_every // config.n_envs),
             save_path=str(out / "checkpoints"),
@@ -182,7 +194,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True):
         ),
     ]
     if progress:
-        callbacks.append(_TqdmCallback(config.timesteps, done_steps))
+        callbacks.append(_progress_callback(config.timesteps, done_steps))
     remaining = max(0, config.timesteps - done_steps)
     try:
         model.learn(
@@ -199,25 +211,23 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True):
     return model
 
 
-class _TqdmCallback:
-    """A progress bar over environment steps (SB3's own needs the rich package)."""
+def _progress_callback(total: int, initial: int) -> BaseCallback:
+    """A tqdm bar over environment steps (SB3's own progress bar needs the rich package)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
 
-    def __new__(cls, total: int, initial: int):
-        from stable_baselines3.common.callbacks import BaseCallback
-        from tqdm import tqdm
+    class Progress(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, initial=initial, desc="train", unit="step")
 
-        class Callback(BaseCallback):
-            def _on_training_start(self):
-                self.bar = tqdm(total=total, initial=initial, desc="train", unit="step")
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            return True
 
-            def _on_step(self) -> bool:
-                self.bar.update(self.training_env.num_envs)
-                return True
+        def _on_training_end(self) -> None:
+            self.bar.close()
 
-            def _on_training_end(self):
-                self.bar.close()
-
-        return Callback()
+    return Progress()
 
 
 def plot_learning_curve(out: Path) -> Path | None:

@@ -2,8 +2,8 @@
 
 Per object, ``grasps`` grasps with seeds from ``seed`` on (the training data draws its grasp
 seeds from its own generators, and the default objects are the test objects, which it never
-grasps). Each grasp gives its rest frame, the paper's three pokes and ``random_pokes`` random
-ones (random tilt, azimuth, target and force threshold, as in training). The models' raw
+grasps). Each grasp gives its rest frame, the paper's three pokes and :data:`RANDOM_POKES`
+random ones (random tilt, azimuth, target and force threshold, as in training). The models' raw
 outputs (no t = 0 convention) are compared with the simulator's truth:
 
 - ``depth_contact_mae_mm``: mean |predicted - true| depth over the pixels the truth has in
@@ -22,21 +22,29 @@ outputs (no t = 0 convention) are compared with the simulator's truth:
 
 A metric with nothing to average (no poke frame, no predicted point) is None.
 
-Each metric is reported per object and over all objects, beside the issue's goals.
+Each metric is reported per object and over all objects, beside :data:`GOALS`.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from estimation.tactile.models import pool_depth
+from estimation.validate import check_positive_int
 
-__all__ = ["GOALS", "TactileEvalConfig", "evaluate_tactile"]
+if TYPE_CHECKING:
+    from tacgraph_gym.sim.world import Frame
 
-#: The issue's goals on the test objects: metric -> (bound, "max" or "min").
+__all__ = ["GOALS", "RANDOM_POKES", "TactileEvalConfig", "evaluate_tactile"]
+
+#: Random pokes per grasp, after the paper's three.
+RANDOM_POKES = 2
+#: The models' goals on the test objects: metric -> (bound, "max" or "min").
 GOALS = {
     "depth_contact_mae_mm": (0.1, "max"),
     "translation_mae_mm": (0.2, "max"),
@@ -49,36 +57,37 @@ GOALS = {
 
 @dataclass(frozen=True)
 class TactileEvalConfig:
-    """One evaluation.
+    """One evaluation of the tactile models.
 
     Attributes:
         objects: Object names or mesh paths.
         grasps: Grasps per object.
         seed: Grasp ``i`` of every object uses world seed ``seed + i``; the random pokes draw
             from ``numpy.random.default_rng([seed, i])``.
-        random_pokes: Random pokes per grasp, after the paper's three.
         threads: torch CPU threads while timing (1: the one-core budget).
         weights: Folder of model files, or None for the shipped weights.
+
+    Raises:
+        ValueError: For no objects, or a count that is not a positive integer.
     """
 
     objects: tuple[str, ...] = ("slanted_rectangle", "wrench", "screwdriver")
     grasps: int = 20
     seed: int = 1_000_000
-    random_pokes: int = 2
     threads: int = 1
     weights: str | None = None
 
     def __post_init__(self):
         if not self.objects:
             raise ValueError("--objects must name at least one object")
-        if self.grasps < 1 or self.random_pokes < 0 or self.threads < 1:
-            raise ValueError("--grasps and --threads must be >= 1, random_pokes >= 0")
+        check_positive_int("grasps", self.grasps)
+        check_positive_int("threads", self.threads)
 
 
 class _Tally:
     """Running sums of one object's errors."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.values: dict[str, list[float]] = {}
         self.depth_sum = self.depth_count = 0.0
         self.tp = self.fp = self.fn = 0
@@ -117,14 +126,15 @@ class _Tally:
         return result
 
 
-def _frames(world, grasp_seed: int, rng: np.random.Generator, random_pokes: int):
+def _frames(world, grasp_seed: int, rng: np.random.Generator) -> Iterator[Frame]:
+    """The grasp's rest frame, the paper's pokes, then the random pokes that can be made."""
     from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
     from tacgraph_gym.sim.pokes import Poke
 
     yield world.reset(seed=grasp_seed)
     for poke in PAPER_POKES:
         yield world.poke(poke)
-    for _ in range(random_pokes):
+    for _ in range(RANDOM_POKES):
         poke = Poke.from_action(
             rng.uniform(-1.0, 1.0, 4), force_threshold_n=float(rng.uniform(0.5, 5.0))
         )
@@ -188,7 +198,7 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     from tacgraph_gym.sim.world import TactileWorld, WorldConfig
-    from tacgraph_gym.tactile.learned_source import LearnedSourceConfig, LearnedTactileSource
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig, LearnedTactileSource
 
     source = LearnedTactileSource(LearnedSourceConfig(weights=config.weights))
     threads = torch.get_num_threads()
@@ -201,7 +211,7 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
             with TactileWorld(WorldConfig(object=name)) as world:
                 for i in range(config.grasps):
                     rng = np.random.default_rng([config.seed, i])
-                    for frame in _frames(world, config.seed + i, rng, config.random_pokes):
+                    for frame in _frames(world, config.seed + i, rng):
                         _score(source, world, frame, tally, rng)
                     bar.update()
             per_object[str(name)] = tally.summary()
@@ -225,7 +235,7 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
             "objects": list(config.objects),
             "grasps": config.grasps,
             "seed": config.seed,
-            "random_pokes": config.random_pokes,
+            "random_pokes": RANDOM_POKES,
             "threads": config.threads,
             "weights": config.weights or "shipped",
         },

@@ -22,52 +22,43 @@ import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from estimation.geometry.metrics import (
-    add_m,
-    contact_error_m,
-    force_error_n,
-    surface_points,
-    symmetry_group,
-)
-from estimation.geometry.se3 import invert_pose, rotation_angle_rad, transform_points
-from estimation.interface import Estimate, Observation, Particle, Scene
+from estimation.geometry.se3 import transform_points
+from estimation.interface import Estimate
 from estimation.registry import ESTIMATORS, make_estimator
+from estimation.validate import check_choice, check_int, check_number
+from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
+from tacgraph_gym.envs.observation import (
+    estimate_observation,
+    float_observation_space,
+    tactile_image_observation,
+    tactile_image_space,
+)
 from tacgraph_gym.sim.camera import CameraConfig
+from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
-from tacgraph_gym.sim.world import Frame, InsertionResult, TactileWorld, WorldConfig
+from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 from tacgraph_gym.tactile.source import (
     TACTILE_SOURCES,
     default_tactile_source,
     make_tactile_source,
 )
 
-__all__ = [
-    "PegInsertionConfig",
-    "PegInsertionDiscreteEnv",
-    "PegInsertionEnv",
-    "estimate_observation",
-]
-
-#: Surface points of the ADD metric in ``info`` (the paper uses 1000).
-ADD_POINTS = 1000
-#: Observation bounds (SI units); values beyond them are clipped (see the env docstring).
-TRANSLATION_BOUND_M = 0.3
-LOG_VARIANCE_BOUNDS = (-30.0, 5.0)
-FORCE_BOUND_N = 50.0
-TORQUE_BOUND_NM = 5.0
+__all__ = ["PegInsertionConfig", "PegInsertionDiscreteEnv", "PegInsertionEnv"]
 
 
 @dataclass(frozen=True)
 class PegInsertionConfig:
-    """Everything that defines a PegInsertion env; ``gymnasium.make`` takes its fields as
-    keyword arguments (and records them in ``env.spec.kwargs``).
+    """Everything that defines a PegInsertion env.
+
+    ``gymnasium.make`` takes its fields as keyword arguments (and records them in
+    ``env.spec.kwargs``).
 
     Attributes:
         object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``) or a path to a
@@ -82,12 +73,12 @@ class PegInsertionConfig:
         vision: Add the external camera's cloud at t = 0 (the paper's vision+tactile regime).
         max_pokes: Pokes per episode; the poke that reaches it also inserts (0: the first
             step inserts).
-        poke_force_threshold_n: Every poke stops at this grasp force.
+        poke_force_threshold_n: Every poke stops at this grasp force, N.
         tactile_images: Add both pads' RGB images to the observation.
         tactile_image_stride: The images keep every n-th pixel row and column (2: a 120 x 160
             pad gives 60 x 80).
         information_weight: Reward per nat of pose-entropy drop (see the env's Rewards).
-        max_information_nats: The entropy drop of one poke is clipped to +- this.
+        max_information_nats: The entropy drop of one poke is clipped to +- this, nats.
         poke_cost: Reward subtracted for each poke.
         success_bonus: Reward for a successful insertion.
         render_size_px: (H, W) of ``render()``.
@@ -122,30 +113,19 @@ class PegInsertionConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
 
     def __post_init__(self):
-        if self.estimator not in ESTIMATORS:
-            raise ValueError(
-                f"unknown estimator {self.estimator!r}; choose one of {', '.join(ESTIMATORS)}"
-            )
-        if self.tactile not in TACTILE_SOURCES:
-            raise ValueError(
-                f"unknown tactile source {self.tactile!r}; "
-                f"choose one of {', '.join(TACTILE_SOURCES)}"
-            )
+        check_choice("estimator", self.estimator, ESTIMATORS)
+        check_choice("tactile source", self.tactile, TACTILE_SOURCES)
         for name in ("estimator_kwargs", "tactile_kwargs"):
             value = getattr(self, name)
             if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
                 raise ValueError(f"{name} must be a dict with str keys, got {value!r}")
             object.__setattr__(self, name, dict(value))  # a copy the caller cannot change
-        for name, minimum in (("max_pokes", 0), ("tactile_image_stride", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer):
-                raise ValueError(f"{name} must be an integer, got {value!r}")
-            if value < minimum:
-                raise ValueError(f"{name} must be at least {minimum}, got {value}")
+        check_int("max_pokes", self.max_pokes, 0)
+        check_int("tactile_image_stride", self.tactile_image_stride, 1)
         for name in ("information_weight", "poke_cost", "success_bonus"):
-            _check_number(name, getattr(self, name))
+            check_number(name, getattr(self, name))
         for name in ("poke_force_threshold_n", "max_information_nats"):
-            if _check_number(name, getattr(self, name)) <= 0:
+            if check_number(name, getattr(self, name)) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         size = self.render_size_px
         if len(size) != 2 or not all(isinstance(n, int | np.integer) and n > 0 for n in size):
@@ -160,21 +140,11 @@ class PegInsertionConfig:
         return dataclasses.replace(self.world, object=self.object, vision=bool(self.vision))
 
 
-def _check_number(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value}")
-    return float(value)
-
-
 @dataclass
 class _Episode:
-    """Mutable per-episode state."""
+    """Mutable per-episode state: the latest step and what the rewards need."""
 
-    frame: Frame
-    observation: Observation
-    estimate: Estimate
+    step: EpisodeStep
     log_det: float | None
     pokes_used: int = 0
     done: bool = False
@@ -280,7 +250,8 @@ class PegInsertionEnv(gym.Env):
 
     After ``reset`` and every step: ``truth`` (``gripper_T_object_rest``, ``world_T_object``,
     ``contact_point_world``, ``contact_force_world`` (None without contact), ``in_contact``),
-    the estimator's errors ``add_mm`` (ADD of the object pose o_t over 1000 surface points,
+    the estimator's errors ``add_mm`` (ADD of the object pose o_t over
+    :data:`~tacgraph_gym.envs.episode.ADD_POINTS` surface points,
     up to the object's symmetries), ``contact_error_mm`` and ``force_error_n`` (None unless
     both the truth and the estimate have a contact), ``estimate_trusted``, ``pokes_used``;
     after a step also ``poke`` (the poke made, as a dict, or None) and ``reward_terms``;
@@ -290,17 +261,30 @@ class PegInsertionEnv(gym.Env):
     ## Arguments
 
     ``gymnasium.make("TacGraph/PegInsertion-v0", render_mode=None, **fields)`` with any field
-    of :class:`PegInsertionConfig` (``object``, ``estimator``, ``estimator_kwargs``,
-    ``tactile``, ``tactile_kwargs``, ``vision``, ``max_pokes``, ``tactile_images``, the
-    reward weights, ...), or ``config=PegInsertionConfig(...)`` (fields given beside it
-    replace its own). ``render_mode="rgb_array"``: ``render()`` returns an (H, W, 3) uint8
+    of :class:`PegInsertionConfig`, or ``config=PegInsertionConfig(...)`` (fields given beside
+    it replace its own). The ones that shape an episode, with their defaults:
+
+    | field | default | meaning |
+    |---|---|---|
+    | ``object`` | ``"cylinder"`` | built-in object name or watertight mesh path (m) |
+    | ``estimator``, ``estimator_kwargs`` | ``"tacgraph"``, ``{}`` | the estimator in the loop |
+    | ``tactile``, ``tactile_kwargs`` | ``learned`` (else ``oracle``), ``{}`` | tactile source |
+    | ``vision`` | False | add the camera's cloud at t = 0 |
+    | ``max_pokes`` | 3 | pokes before the insertion is forced |
+    | ``poke_force_threshold_n`` | 3.0 N | every poke stops at this grasp force |
+    | ``tactile_images``, ``tactile_image_stride`` | False, 2 | add the pads' images, strided |
+    | ``information_weight``, ``max_information_nats`` | 1.0, 10.0 nats | the information term |
+    | ``poke_cost``, ``success_bonus`` | 1.0, 10.0 | the other reward terms |
+    | ``render_size_px``, ``render_camera`` | (480, 640), 0.2 m at 45°, −20° | ``render()`` |
+
+    ``render_mode="rgb_array"``: ``render()`` returns an (H, W, 3) uint8
     image of the scene at the latest step, the estimated object (yellow-olive) and contact
     (purple) drawn beside the true ones (green, red) as in the paper's figures; after the
     end, the image of the last step before the insertion.
 
-    TacGraph at its default K = 16 particles takes 4-14 ms per update on one core (60-90 ms
-    at the first contact, which still updates the 48 drawn at t = 0) and 0.1-0.7 s to reset;
-    ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` is about 3x faster.
+    Fewer particles make each update faster, e.g.
+    ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` (``tacgraph bench`` times
+    the update by K).
 
     ## Version History
 
@@ -333,12 +317,9 @@ class PegInsertionEnv(gym.Env):
         self._world = TactileWorld(self.config.world_config())
         try:
             cfg = self.config
-            self._estimator = make_estimator(cfg.estimator, **cfg.estimator_kwargs)
-            self._source = make_tactile_source(cfg.tactile, **cfg.tactile_kwargs)
-            mesh = self._world.object.mesh
-            self._scene = Scene(mesh, self._world.environment.mesh)
-            self._add_points = surface_points(mesh, ADD_POINTS)
-            self._symmetries = symmetry_group(mesh)
+            estimator = make_estimator(cfg.estimator, **cfg.estimator_kwargs)
+            source = make_tactile_source(cfg.tactile, **cfg.tactile_kwargs)
+            self._runner = EpisodeRunner(self._world, source, estimator)
         except BaseException:
             self._world.close()
             raise
@@ -351,13 +332,11 @@ class PegInsertionEnv(gym.Env):
         super().reset(seed=seed)
         self._check_open()
         world_seed = int(self.np_random.integers(2**32))
-        self._tactile_rng = np.random.default_rng(self.np_random.integers(2**63))
+        tactile_rng = np.random.default_rng(self.np_random.integers(2**63))
         estimator_rng = np.random.default_rng(self.np_random.integers(2**63))
         self._episode = None
-        frame = self._world.reset(seed=world_seed)
-        observation = self._source.observe(frame, self._tactile_rng)
-        estimate = self._estimator.reset(self._scene, observation, estimator_rng)
-        self._episode = _Episode(frame, observation, estimate, _log_det(estimate))
+        step = self._runner.reset(world_seed, tactile_rng, estimator_rng)
+        self._episode = _Episode(step, _log_det(step.estimate))
         return self._observation(), self._info()
 
     def step(self, action):
@@ -369,23 +348,21 @@ class PegInsertionEnv(gym.Env):
             poke = None  # only with max_pokes = 0: no poke is allowed, so every step inserts
         terms = {"information": 0.0, "poke_cost": 0.0, "success_bonus": 0.0}
         if poke is not None:
-            frame = self._world.poke(poke)
-            observation = self._source.observe(frame, self._tactile_rng)
-            estimate = self._estimator.update(observation)
-            log_det = _log_det(estimate)
+            step = self._runner.poke(poke)
+            log_det = _log_det(step.estimate)
             if log_det is not None and episode.log_det is not None:
                 nats = 0.5 * (episode.log_det - log_det)
                 nats = float(np.clip(nats, -cfg.max_information_nats, cfg.max_information_nats))
                 terms["information"] = cfg.information_weight * nats
             terms["poke_cost"] = -cfg.poke_cost
-            episode.frame, episode.observation, episode.estimate = frame, observation, estimate
+            episode.step = step
             episode.log_det = log_det if log_det is not None else episode.log_det
             episode.pokes_used += 1
         insertion = None
         if poke is None or episode.pokes_used >= cfg.max_pokes:
             if self.render_mode == "rgb_array":
                 episode.final_render = self._render_latest()  # the world cannot after insert()
-            insertion = self._world.insert(episode.estimate.gripper_T_object_rest)
+            insertion = self._runner.insert()
             episode.done = True
             if insertion.success:
                 terms["success_bonus"] = cfg.success_bonus
@@ -450,56 +427,48 @@ class PegInsertionEnv(gym.Env):
     def _make_observation_space(self) -> spaces.Dict:
         items = dict(float_observation_space(self.config.max_pokes).spaces)
         if self.config.tactile_images:
-            height, width = self._world.config.pad.resolution_px
-            stride = self.config.tactile_image_stride
-            shape = (len(range(0, height, stride)), len(range(0, width, stride)), 3)
-            for side in ("left", "right"):
-                items[f"tactile_{side}"] = spaces.Box(0, 255, shape, np.uint8)
+            resolution_px = self._world.config.pad.resolution_px
+            for side in ("left", "right"):  # a space each: each draws its own samples
+                items[f"tactile_{side}"] = tactile_image_space(
+                    resolution_px, self.config.tactile_image_stride
+                )
         return spaces.Dict(items)
 
     def _observation(self) -> dict[str, np.ndarray]:
-        episode = self._episode
+        episode = self._latest()
+        step = episode.step
+        space = cast(spaces.Dict, self.observation_space)
         observation = estimate_observation(
-            episode.estimate,
-            episode.observation,
-            episode.pokes_used,
-            self.observation_space,
+            step.estimate, step.observation, episode.pokes_used, space
         )
         if self.config.tactile_images:
-            stride = self.config.tactile_image_stride
-            for side in ("left", "right"):
-                rgb = getattr(episode.frame, side).rgb[::stride, ::stride]
-                observation[f"tactile_{side}"] = np.array(rgb, dtype=np.uint8)  # a copy
+            observation |= tactile_image_observation(step.frame, self.config.tactile_image_stride)
         return observation
 
     # ------------------------------------------------------------------------- info
     def _info(self) -> dict[str, Any]:
-        episode = self._episode
-        truth, estimate = episode.frame.truth, episode.estimate
-        contact_m = contact_error_m(estimate.contact_point_world, truth.contact_point_world)
-        force_n = force_error_n(estimate.contact_force_world, truth.contact_force_world)
-        add = add_m(
-            self._add_points, estimate.world_T_object, truth.world_T_object, self._symmetries
-        )
+        episode = self._latest()
+        frame, estimate, errors = episode.step.frame, episode.step.estimate, episode.step.errors
+        truth = frame.truth
         return {
             "truth": {
                 "gripper_T_object_rest": truth.gripper_T_object_rest.copy(),
                 "world_T_object": truth.world_T_object.copy(),
                 "contact_point_world": _copy_or_none(truth.contact_point_world),
                 "contact_force_world": _copy_or_none(truth.contact_force_world),
-                "in_contact": episode.frame.in_contact,
+                "in_contact": frame.in_contact,
             },
-            "add_mm": 1e3 * add,
-            "contact_error_mm": None if contact_m is None else 1e3 * contact_m,
-            "force_error_n": force_n,
+            "add_mm": errors.add_mm,
+            "contact_error_mm": errors.contact_error_mm,
+            "force_error_n": errors.force_error_n,
             "estimate_trusted": bool(estimate.trusted),
             "pokes_used": episode.pokes_used,
         }
 
     # ------------------------------------------------------------------------- helpers
     def _render_latest(self) -> np.ndarray:
-        episode = self._episode
-        frame, estimate = episode.frame, episode.estimate
+        step = self._latest().step
+        frame, estimate = step.frame, step.estimate
         center = transform_points(frame.truth.world_T_object, self._world.object.mesh.centroid)
         height, width = self.config.render_size_px
         return self._world.render_scene(
@@ -507,10 +476,16 @@ class PegInsertionEnv(gym.Env):
             width_px=int(width),
             height_px=int(height),
             camera=self.config.render_camera,
-            target_world_m=center,
+            target_world_m=(float(center[0]), float(center[1]), float(center[2])),
             estimate_world_T_object=estimate.world_T_object,
             estimate_contact_world=estimate.contact_point_world,
         )
+
+    def _latest(self) -> _Episode:
+        """The episode under way (callers have checked that there is one)."""
+        if self._episode is None:
+            raise RuntimeError("no episode: call reset() first")
+        return self._episode
 
     def _check_open(self) -> None:
         if self._closed:
@@ -573,125 +548,6 @@ class PegInsertionDiscreteEnv(PegInsertionEnv):
         return dataclasses.replace(poke, force_threshold_n=self.config.poke_force_threshold_n)
 
 
-# ----------------------------------------------------------------------------- pure helpers
-def float_observation_space(max_pokes: int) -> spaces.Dict:
-    """The observation space without the pad images (what a policy on the estimate sees)."""
-    return spaces.Dict(
-        {
-            key: spaces.Box(np.float32(low), np.float32(high), shape, np.float32)
-            for key, (shape, low, high) in _observation_bounds(max_pokes).items()
-        }
-    )
-
-
-def _observation_bounds(max_pokes: int) -> dict[str, tuple[tuple[int, ...], Any, Any]]:
-    """Key -> (shape, low, high) of the float observations (see the env docstring)."""
-    wrench = np.repeat([FORCE_BOUND_N, TORQUE_BOUND_NM], 3)
-    return {
-        "rest_translation_m": ((3,), -TRANSLATION_BOUND_M, TRANSLATION_BOUND_M),
-        "rest_rotation_6d": ((6,), -1.0, 1.0),
-        "rest_log_variance": ((6,), *LOG_VARIANCE_BOUNDS),
-        "particle_spread_m": ((1,), 0.0, TRANSLATION_BOUND_M),
-        "particle_spread_rad": ((1,), 0.0, math.pi),
-        "weight_entropy": ((1,), 0.0, 1.0),
-        "contact_point_m": ((3,), -TRANSLATION_BOUND_M, TRANSLATION_BOUND_M),
-        "contact_force_n": ((3,), -FORCE_BOUND_N, FORCE_BOUND_N),
-        "grasp_wrench": ((6,), -wrench, wrench),
-        "in_contact": ((1,), 0.0, 1.0),
-        "pokes_used": ((1,), 0.0, float(max(max_pokes, 1))),  # a Box needs high > low
-    }
-
-
-def estimate_observation(
-    estimate: Estimate,
-    observation: Observation,
-    pokes_used: int,
-    space: spaces.Dict,
-) -> dict[str, np.ndarray]:
-    """The env's float observations from one estimate (see :class:`PegInsertionEnv`).
-
-    Args:
-        estimate: The estimator's output after the latest step.
-        observation: The estimator's input at that step (measured wrench, contact flag,
-            gripper pose).
-        pokes_used: Pokes made so far.
-        space: The env's observation space; each value is clipped into its ``Box`` (and
-            non-finite entries set to 0). Keys the space has beyond these are left out.
-
-    Returns:
-        key -> new float32 array, gripper frame.
-    """
-    rest_T = np.asarray(estimate.gripper_T_object_rest, float)
-    gripper_T_world = invert_pose(observation.world_T_gripper)
-    contact = np.zeros(3)
-    if estimate.contact_point_world is not None:
-        contact = transform_points(gripper_T_world, np.asarray(estimate.contact_point_world))
-    force = np.zeros(3)
-    if estimate.contact_force_world is not None:
-        force = gripper_T_world[:3, :3] @ np.asarray(estimate.contact_force_world, float)
-    spread_m, spread_rad = _particle_spread(estimate.particles, rest_T)
-    values = {
-        "rest_translation_m": rest_T[:3, 3],
-        "rest_rotation_6d": rest_T[:3, :2].T.reshape(6),
-        "rest_log_variance": _log_variance(estimate.rest_covariance),
-        "particle_spread_m": [spread_m],
-        "particle_spread_rad": [spread_rad],
-        "weight_entropy": [_weight_entropy(estimate.particles)],
-        "contact_point_m": contact,
-        "contact_force_n": force,
-        "grasp_wrench": observation.grasp_wrench,
-        "in_contact": [float(observation.in_contact)],
-        "pokes_used": [float(pokes_used)],
-    }
-    result = {}
-    for key, value in values.items():
-        box = space[key]
-        value = np.nan_to_num(np.asarray(value, float), nan=0.0, posinf=np.inf, neginf=-np.inf)
-        result[key] = np.clip(value, box.low, box.high).astype(box.dtype)
-    return result
-
-
-def _weights(particles: tuple[Particle, ...]) -> np.ndarray:
-    weights = np.array([p.weight for p in particles], float)
-    weights = np.where(np.isfinite(weights) & (weights > 0), weights, 0.0)
-    total = weights.sum()
-    return weights / total if total > 0 else np.full(len(particles), 1.0 / len(particles))
-
-
-def _particle_spread(particles: tuple[Particle, ...], rest_T: np.ndarray) -> tuple[float, float]:
-    """Weighted RMS distance (m) and angle (rad) of the particles from the estimate."""
-    if not particles:
-        return 0.0, 0.0
-    weights = _weights(particles)
-    rest_inv = invert_pose(rest_T)
-    offsets_m = [np.linalg.norm(p.gripper_T_object_rest[:3, 3] - rest_T[:3, 3]) for p in particles]
-    angles_rad = [rotation_angle_rad(rest_inv @ p.gripper_T_object_rest) for p in particles]
-    return (
-        float(np.sqrt(weights @ np.square(offsets_m))),
-        float(np.sqrt(weights @ np.square(angles_rad))),
-    )
-
-
-def _weight_entropy(particles: tuple[Particle, ...]) -> float:
-    """-sum w ln w / ln K in [0, 1]; 0 for K <= 1."""
-    if len(particles) <= 1:
-        return 0.0
-    weights = _weights(particles)
-    weights = weights[weights > 0]
-    return float(-(weights @ np.log(weights)) / math.log(len(particles)))
-
-
-def _log_variance(covariance) -> np.ndarray:
-    """Ln of the covariance's diagonal; the upper bound ("unknown") where it has none."""
-    unknown = np.full(6, LOG_VARIANCE_BOUNDS[1])
-    if covariance is None:
-        return unknown
-    diagonal = np.diag(np.asarray(covariance, float))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        logs = np.log(diagonal)
-    return np.where(np.isfinite(diagonal) & (diagonal > 0), logs, unknown)
-
-
 def _log_det(estimate: Estimate) -> float | None:
     """Ln det of the rest covariance, or None when it is missing or not positive definite."""
     if estimate.rest_covariance is None:
@@ -703,7 +559,7 @@ def _log_det(estimate: Estimate) -> float | None:
     return float(log_det) if sign > 0 and np.isfinite(log_det) else None
 
 
-def _copy_or_none(value):
+def _copy_or_none(value: np.ndarray | None) -> np.ndarray | None:
     return None if value is None else np.array(value, dtype=float)
 
 

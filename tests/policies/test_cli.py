@@ -5,9 +5,17 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
-from policies.cli import main
+import tacgraph_gym
+from estimation.tactile.training import TactileTrainConfig
+from policies.bench import BenchConfig
+from policies.cli import CONFIG_OF, build_parser, main
+from policies.evaluation.config import EvaluationConfig
+from policies.evaluation.tactile import TactileEvalConfig
+from policies.train import TrainConfig
+from tacgraph_gym.tactile.data import TactileDataConfig
 
 
 def test_render_writes_the_scene_and_both_pads_for_rest_and_each_poke(tmp_path):
@@ -24,15 +32,17 @@ def test_render_writes_the_scene_and_both_pads_for_rest_and_each_poke(tmp_path):
 
 
 def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
-    path = tmp_path / "bench.json"
+    path, page = tmp_path / "bench.json", tmp_path / "bench.md"
     argv = ["bench", "--objects", "cylinder", "--repeats", "1", "--json", str(path)]
-    assert main([*argv, "--particles", "1,2"]) == 0
+    assert main([*argv, "--particles", "1,2", "--markdown", str(page)]) == 0
     result = json.loads(path.read_text())
     row = result["rows"][0]
     assert row["object"] == "cylinder"
     for key in ("reset_ms", "poke_ms", "pads_ms"):
         assert 0.0 < row[key] < 60_000.0
-    assert "machine" in result and "date" in result
+    stamp = result["stamp"]
+    assert set(stamp) == {"command", "version", "commit", "date", "machine"}
+    assert stamp["command"].startswith("tacgraph bench --objects cylinder")
     rows = result["estimator"]
     assert {(row["particles"], row["steps"]) for row in rows} == {
         (k, t) for k in (1, 2) for t in (1, 3, 10, 30)
@@ -46,7 +56,11 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     (models,) = result["tactile_models"]  # the shipped learned models, on the cylinder
     assert models["frames"] == 4  # a grasp and the paper's three pokes
     assert 0 < models["predict_ms_median"] <= models["predict_ms_p95"]
-    assert "poke ms" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "poke ms" in out and "| cylinder " in out
+    markdown = page.read_text()
+    assert markdown.startswith("## TacGraph-Gym benchmark") and stamp["machine"] in markdown
+    assert "### Estimator update by particles K and step T" in markdown
 
 
 def test_bad_object_is_a_clear_error_not_a_traceback(tmp_path, capsys):
@@ -57,11 +71,46 @@ def test_bad_object_is_a_clear_error_not_a_traceback(tmp_path, capsys):
 
 
 def test_the_main_job_compares_scripted_and_info_gain_on_the_insertion_objects():
-    from policies.cli import build_parser
-    from policies.evaluation.runner import EvaluationConfig
-
     args = build_parser().parse_args(["evaluate"])
     assert args.policies.split(",") == ["scripted", "info-gain"]
-    assert args.objects == "insertion" and args.regimes == "tactile"
-    # No --tactile: the evaluation's default, the learned models wherever they are present.
-    assert args.tactile is None and EvaluationConfig().tactile == "learned"
+    assert args.objects == "cylinder,rectangle,quarter_cylinder,wrench"
+    assert args.regimes == "tactile" and args.workers == 2
+    # The learned models, wherever they are present (they ship).
+    assert args.tactile == EvaluationConfig().tactile == "learned"
+
+
+#: Each subcommand's required flags, and the config its defaults must give.
+DEFAULTS = {
+    "bench": ([], BenchConfig),
+    "evaluate": ([], EvaluationConfig),
+    "headline": (["--check", "README.md"], EvaluationConfig),
+    "train": ([], TrainConfig),
+    "make-tactile-data": (["--out", "data"], TactileDataConfig),
+    "train-tactile": (["--data", "data", "--out", "weights"], TactileTrainConfig),
+    "eval-tactile": ([], TactileEvalConfig),
+}
+
+
+@pytest.mark.parametrize("command", sorted(DEFAULTS))
+def test_every_flag_default_is_its_config_default(command):
+    flags, config_class = DEFAULTS[command]
+    args = build_parser().parse_args([command, *flags])
+    assert CONFIG_OF[command](args) == config_class()
+
+
+def test_every_subcommand_is_covered_and_its_help_shows_the_defaults(capsys):
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices  # argparse keeps them here
+    assert set(commands) == {*DEFAULTS, "render"}
+    for name in commands:
+        with pytest.raises(SystemExit):
+            parser.parse_args([name, "--help"])
+        assert "(default:" in capsys.readouterr().out, name
+    with pytest.raises(SystemExit):
+        parser.parse_args(["evaluate", "--help"])
+    assert "(default: 10)" in capsys.readouterr().out  # --episodes
+
+
+def test_version_prints_the_package_version(capsys):
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"tacgraph {tacgraph_gym.__version__}\n"

@@ -9,8 +9,8 @@ import trimesh
 
 from estimation.geometry.se3 import make_pose
 from estimation.interface import Estimate, Particle, Scene
-from policies.evaluation.runner import POLICIES, RandomPolicy, ScriptedPolicy
 from policies.info_gain import InfoGainConfig, InfoGainPolicy, disagreement_m
+from policies.scripted import POLICIES, RandomPolicy, ScriptedPolicy, make_policy
 from tacgraph_gym.sim.environment import build_environment
 from tacgraph_gym.sim.grasp_sampler import GraspSampler
 from tacgraph_gym.sim.objects import load_object
@@ -266,6 +266,10 @@ def test_random_is_deterministic_for_a_seeded_rng_and_in_bounds():
 
 def test_every_policy_is_registered_and_scripted_is_the_paper():
     assert set(POLICIES) == {"scripted", "random", "info-gain"}
+    for name in POLICIES:
+        assert make_policy(name).name == name  # each spec imports and builds
+    with pytest.raises(ValueError, match="unknown policy"):
+        make_policy("greedy")
     policy = ScriptedPolicy()
     policy.reset(None, np.random.default_rng(0))
     assert [policy.next_poke(None, n) for n in range(4)] == [*PAPER_POKES, None]

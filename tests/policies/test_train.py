@@ -25,7 +25,8 @@ def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
     assert latest_checkpoint(out)[1] == 24
 
     # The checkpoint is an evaluation policy: --policies ppo:PATH.
-    from policies.evaluation.runner import EvaluationConfig, run_evaluation
+    from policies.evaluation.config import EvaluationConfig
+    from policies.evaluation.runner import run_evaluation
 
     result = run_evaluation(
         EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'model.zip'}",), episodes=1),

@@ -19,16 +19,17 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from estimation.geometry.se3 import make_pose
 from estimation.interface import Estimate, Observation, Particle
-from estimation.tacgraph.estimator import TacGraphConfig
+from estimation.tacgraph.config import TacGraphConfig
 from tacgraph_gym import ENV_IDS
-from tacgraph_gym.envs.peg_insertion import PegInsertionConfig, estimate_observation
-from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
-from tacgraph_gym.sim.world import (
+from tacgraph_gym.envs.observation import estimate_observation
+from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
+from tacgraph_gym.sim.overlay import (
     ESTIMATE_CONTACT_RGB,
     ESTIMATE_RGB,
     TRUTH_CONTACT_RGB,
     TRUTH_RGB,
 )
+from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 
 # The wrench is the quickest object to estimate; K = 4 particles keeps updates at ~15 ms.
 FAST = {"object": "wrench", "estimator_kwargs": {"config": TacGraphConfig(particles=4)}}

@@ -1,0 +1,135 @@
+"""What ``tacgraph evaluate`` runs: objects × regimes × estimators × policies × episodes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from estimation.registry import ESTIMATORS
+from estimation.validate import check_choice, check_int
+from policies.scripted import POLICIES, make_policy
+from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
+from tacgraph_gym.sim.world import WorldConfig
+from tacgraph_gym.tactile.oracle import OracleNoiseConfig
+from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
+
+__all__ = ["OBJECT_GROUPS", "REGIMES", "EvaluationConfig", "object_label"]
+
+#: The paper's two sensing regimes; ``vision+tactile`` adds the external camera's cloud at t = 0.
+REGIMES = ("tactile", "vision+tactile")
+#: Names that stand for several objects: the six built-in ones, the four insertion ones.
+OBJECT_GROUPS = {"all": OBJECT_NAMES, "insertion": INSERTION_OBJECTS}
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What to evaluate; the defaults are the README's main job (plain ``tacgraph evaluate``).
+
+    Lists are stored as tuples; object groups (:data:`OBJECT_GROUPS`) are expanded.
+
+    Attributes:
+        objects: Built-in names, paths to watertight meshes in metres, ``"all"`` (the six)
+            or ``"insertion"`` (the four insertion objects).
+        estimators: Names from :data:`estimation.registry.ESTIMATORS`.
+        regimes: Any of :data:`REGIMES`.
+        tactile: A tactile source from :data:`tacgraph_gym.tactile.source.TACTILE_SOURCES`;
+            default ``learned`` where the trained models are present, else ``oracle``.
+        policies: Names from :data:`policies.scripted.POLICIES`, or ``ALGO:PATH`` of a
+            trained model.
+        episodes: Episodes (grasps) per object and regime.
+        seed: Episode i grasps with seed ``seed + i``; non-negative.
+        workers: Processes that run episodes in parallel (1: in this process). The results
+            do not depend on it.
+        oracle_noise: The ``oracle`` source's noise (unused by other sources).
+
+    Raises:
+        ValueError: For an unknown name (the message lists the valid ones), an empty or
+            repeated list entry, or a count out of range.
+        FileNotFoundError: For a trained model that does not exist.
+    """
+
+    objects: tuple[str, ...] = INSERTION_OBJECTS
+    estimators: tuple[str, ...] = ("tacgraph",)
+    regimes: tuple[str, ...] = ("tactile",)
+    tactile: str = field(default_factory=default_tactile_source)
+    policies: tuple[str, ...] = ("scripted", "info-gain")
+    episodes: int = 10
+    seed: int = 0
+    workers: int = 2
+    oracle_noise: OracleNoiseConfig = field(default_factory=OracleNoiseConfig)
+
+    def __post_init__(self):
+        # Normalising in a frozen dataclass: the checked, expanded tuples replace the input.
+        objects = []
+        for item in _as_tuple("objects", self.objects):
+            objects.extend(OBJECT_GROUPS.get(item, (item,)))
+        for item in objects:
+            _check_object(item)
+        _set(self, "objects", _unique("objects", objects, key=object_label))
+        _set(self, "estimators", _choices("estimator", self.estimators, ESTIMATORS))
+        _set(self, "regimes", _choices("regime", self.regimes, REGIMES))
+        policies = _as_tuple("policy", self.policies)
+        for name in policies:
+            if name not in POLICIES:
+                make_policy(name)  # a trained model: check now that it loads
+        _set(self, "policies", _unique("policy", policies))
+        check_choice("tactile source", self.tactile, TACTILE_SOURCES)
+        check_int("episodes", self.episodes, 1)
+        check_int("workers", self.workers, 1)
+        check_int("seed", self.seed, 0)
+        if not isinstance(self.oracle_noise, OracleNoiseConfig):
+            raise ValueError("oracle_noise must be an OracleNoiseConfig")
+
+    def world_config(self, object_spec: str, regime: str) -> WorldConfig:
+        """The world for one object and regime."""
+        return WorldConfig(object=object_spec, vision=regime == "vision+tactile")
+
+
+def object_label(spec: str) -> str:
+    """How an object is called in results: its name, or its mesh file's stem."""
+    return spec if spec in OBJECT_NAMES else Path(spec).stem
+
+
+def _set(config: EvaluationConfig, name: str, value: object) -> None:
+    object.__setattr__(config, name, value)
+
+
+def _as_tuple(what: str, items: str | Iterable[str]) -> tuple[str, ...]:
+    if isinstance(items, str):
+        items = (items,)
+    items = tuple(str(item) for item in items)
+    if not items:
+        raise ValueError(f"no {what} given")
+    return items
+
+
+def _unique(
+    what: str, items: Sequence[str], key: Callable[[str], str] = lambda item: item
+) -> tuple[str, ...]:
+    """``items`` as a tuple, or ValueError for two with the same ``key``."""
+    seen: dict[str, str] = {}
+    for item in items:
+        if key(item) in seen:
+            raise ValueError(
+                f"{what}: {item!r} is listed twice"
+                + (f" (same name as {seen[key(item)]!r})" if seen[key(item)] != item else "")
+            )
+        seen[key(item)] = item
+    return tuple(items)
+
+
+def _choices(what: str, items: str | Iterable[str], valid: Iterable[str]) -> tuple[str, ...]:
+    items = _as_tuple(what, items)
+    for item in items:
+        check_choice(what, item, valid)
+    return _unique(what, items)
+
+
+def _check_object(spec: str) -> None:
+    if spec in OBJECT_NAMES or Path(spec).is_file():
+        return
+    raise ValueError(
+        f"unknown object {spec!r}: not one of {', '.join(OBJECT_NAMES)}, "
+        f'"all", "insertion", nor an existing mesh file'
+    )

@@ -1,0 +1,163 @@
+"""The evaluation's results: steps, episodes, the whole run, and their JSON form."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.evaluation.config import EvaluationConfig
+from policies.stamp import Stamp
+from tacgraph_gym.envs.episode import EpisodeStep
+from tacgraph_gym.sim.pokes import Poke
+
+__all__ = ["EpisodeResult", "EvaluationResult", "StepResult"]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One estimator update, scored against the truth.
+
+    Attributes:
+        t: Step: 0 at the rest grasp, then one per poke.
+        add_mm: ADD of the estimated object pose o_t, mm, over
+            :data:`~tacgraph_gym.envs.episode.ADD_POINTS` surface points.
+        contact_err_mm: Contact point error, mm; None where the truth or the estimate has
+            no contact.
+        force_err_n: Contact force error, N; None likewise.
+        update_ms: Wall time of the estimator's reset (t = 0) or update, ms.
+        trusted: The estimator's own ``Estimate.trusted``.
+        in_contact: The simulator had a contact at this step.
+        detected_contact: The tactile source reported contact (b_t).
+    """
+
+    t: int
+    add_mm: float
+    contact_err_mm: float | None
+    force_err_n: float | None
+    update_ms: float
+    trusted: bool
+    in_contact: bool
+    detected_contact: bool
+
+    @classmethod
+    def of(cls, step: EpisodeStep) -> StepResult:
+        """The result of one episode step."""
+        return cls(
+            t=step.frame.t,
+            add_mm=step.errors.add_mm,
+            contact_err_mm=step.errors.contact_error_mm,
+            force_err_n=step.errors.force_error_n,
+            update_ms=step.update_ms,
+            trusted=bool(step.estimate.trusted),
+            in_contact=step.frame.in_contact,
+            detected_contact=bool(step.observation.in_contact),
+        )
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode.
+
+    Attributes:
+        object: The object's name (a mesh file's stem).
+        estimator: The estimator's name.
+        regime: The sensing regime.
+        tactile: The tactile source's name.
+        policy: The policy's name.
+        seed: The grasp seed.
+        steps: One per estimator update (reset, then each poke).
+        final_add_mm: ADD at the last step, mm.
+        inserted: The open-loop insertion from the final rest-pose estimate succeeded.
+        pokes: The pokes made, in order (angles rad, lengths m, world frame).
+        insertion_max_force_n: Largest force the fixture felt, N.
+        insertion_depth_m: How deep the true tip went below the fixture's top, m.
+        wall_s: Wall time of the whole episode, s.
+    """
+
+    object: str
+    estimator: str
+    regime: str
+    tactile: str
+    policy: str
+    seed: int
+    steps: tuple[StepResult, ...]
+    final_add_mm: float
+    inserted: bool
+    pokes: tuple[Poke, ...]
+    insertion_max_force_n: float
+    insertion_depth_m: float
+    wall_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict (pokes as dicts, tuples as lists)."""
+        return _jsonable(dataclasses.asdict(self))
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Every episode of a run, in a fixed order.
+
+    The order is objects, regimes, estimators, policies, episodes, each in the config's order.
+
+    Attributes:
+        config: What was run.
+        episodes: The episodes.
+        wall_s: Wall time of the whole run, s.
+        stamp: What ran it, where and when.
+    """
+
+    config: EvaluationConfig
+    episodes: tuple[EpisodeResult, ...]
+    wall_s: float
+    stamp: Stamp
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"stamp", "config", "summary", "episodes"}``, ready for ``json.dump``."""
+        return {
+            "stamp": self.stamp.to_json(),
+            "config": _jsonable(dataclasses.asdict(self.config)),
+            "summary": self.summary(),
+            "episodes": [episode.to_json() for episode in self.episodes],
+        }
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Per object, regime, estimator and policy (the episodes' order): the aggregates.
+
+        Each row has the episode count, the mean final ADD (mm), the insertions that
+        succeeded and the mean number of pokes.
+        """
+        groups: dict[tuple[str, str, str, str], list[EpisodeResult]] = {}
+        for episode in self.episodes:
+            key = (episode.object, episode.regime, episode.estimator, episode.policy)
+            groups.setdefault(key, []).append(episode)
+        return [
+            {
+                "object": key[0],
+                "regime": key[1],
+                "estimator": key[2],
+                "policy": key[3],
+                "episodes": len(episodes),
+                "final_add_mm_mean": float(np.mean([e.final_add_mm for e in episodes])),
+                "inserted": sum(e.inserted for e in episodes),
+                "pokes_mean": float(np.mean([len(e.pokes) for e in episodes])),
+            }
+            for key, episodes in groups.items()
+        ]
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(key): _jsonable(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    return value
