@@ -9,9 +9,10 @@ against the simulator's ground truth.
 
 Runs cover objects × regimes × estimators × policies × episodes, for one tactile source::
 
-    result = run_evaluation(EvaluationConfig(objects=("wrench",), episodes=2))
-    print(evaluation_markdown(result))  # policies.evaluation.report
-    json.dump(result.to_json(), open("eval.json", "w"))
+    if __name__ == "__main__":  # the default two workers are processes of their own
+        result = run_evaluation(EvaluationConfig(objects=("wrench",), episodes=2))
+        print(evaluation_markdown(result))  # policies.evaluation.report
+        json.dump(result.to_json(), open("eval.json", "w"))
 
 Repeatability: episode i of every (object, regime) grasps with seed ``seed + i``, so every
 estimator and policy sees the same grasps. The tactile source's noise comes from its own

@@ -1,1 +1,1 @@
-"""The Gymnasium environments and their observation encoding."""
+"""The Gymnasium environments, their observation encoding, and the episode steps they share."""

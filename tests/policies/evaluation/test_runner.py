@@ -252,6 +252,8 @@ def test_the_headline_block_is_replaced_between_the_markers():
     assert "old table" not in text and read_block(text) == block
     assert replace_block(text, block) == text  # idempotent
     assert figures(block) == ["", "| a |", "|---|", "| 1 |"]  # the stamp line left out
+    # A block without a stamp (a hand-written placeholder) keeps every line.
+    assert figures("*Not generated yet*\n") == ["*Not generated yet*"]
     with pytest.raises(ValueError, match="headline:start"):
         read_block("# no markers\n")
     with pytest.raises(ValueError, match="headline:start"):
