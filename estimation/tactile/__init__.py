@@ -1,6 +1,10 @@
 """The learned tactile models (depth, in-hand displacement, grasp wrench) and their training.
 
-This package's ``__init__`` imports no torch: the weights' location is known without it.
+``inputs`` (the pad geometry and the array pre-processing, no torch), ``networks`` (the three
+torch networks and their configs), ``models`` (the weight files and ``TactileModels``, the
+three together), ``training`` (``tacgraph train-tactile``) and ``plain`` (the JSON form of the
+dataclasses the files store). This package's ``__init__`` imports no torch: the weights'
+location is known without it.
 """
 
 from pathlib import Path

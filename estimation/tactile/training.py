@@ -32,20 +32,16 @@ import torch
 from torch import nn
 
 from estimation.cache import atomic_write
-from estimation.tactile.models import (
-    CONTACT_THRESHOLD_N,
-    WEIGHT_FILES,
-    DepthUNet,
-    DepthUNetConfig,
-    MarkerNet,
-    MarkerNetConfig,
+from estimation.tactile import WEIGHT_FILES
+from estimation.tactile.inputs import (
     PadGeometry,
     depth_at_markers,
     depth_inputs,
     marker_inputs,
     pool_depth,
-    save_model,
 )
+from estimation.tactile.models import CONTACT_THRESHOLD_N, save_model
+from estimation.tactile.networks import DepthUNet, DepthUNetConfig, MarkerNet, MarkerNetConfig
 from estimation.validate import check_number, check_positive_int
 
 __all__ = ["SAMPLE_FIELDS", "TactileTrainConfig", "load_shards", "train_tactile"]

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimation.tactile.models import pool_depth
+from estimation.tactile.inputs import pool_depth
 from estimation.validate import check_positive_int
 
 if TYPE_CHECKING:

@@ -39,7 +39,7 @@ import numpy as np
 
 from estimation.cache import atomic_write
 from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
-from estimation.tactile.models import PadGeometry, pool_depth, pool_rgb
+from estimation.tactile.inputs import PadGeometry, pool_depth, pool_rgb
 from estimation.tactile.training import SAMPLE_FIELDS
 from estimation.validate import check_int, check_number, check_positive_int
 from tacgraph_gym.sim.grasp_spring import ElasticGrasp

@@ -29,7 +29,9 @@ import trimesh
 
 from estimation.geometry.se3 import pose_from_rotvec
 from estimation.interface import Observation
-from estimation.tactile.models import WEIGHTS_DIR, TactileModels, TactilePrediction, deproject
+from estimation.tactile import WEIGHTS_DIR
+from estimation.tactile.inputs import deproject
+from estimation.tactile.models import TactileModels, TactilePrediction
 from estimation.validate import check_positive_int
 from tacgraph_gym.sim.world import Frame
 from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer

@@ -115,14 +115,16 @@ def test_bounded_icp_fits_as_often_from_far_starts(wrench):
     ],
 )
 def test_the_heuristic_puts_a_particle_near_a_curved_or_edge_grasp(name, seed, within_m):
-    """The evaluation's episodes. Quarter cylinder 9: with 8 closing directions (the old
-    default) the nearest of the 16 particles was 23 mm off and TacGraph ended there; with 16,
-    4.6 mm. 34: held across its two arc edges, no face normal matches the width, and the
-    nearest particle from face normals was 18 mm off (TacGraph ended 40 mm off); directions
-    perpendicular to the insertion axis put one within a few mm. The rectangles held across
-    edges whose width matches a face's by chance: from the face normals alone the nearest
-    particle was 13-14 mm off (TacGraph ended 13-18 mm off); 1.8-3.3 mm with the
-    perpendicular directions tried too."""
+    """Evaluation episodes whose grasps only the closing-direction heuristic covers: one of
+    the initial particles lies within ``within_m`` of the true rest pose, since TacGraph
+    ends in the basin of its nearest particle. Quarter cylinder 9: its curved faces match
+    the observed width along many normals, and it takes the 16 closing directions to put a
+    particle near the truth. Quarter cylinder 34 is held across its two arc edges, so no face
+    normal matches the width; a direction perpendicular to the insertion axis does. The
+    rectangles are held across edges whose width matches a face's by chance: the face
+    normals alone give only wrong candidates, and the perpendicular directions the right
+    one. Each threshold leaves a margin above the distance the heuristic gives on that
+    episode and stays well below the error of a grasp it misses."""
     config = EvaluationConfig(objects=(name,))
     sensor_rng, estimator_rng = episode_rngs(
         seed, name, "tacgraph", "tactile", "oracle", "scripted"
@@ -167,8 +169,8 @@ def test_closing_directions_cover_an_edge_grasp_that_matches_a_face_by_chance():
     """A 30 x 20 mm box held across two edges, its closing axis 17° off the 20 mm side's
     normal, is 27.9 mm wide: within the tolerance of its 30 mm side. The face normal comes
     first, and a direction perpendicular to the insertion axis within 5° of the true
-    closing axis (or a symmetric one) is a candidate too; from face normals alone there was
-    none, and TacGraph ended 13-18 mm off on such grasps."""
+    closing axis (or a symmetric one) is a candidate too: the face normals alone hold none,
+    and TacGraph would then end in a wrong basin on such grasps."""
     from estimation.tacgraph.particles import ParticleConfig, _closing_directions
 
     mesh = trimesh.creation.box(extents=(0.030, 0.020, 0.075))
@@ -188,8 +190,8 @@ def test_closing_directions_cover_an_edge_grasp_that_matches_a_face_by_chance():
 def test_closing_directions_stop_at_the_limit_when_face_normals_fill_it():
     """The cylinder's side normals match its diameter along every direction perpendicular to
     its axis: the face normals fill the limit, and no perpendicular direction is added past
-    it (one was, in some draws of the face samples: 17 closing axes of 16, 6 % more ICP
-    candidates)."""
+    it in any draw of the face samples: the limit bounds the ICP candidates, and so the
+    initialisation's time."""
     from estimation.tacgraph.particles import ParticleConfig, _closing_directions
 
     mesh = load_object("cylinder").mesh

@@ -1,0 +1,97 @@
+"""The tactile models' data and training: tiny data, a tiny run, its weights loaded and run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from estimation.interface import Observation
+from estimation.tactile import WEIGHT_FILES
+from estimation.tactile.models import TactileModels
+from estimation.tactile.networks import DepthUNetConfig, MarkerNet, MarkerNetConfig
+from estimation.tactile.training import TactileTrainConfig, load_shards, train_tactile
+from tacgraph_gym.tactile.data import TactileDataConfig, make_tactile_data
+from tacgraph_gym.tactile.learned import LearnedTactileSource
+
+TINY_DATA = TactileDataConfig(
+    objects=("cylinder", "rectangle"),
+    samples=8,
+    shard_size=4,
+    pokes_per_grasp=1,
+    deltas_per_grasp=2,
+)
+TINY_TRAIN = TactileTrainConfig(
+    depth_epochs=1,
+    marker_epochs=2,
+    max_steps=2,
+    batch_size=4,
+    val_fraction=0.3,
+    threads=1,
+    depth=DepthUNetConfig(channels=(4, 8, 8)),
+    marker=MarkerNetConfig(conv_channels=4, hidden=16),
+)
+
+
+def test_tiny_data_train_load_predict_end_to_end(tmp_path, wrench_frames):
+    data_dir, out = tmp_path / "data", tmp_path / "weights"
+    paths = make_tactile_data(TINY_DATA, data_dir, progress=False)
+    assert [p.name for p in paths] == ["shard_00000.npz", "shard_00001.npz"]
+    data = load_shards(data_dir)
+    assert data["rgb"].shape == (8, 2, 60, 80, 3) and data["rgb"].dtype == np.uint8
+    assert data["depth_mm"].shape == (8, 2, 60, 80) and data["depth_mm"].dtype == np.float16
+    assert set(np.unique(data["kind"])) <= {0, 1, 2} and 0 in data["kind"]
+    rest = data["kind"] == 0
+    assert not data["in_contact"][rest].any() and np.all(data["wrench"][rest] == 0)
+    assert np.all(np.isfinite(data["in_hand"])) and np.all(np.isfinite(data["wrench"]))
+
+    # Resumable: a complete shard is kept as it is; a missing one is made again, identically.
+    before = paths[1].read_bytes()
+    kept = paths[0].stat().st_mtime_ns
+    paths[1].unlink()
+    make_tactile_data(TINY_DATA, data_dir, progress=False)
+    assert paths[0].stat().st_mtime_ns == kept
+    with np.load(paths[1]) as again, np.load(_save_bytes(tmp_path, before)) as first:
+        for name in ("rgb", "depth_mm", "marker_shift_px", "in_hand", "wrench"):
+            assert np.array_equal(again[name], first[name]), name
+
+    summary = train_tactile(data_dir, out, TINY_TRAIN, progress=False)
+    assert set(summary["models"]) == {"depth", "displacement", "wrench"}
+    for kind, row in summary["models"].items():
+        assert row["steps"] >= 1 and (out / WEIGHT_FILES[kind]).is_file()
+        assert (out / f"{kind}_log.csv").read_text().startswith("epoch,")
+    assert json.loads((out / "summary.json").read_text()) == summary
+    # A rerun resumes from the checkpoints and trains nothing more.
+    again = train_tactile(data_dir, out, TINY_TRAIN, progress=False)
+    assert again["models"]["depth"]["steps"] == summary["models"]["depth"]["steps"]
+
+    source = LearnedTactileSource(models=TactileModels.load(out))
+    frame = wrench_frames[1]
+    prediction = source.predict(frame)
+    assert prediction.depth_m.shape == (2, 30, 40) and np.all(prediction.depth_m >= 0)
+    assert prediction.in_hand.shape == (6,) and prediction.grasp_wrench.shape == (6,)
+    assert np.all(np.isfinite(prediction.in_hand)) and np.all(np.isfinite(prediction.grasp_wrench))
+    assert isinstance(source.observe(frame, np.random.default_rng(0)), Observation)
+
+
+def _save_bytes(tmp_path, content: bytes):
+    path = tmp_path / "first.npz"
+    path.write_bytes(content)
+    return path
+
+
+def test_marker_weight_decay_is_applied_and_checked(tmp_path):
+    """The marker models train with AdamW at the configured decay (a decay-free run keeps
+    Adam); a negative decay is refused."""
+    from estimation.tactile.training import _Run
+
+    model = MarkerNet(MarkerNetConfig(conv_channels=4, hidden=16))
+    decayed = _Run("wrench", 2, model, 1e-3, TINY_TRAIN, tmp_path, decay=0.3)
+    plain = _Run("depth", 0, model, 1e-3, TINY_TRAIN, tmp_path)
+    assert isinstance(decayed.optimizer, torch.optim.AdamW)
+    assert decayed.optimizer.param_groups[0]["weight_decay"] == 0.3
+    assert type(plain.optimizer) is torch.optim.Adam
+    with pytest.raises(ValueError, match="marker-weight-decay"):
+        TactileTrainConfig(marker_weight_decay=-0.1)
