@@ -9,6 +9,7 @@ from typing import Any
 
 from estimation.interface import Estimator
 from estimation.lazy import import_object
+from estimation.validate import check_choice
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,5 @@ def make_estimator(name: str, **kwargs: Any) -> Estimator:
     Raises:
         ValueError: For an unknown name; the message lists the known ones.
     """
-    if name not in ESTIMATORS:
-        raise ValueError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
+    check_choice("estimator", name, ESTIMATORS)
     return ESTIMATORS[name].build(name, **kwargs)

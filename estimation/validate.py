@@ -91,6 +91,18 @@ def check_number(
     return float(value)
 
 
+def check_positive(name: str, value: Any) -> float:
+    """Returns ``value`` as a float if it is a finite real number above 0.
+
+    Raises:
+        ValueError: Naming ``name``, for a non-number, NaN, inf, or a value <= 0.
+    """
+    number = check_number(name, value)
+    if number <= 0.0:
+        raise ValueError(f"{name} must be positive, got {value}")
+    return number
+
+
 def check_choice(name: str, value: Any, choices: Iterable[str]) -> str:
     """Returns ``value`` if it is one of ``choices``.
 

@@ -56,7 +56,7 @@ from typing import NamedTuple
 import numpy as np
 
 from estimation.interface import Estimate, Observation, Scene
-from estimation.validate import check_int, check_number
+from estimation.validate import check_int, check_number, check_positive
 from tacgraph_gym.sim.poke_catalogue import CANDIDATE_POKES
 from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, Poke, free_travel
 
@@ -117,8 +117,7 @@ class InfoGainConfig:
         if not 0.0 <= check_number("min_weight", self.min_weight) < 1.0:
             raise ValueError(f"min_weight must be in [0, 1), got {self.min_weight}")
         for name in ("contact_tie_m", "edge_spacing_m", "edge_margin_m"):
-            if check_number(name, getattr(self, name)) <= 0.0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+            check_positive(name, getattr(self, name))
 
 
 class PokePrediction(NamedTuple):

@@ -14,8 +14,8 @@ import numpy as np
 
 from estimation.interface import Estimate, Observation, Scene
 from tacgraph_gym.envs.observation import estimate_observation, float_observation_space
-from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
-from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
+from tacgraph_gym.envs.peg_insertion import PegInsertionConfig, decode_action
+from tacgraph_gym.sim.pokes import Poke
 
 __all__ = ["LearnedPolicy"]
 
@@ -42,10 +42,10 @@ class LearnedPolicy:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no trained model at {path} (make one with tacgraph train)")
-        env = PegInsertionConfig()  # the defaults the model was trained with
         self.name = f"{algo}:{path}"
-        self.max_pokes = env.max_pokes
-        self.force_threshold_n = env.poke_force_threshold_n
+        # The env defaults the model was trained with.
+        self.max_pokes = PegInsertionConfig.max_pokes
+        self.force_threshold_n = PegInsertionConfig.poke_force_threshold_n
         self._model = getattr(import_sb3(), algo.upper()).load(path, device="cpu")
         self._space = float_observation_space(self.max_pokes)
         if self._model.observation_space != self._space:
@@ -78,6 +78,4 @@ class LearnedPolicy:
         observation = estimate_observation(estimate, self._observation, pokes_done, self._space)
         action, _ = self._model.predict(observation, deterministic=True)
         action = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
-        if action[POKE_ACTION_DIM] > 0:
-            return None
-        return Poke.from_action(action[:POKE_ACTION_DIM], force_threshold_n=self.force_threshold_n)
+        return decode_action(action, self.force_threshold_n)

@@ -15,7 +15,7 @@ import numpy as np
 from estimation.interface import Estimate, Observation, Scene
 from estimation.lazy import import_object
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
-from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
+from tacgraph_gym.sim.pokes import Poke
 
 __all__ = ["POLICIES", "Policy", "RandomPolicy", "ScriptedPolicy", "make_policy"]
 
@@ -89,7 +89,7 @@ class RandomPolicy:
             raise RuntimeError("RandomPolicy: next_poke() before reset(); call reset() first")
         if pokes_done >= len(PAPER_POKES):
             return None
-        return Poke.from_action(self._rng.uniform(-1.0, 1.0, POKE_ACTION_DIM))
+        return Poke.random(self._rng)
 
 
 #: Policies by name, as ``"module:Class"``: each is imported when first made, and built

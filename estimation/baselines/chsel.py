@@ -38,7 +38,7 @@ from estimation.geometry.sdf import ExactSignedDistance, SdfConfig, SignedDistan
 from estimation.geometry.se3 import invert_pose, transform_points
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.tacgraph.particles import ParticleConfig, initial_particles
-from estimation.validate import check_number, check_positive_int
+from estimation.validate import check_number, check_positive, check_positive_int
 
 __all__ = ["INSTALL_HINT", "Chsel", "ChselConfig"]
 
@@ -74,7 +74,7 @@ class ChselConfig:
     free_radius_m: float = 0.01
     resolution_m: float = 0.002
     object_samples: int = 400
-    object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
+    object_sdf: SdfConfig = field(default_factory=SdfConfig)
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
     def __post_init__(self) -> None:
@@ -88,8 +88,7 @@ class ChselConfig:
         ):
             check_positive_int(f"ChselConfig.{name}", getattr(self, name))
         check_number("ChselConfig.free_radius_m", self.free_radius_m, minimum=0.0)
-        if check_number("ChselConfig.resolution_m", self.resolution_m) <= 0:
-            raise ValueError(f"ChselConfig.resolution_m must be positive, got {self.resolution_m}")
+        check_positive("ChselConfig.resolution_m", self.resolution_m)
 
 
 def _import_chsel():

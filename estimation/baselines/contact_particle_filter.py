@@ -24,7 +24,13 @@ import trimesh
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
-from estimation.validate import check_finite, check_int, check_number, check_positive_int
+from estimation.validate import (
+    check_finite,
+    check_int,
+    check_number,
+    check_positive,
+    check_positive_int,
+)
 
 __all__ = [
     "ContactFit",
@@ -68,8 +74,7 @@ class ContactParticleFilterConfig:
             check_positive_int(f"ContactParticleFilterConfig.{name}", getattr(self, name))
         check_int("ContactParticleFilterConfig.cone_rays", self.cone_rays, minimum=3)
         for name in ("step_m", "force_sigma_n", "torque_sigma_nm", "temperature"):
-            if check_number(f"ContactParticleFilterConfig.{name}", getattr(self, name)) <= 0:
-                raise ValueError(f"ContactParticleFilterConfig.{name} must be positive")
+            check_positive(f"ContactParticleFilterConfig.{name}", getattr(self, name))
         check_number(
             "ContactParticleFilterConfig.friction_coefficient",
             self.friction_coefficient,

@@ -25,7 +25,13 @@ from estimation.geometry.sdf import ExactSignedDistance, SdfConfig, SignedDistan
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.tacgraph.particles import ParticleConfig, icp_refine_many, initial_particles
-from estimation.validate import check_finite, check_int, check_number, check_positive_int
+from estimation.validate import (
+    check_finite,
+    check_int,
+    check_number,
+    check_positive,
+    check_positive_int,
+)
 
 __all__ = ["Contact", "Icp", "IcpConfig", "closest_point_contact"]
 
@@ -56,7 +62,7 @@ class IcpConfig:
     huber_m: float = 1.5e-3
     prior_sigma: tuple[float, float] = (1.0, 0.05)
     object_samples: int = 400
-    object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
+    object_sdf: SdfConfig = field(default_factory=SdfConfig)
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
     def __post_init__(self) -> None:
@@ -64,8 +70,7 @@ class IcpConfig:
             check_positive_int(f"IcpConfig.{name}", getattr(self, name))
         check_int("IcpConfig.iterations", self.iterations, minimum=0)
         for name in ("point_sigma_m", "damping"):
-            if check_number(f"IcpConfig.{name}", getattr(self, name)) <= 0:
-                raise ValueError(f"IcpConfig.{name} must be positive")
+            check_positive(f"IcpConfig.{name}", getattr(self, name))
         check_number("IcpConfig.huber_m", self.huber_m, minimum=0.0)
         if np.any(check_finite("IcpConfig.prior_sigma", self.prior_sigma, (2,)) <= 0):
             raise ValueError("IcpConfig.prior_sigma must be positive")

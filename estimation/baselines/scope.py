@@ -51,7 +51,7 @@ from estimation.geometry.sdf import ExactSignedDistance, SdfConfig
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate, Estimator, Observation, Particle, Scene
 from estimation.tacgraph.particles import ParticleConfig, initial_particles
-from estimation.validate import check_number, check_positive_int
+from estimation.validate import check_number, check_positive, check_positive_int
 
 __all__ = ["SCOPE_V1", "SCOPE_V2", "Scope", "ScopeConfig", "ScopeV1", "ScopeV2"]
 
@@ -97,7 +97,7 @@ class ScopeConfig:
     temperature: float = 2.0
     object_samples: int = 400
     max_points: int = 300
-    object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
+    object_sdf: SdfConfig = field(default_factory=SdfConfig)
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
     def __post_init__(self) -> None:
@@ -112,8 +112,7 @@ class ScopeConfig:
         if not isinstance(self.contact, ContactParticleFilterConfig):
             raise ValueError("ScopeConfig.contact must be a ContactParticleFilterConfig")
         for name in ("penetration_sigma_m", "contact_sigma_m", "temperature", "grasp_tolerance_m"):
-            if check_number(f"ScopeConfig.{name}", getattr(self, name)) <= 0:
-                raise ValueError(f"ScopeConfig.{name} must be positive")
+            check_positive(f"ScopeConfig.{name}", getattr(self, name))
         for name in ("rotation_step_rad", "translation_step_m"):
             check_number(f"ScopeConfig.{name}", getattr(self, name), minimum=0.0)
 

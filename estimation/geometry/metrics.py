@@ -12,7 +12,7 @@ import trimesh
 
 from estimation.geometry.sdf import ExactSignedDistance, mesh_hash
 from estimation.geometry.se3 import transform_points
-from estimation.validate import check_finite, check_rigid_transform
+from estimation.validate import check_finite, check_positive_int, check_rigid_transform
 
 # symmetry_group's results by (mesh hash, tolerance, max order): a mesh's group is fixed.
 _SYMMETRY_CACHE: dict[tuple[str, float, int], tuple[np.ndarray, ...]] = {}
@@ -32,8 +32,7 @@ def surface_points(mesh: trimesh.Trimesh, count: int = 1000, seed: int = 0) -> n
     Raises:
         ValueError: If ``count`` is not a positive integer or the mesh has no area.
     """
-    if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
-        raise ValueError(f"count must be a positive integer, got {count!r}")
+    check_positive_int("count", count)
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or mesh.area <= 0.0:
         raise ValueError("mesh must be a trimesh.Trimesh with at least one face of positive area")
     points, _ = trimesh.sample.sample_surface(mesh, int(count), seed=np.random.default_rng(seed))

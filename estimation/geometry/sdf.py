@@ -45,7 +45,7 @@ import trimesh
 from estimation.cache import atomic_write, cache_dir
 from estimation.geometry import sdf_kernels
 from estimation.geometry.sdf_kernels import GridArrays, MeshArrays
-from estimation.validate import check_finite
+from estimation.validate import check_finite, check_int, check_positive
 
 # Bump when the cached grid's layout or the way it is computed changes.
 _CACHE_FORMAT = 1
@@ -77,12 +77,10 @@ class SdfConfig:
     max_voxels: int = 6_000_000
 
     def __post_init__(self):
-        if check_finite("SdfConfig.voxel_m", self.voxel_m, ()) <= 0.0:
-            raise ValueError(f"SdfConfig.voxel_m must be positive, got {self.voxel_m}")
+        check_positive("SdfConfig.voxel_m", self.voxel_m)
         if check_finite("SdfConfig.padding_m", self.padding_m, ()) < 0.0:
             raise ValueError(f"SdfConfig.padding_m must be >= 0, got {self.padding_m}")
-        if int(self.max_voxels) != self.max_voxels or self.max_voxels < 8:
-            raise ValueError(f"SdfConfig.max_voxels must be an integer >= 8, got {self.max_voxels}")
+        check_int("SdfConfig.max_voxels", self.max_voxels, minimum=8)
 
 
 class _TrustedEvaluation(ABC):

@@ -151,7 +151,7 @@ class TacGraphConfig:
     retire_cost_margin: float = 100.0
     duplicate_m: float = 5e-4
     marginalize_lag: int = 4
-    object_sdf: SdfConfig = field(default_factory=lambda: SdfConfig(voxel_m=5e-4))
+    object_sdf: SdfConfig = field(default_factory=SdfConfig)
     environment_broad_phase_voxel_m: float = 2e-3
     particle: ParticleConfig = field(default_factory=_tacgraph_particles)
 

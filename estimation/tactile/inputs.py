@@ -95,12 +95,6 @@ class PadGeometry:
         return (self.resolution_px[0] // self.pool, self.resolution_px[1] // self.pool)
 
     @property
-    def pooled_pitch_m(self) -> tuple[float, float]:
-        """(along rows, along columns) size of one pooled pixel, m."""
-        h, w = self.pooled_px
-        return (self.size_m[0] / h, self.size_m[1] / w)
-
-    @property
     def pitch_m(self) -> tuple[float, float]:
         """(along rows, along columns) size of one native pixel, m."""
         return (self.size_m[0] / self.resolution_px[0], self.size_m[1] / self.resolution_px[1])

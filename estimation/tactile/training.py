@@ -34,6 +34,7 @@ from torch import nn
 from estimation.cache import atomic_write
 from estimation.tactile import WEIGHT_FILES
 from estimation.tactile.inputs import (
+    DEG_PER_RAD,
     PadGeometry,
     depth_at_markers,
     depth_inputs,
@@ -46,7 +47,6 @@ from estimation.validate import check_number, check_positive_int
 
 __all__ = ["SAMPLE_FIELDS", "TactileTrainConfig", "load_shards", "train_tactile"]
 
-_RAD_TO_DEG = 180.0 / math.pi
 # Adam learning rates of the depth model, and of the displacement and wrench models.
 _DEPTH_LR = 2e-3
 _MARKER_LR = 1e-3
@@ -304,7 +304,7 @@ def _targets(data: dict[str, np.ndarray], kind: str) -> np.ndarray:
     if kind == "displacement":
         values = data["in_hand"].astype(np.float64)
         # Stored as [t (m), rotation vector (rad)].
-        return np.column_stack([1e3 * values[:, :3], _RAD_TO_DEG * values[:, 3:]]).astype(
+        return np.column_stack([1e3 * values[:, :3], DEG_PER_RAD * values[:, 3:]]).astype(
             np.float32
         )
     values = data["wrench"].astype(np.float64)

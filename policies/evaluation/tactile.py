@@ -130,14 +130,13 @@ def _frames(world, grasp_seed: int, rng: np.random.Generator) -> Iterator[Frame]
     """The grasp's rest frame, the paper's pokes, then the random pokes that can be made."""
     from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
     from tacgraph_gym.sim.pokes import Poke
+    from tacgraph_gym.tactile.data import TactileDataConfig
 
     yield world.reset(seed=grasp_seed)
     for poke in PAPER_POKES:
         yield world.poke(poke)
     for _ in range(RANDOM_POKES):
-        poke = Poke.from_action(
-            rng.uniform(-1.0, 1.0, 4), force_threshold_n=float(rng.uniform(0.5, 5.0))
-        )
+        poke = Poke.random(rng, TactileDataConfig.force_range_n)  # the training data's
         try:
             yield world.poke(poke)
         except (RuntimeError, ValueError):  # a start pose that touches, a target off the plate

@@ -31,7 +31,7 @@ from gymnasium import spaces
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate
 from estimation.registry import ESTIMATORS, make_estimator
-from estimation.validate import check_choice, check_int, check_number
+from estimation.validate import check_choice, check_int, check_number, check_positive
 from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
 from tacgraph_gym.envs.observation import (
     estimate_observation,
@@ -40,9 +40,8 @@ from tacgraph_gym.envs.observation import (
     tactile_image_space,
 )
 from tacgraph_gym.sim.camera import CameraConfig
-from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
-from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
+from tacgraph_gym.sim.pokes import DEFAULT_POKE_REGION_M, POKE_ACTION_DIM, Poke
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 from tacgraph_gym.tactile.source import (
     TACTILE_SOURCES,
@@ -50,7 +49,24 @@ from tacgraph_gym.tactile.source import (
     make_tactile_source,
 )
 
-__all__ = ["PegInsertionConfig", "PegInsertionDiscreteEnv", "PegInsertionEnv"]
+__all__ = ["PegInsertionConfig", "PegInsertionDiscreteEnv", "PegInsertionEnv", "decode_action"]
+
+
+def decode_action(
+    action: np.ndarray,
+    force_threshold_n: float,
+    region_m: tuple[tuple[float, float], tuple[float, float]] = DEFAULT_POKE_REGION_M,
+) -> Poke | None:
+    """The poke a continuous action in [-1, 1]^5 asks for, or None for a commit.
+
+    ``action[:4]`` is the poke (:meth:`Poke.from_action` over ``region_m``, world frame, m);
+    ``action[4] > 0`` commits to the insertion. The env and trained policies decode alike.
+    """
+    if action[POKE_ACTION_DIM] > 0:
+        return None
+    return Poke.from_action(
+        action[:POKE_ACTION_DIM], region_m=region_m, force_threshold_n=force_threshold_n
+    )
 
 
 @dataclass(frozen=True)
@@ -125,8 +141,7 @@ class PegInsertionConfig:
         for name in ("information_weight", "poke_cost", "success_bonus"):
             check_number(name, getattr(self, name))
         for name in ("poke_force_threshold_n", "max_information_nats"):
-            if check_number(name, getattr(self, name)) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+            check_positive(name, getattr(self, name))
         size = self.render_size_px
         if len(size) != 2 or not all(isinstance(n, int | np.integer) and n > 0 for n in size):
             raise ValueError(f"render_size_px must be two positive integers, got {size!r}")
@@ -371,7 +386,7 @@ class PegInsertionEnv(gym.Env):
         info["poke"] = None if poke is None else dataclasses.asdict(poke)
         info["reward_terms"] = terms
         if insertion is not None:
-            info["insertion"] = _insertion_info(insertion)
+            info["insertion"] = dataclasses.asdict(insertion)
             info["is_success"] = insertion.success
         return self._observation(), float(reward), episode.done, False, info
 
@@ -415,12 +430,8 @@ class PegInsertionEnv(gym.Env):
             raise ValueError(f"action must be finite, got {a}")
         if np.any(np.abs(a) > 1.0 + 1e-6):
             raise ValueError(f"action must lie in [-1, 1]^{POKE_ACTION_DIM + 1}, got {a}")
-        if a[POKE_ACTION_DIM] > 0:
-            return None
-        return Poke.from_action(
-            a[:POKE_ACTION_DIM],
-            region_m=self._world.environment.poke_region_m,
-            force_threshold_n=self.config.poke_force_threshold_n,
+        return decode_action(
+            a, self.config.poke_force_threshold_n, self._world.environment.poke_region_m
         )
 
     # ------------------------------------------------------------------------- observation
@@ -561,11 +572,3 @@ def _log_det(estimate: Estimate) -> float | None:
 
 def _copy_or_none(value: np.ndarray | None) -> np.ndarray | None:
     return None if value is None else np.array(value, dtype=float)
-
-
-def _insertion_info(result: InsertionResult) -> dict[str, Any]:
-    return {
-        "success": result.success,
-        "max_force_n": result.max_force_n,
-        "depth_m": result.depth_m,
-    }

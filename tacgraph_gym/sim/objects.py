@@ -65,7 +65,7 @@ from shapely.geometry import MultiPolygon, Polygon, box
 
 from estimation.cache import atomic_write, cache_dir
 from estimation.geometry.sdf import mesh_hash
-from estimation.validate import check_number
+from estimation.validate import check_positive
 
 __all__ = [
     "INSERTION_OBJECTS",
@@ -156,8 +156,8 @@ def load_object(
             usable mesh (not a mesh, empty, not watertight, degenerate, in millimetres), or if
             the object is wider than ``max_width_m`` in every closing direction.
     """
-    max_width_m = _positive_length("max_width_m", max_width_m)
-    insertion_depth_m = _positive_length("insertion_depth_m", insertion_depth_m)
+    max_width_m = check_positive("max_width_m", max_width_m)
+    insertion_depth_m = check_positive("insertion_depth_m", insertion_depth_m)
     if isinstance(spec, str) and spec in OBJECT_NAMES:
         model = _builtin_object(spec, insertion_depth_m)
         _check_graspable(model.mesh, f"object {spec!r}", max_width_m)
@@ -481,13 +481,6 @@ _BUILDERS: dict[str, Callable[[], list[trimesh.Trimesh]]] = {
 
 
 # ---------------------------------------------------------------- small helpers
-
-
-def _positive_length(name: str, value: float) -> float:
-    length_m = check_number(name, value)
-    if length_m <= 0.0:
-        raise ValueError(f"{name} must be a positive length in m, got {length_m}")
-    return length_m
 
 
 def freeze_parts(parts: Iterable[np.ndarray]) -> tuple[np.ndarray, ...]:

@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from estimation.validate import check_finite
+from estimation.validate import check_finite, check_positive
 from tacgraph_gym.sim.environment import EnvironmentConfig
 
 __all__ = [
@@ -85,8 +85,22 @@ class Poke:
             raise ValueError(
                 f"Poke.tilt_rad must be in [0, {MAX_TILT_RAD:.3f}] rad, got {self.tilt_rad}"
             )
-        if self.force_threshold_n <= 0 or self.travel_limit_m <= 0:
-            raise ValueError("Poke.force_threshold_n and Poke.travel_limit_m must be positive")
+        check_positive("Poke.force_threshold_n", self.force_threshold_n)
+        check_positive("Poke.travel_limit_m", self.travel_limit_m)
+
+    @classmethod
+    def random(
+        cls, rng: np.random.Generator, force_range_n: tuple[float, float] | None = None
+    ) -> Poke:
+        """A poke of a uniformly random action over the default poke region.
+
+        Draws the action (4 numbers) first, then, with ``force_range_n``, the force threshold
+        uniformly from that range, N (else the default 3 N).
+        """
+        action = rng.uniform(-1.0, 1.0, POKE_ACTION_DIM)
+        if force_range_n is None:
+            return cls.from_action(action)
+        return cls.from_action(action, force_threshold_n=float(rng.uniform(*force_range_n)))
 
     @property
     def direction_world(self) -> np.ndarray:

@@ -201,9 +201,7 @@ class _Collector:
         rest = world.reset(seed=int(rng.integers(2**31)))
         self.add_frame(rest, "rest", obj, group)
         for _ in range(cfg.pokes_per_grasp):
-            poke = Poke.from_action(
-                rng.uniform(-1.0, 1.0, 4), force_threshold_n=float(rng.uniform(*cfg.force_range_n))
-            )
+            poke = Poke.random(rng, cfg.force_range_n)
             try:
                 frame = world.poke(poke)
             except (RuntimeError, ValueError):  # a start pose that touches, a target off the plate

@@ -36,6 +36,7 @@ from estimation.geometry.se3 import invert_pose, make_pose, rotate_vectors, tran
 from estimation.validate import (
     check_choice,
     check_number,
+    check_positive,
     check_positive_int,
     check_rigid_transform,
 )
@@ -134,8 +135,7 @@ class GelPadConfig:
         for name, value in [("size_m", v) for v in self.size_m] + [
             (name, getattr(self, name)) for name in lengths
         ]:
-            if check_number(f"GelPadConfig.{name}", value) <= 0:
-                raise ValueError(f"GelPadConfig.{name} must be positive, got {value}")
+            check_positive(f"GelPadConfig.{name}", value)
         if len(self.led_rgb) != 3 or len(self.led_azimuth_rad) != 3:
             raise ValueError("GelPadConfig needs exactly three LEDs (led_rgb, led_azimuth_rad)")
         led_height_m = self.led_distance_m * np.tan(self.led_elevation_rad)
@@ -181,13 +181,6 @@ class PadReading:
     marker_shift_px: np.ndarray
     points_gripper: np.ndarray
     gripper_T_pad: np.ndarray
-
-
-def _check_gap(gap_m: float) -> float:
-    gap = check_number("gap_m", gap_m)
-    if gap <= 0:
-        raise ValueError(f"gap_m must be > 0, got {gap}")
-    return gap
 
 
 def _make_intersector(
@@ -282,7 +275,7 @@ class PadRenderer:
             ValueError: On an unknown side or a gap that is not finite and positive.
         """
         check_choice("side", side, SIDES)
-        gap = _check_gap(gap_m)
+        gap = check_positive("gap_m", gap_m)
         sign = -1.0 if side == "left" else 1.0
         return make_pose(_GRIPPER_R_PAD[side], [0.0, sign * gap / 2, 0.0])
 
@@ -407,7 +400,7 @@ class PadRenderer:
         """
         gripper_T_object = check_rigid_transform("gripper_T_object", gripper_T_object)
         in_hand_T = check_rigid_transform("in_hand_T", in_hand_T)
-        gap = _check_gap(gap_m)
+        gap = check_positive("gap_m", gap_m)
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         left = self._render_pad("left", gripper_T_object, in_hand_T, gap, rng)
