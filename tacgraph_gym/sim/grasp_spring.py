@@ -21,12 +21,11 @@ chosen from the stiffness for a stable explicit integration (natural frequency Ï
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from estimation.geometry.se3 import invert_pose
+from estimation.compiled import njit
 
 
 @dataclass(frozen=True)
@@ -86,6 +85,7 @@ class ElasticGrasp:
         zeta = config.damping_ratio
         self._c_t = 2 * zeta * np.sqrt(self._k_t * config.sim_mass_kg)
         self._c_r = 2 * zeta * np.sqrt(self._k_r * config.sim_inertia_kg_m2)
+        self._gains = np.stack([self._k_t, self._k_r, self._c_t, self._c_r])
 
     def state(
         self,
@@ -106,49 +106,79 @@ class ElasticGrasp:
             object_velocity: (linear velocity of the centre of mass, angular velocity), world.
             gripper_velocity: (linear velocity of the gripper origin, angular velocity), world.
         """
-        # This runs at every simulator step: small-array numpy and math only (no scipy),
-        # which keeps a poke inside its time budget.
-        world_R_gripper = world_T_gripper[:3, :3]
-        in_hand_T = (
-            invert_pose(world_T_gripper) @ world_T_object @ invert_pose(gripper_T_object_rest)
-        )
-        grasp_p_center = in_hand_T[:3, 3]  # the displaced grasp centre, gripper frame
-        rotvec = _rotvec(in_hand_T[:3, :3])
-
-        elastic_force = -self._k_t * grasp_p_center
-        elastic_torque = -self._k_r * rotvec
-        grasp_wrench = -np.concatenate(
-            [elastic_force, elastic_torque + _cross(grasp_p_center, elastic_force)]
-        )
-
-        # Damping acts on the velocity of the material point at the grasp centre, relative to
-        # the gripper, so a gripper moving in free space carries the object without lag at rest.
-        center_world = world_T_gripper[:3, 3] + world_R_gripper @ grasp_p_center
-        v_object = object_velocity[0] + _cross(object_velocity[1], center_world - com_world_m)
-        v_gripper = gripper_velocity[0] + _cross(
-            gripper_velocity[1], center_world - world_T_gripper[:3, 3]
-        )
-        v_rel = world_R_gripper.T @ (v_object - v_gripper)
-        w_rel = world_R_gripper.T @ (object_velocity[1] - gripper_velocity[1])
-        force = elastic_force - self._c_t * v_rel
-        torque = elastic_torque - self._c_r * w_rel
-
-        force_world = world_R_gripper @ force
-        torque_com_world = world_R_gripper @ torque + _cross(
-            center_world - com_world_m, force_world
+        in_hand_T, grasp_wrench, force_world, torque_com_world = _spring_kernel(
+            np.ascontiguousarray(world_T_gripper, dtype=np.float64),
+            np.ascontiguousarray(world_T_object, dtype=np.float64),
+            np.ascontiguousarray(gripper_T_object_rest, dtype=np.float64),
+            np.asarray(com_world_m, dtype=np.float64),
+            np.asarray(object_velocity[0], dtype=np.float64),
+            np.asarray(object_velocity[1], dtype=np.float64),
+            np.asarray(gripper_velocity[0], dtype=np.float64),
+            np.asarray(gripper_velocity[1], dtype=np.float64),
+            self._gains,
         )
         return SpringState(in_hand_T, grasp_wrench, force_world, torque_com_world)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two (3,) vectors (np.cross costs ~10x more on tiny arrays)."""
-    a0, a1, a2 = a
-    b0, b1, b2 = b
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+@njit
+def _spring_kernel(
+    world_T_gripper: np.ndarray,
+    world_T_object: np.ndarray,
+    gripper_T_object_rest: np.ndarray,
+    com_world_m: np.ndarray,
+    v_object: np.ndarray,
+    w_object: np.ndarray,
+    v_gripper: np.ndarray,
+    w_gripper: np.ndarray,
+    gains: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`ElasticGrasp.state`'s arithmetic, compiled: it runs at every simulator step.
 
+    Args:
+        world_T_gripper: (4, 4) gripper pose.
+        world_T_object: (4, 4) object pose.
+        gripper_T_object_rest: (4, 4) the rest pose o_r.
+        com_world_m: (3,) m, the object's centre of mass, world frame.
+        v_object: (3,) m/s, the object's centre-of-mass velocity, world frame.
+        w_object: (3,) rad/s, the object's angular velocity, world frame.
+        v_gripper: (3,) m/s, the gripper origin's velocity, world frame.
+        w_gripper: (3,) rad/s, the gripper's angular velocity, world frame.
+        gains: (4, 3) the stiffness k_t (N/m), k_r (NÂ·m/rad), then the damping c_t, c_r,
+            per gripper axis.
 
-def _rotvec(rotation: np.ndarray) -> np.ndarray:
-    """Rotation vector (rad) of a (3, 3) rotation matrix with angle below pi."""
+    Returns:
+        in_hand_T (4, 4), grasp_wrench (6,), force_world (3,), torque_com_world (3,): the
+        fields of :class:`SpringState`.
+    """
+    world_R_gripper = world_T_gripper[:3, :3]
+    world_p_gripper = world_T_gripper[:3, 3]
+    # in_hand_T = inv(world_T_gripper) @ world_T_object @ inv(gripper_T_object_rest), with
+    # the rigid inverses written out (small loops: numba's ``@`` calls BLAS, slow at 3 x 3).
+    gripper_T_object = np.eye(4)
+    for i in range(3):
+        for j in range(4):
+            total = 0.0
+            for k in range(3):
+                total += world_R_gripper[k, i] * (
+                    world_T_object[k, j] - (world_p_gripper[k] if j == 3 else 0.0)
+                )
+            gripper_T_object[i, j] = total
+    rest_R = gripper_T_object_rest[:3, :3]
+    rest_p = gripper_T_object_rest[:3, 3]
+    in_hand_T = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            total = 0.0
+            for k in range(3):
+                total += gripper_T_object[i, k] * rest_R[j, k]
+            in_hand_T[i, j] = total
+    for i in range(3):
+        in_hand_T[i, 3] = gripper_T_object[i, 3] - (
+            in_hand_T[i, 0] * rest_p[0] + in_hand_T[i, 1] * rest_p[1] + in_hand_T[i, 2] * rest_p[2]
+        )
+    center = in_hand_T[:3, 3].copy()  # the displaced grasp centre, gripper frame
+
+    rotation = in_hand_T[:3, :3]
     skew = np.array(
         [
             rotation[2, 1] - rotation[1, 2],
@@ -156,8 +186,54 @@ def _rotvec(rotation: np.ndarray) -> np.ndarray:
             rotation[1, 0] - rotation[0, 1],
         ]
     )
-    cos = max(-1.0, min(1.0, (rotation[0, 0] + rotation[1, 1] + rotation[2, 2] - 1.0) / 2.0))
-    angle = math.acos(cos)
-    sin = math.sin(angle)
-    scale = 0.5 if sin < 1e-9 else angle / (2.0 * sin)
-    return scale * skew
+    cos = min(1.0, max(-1.0, (rotation[0, 0] + rotation[1, 1] + rotation[2, 2] - 1.0) / 2.0))
+    angle = np.arccos(cos)
+    sin = np.sin(angle)
+    rotvec = (0.5 if sin < 1e-9 else angle / (2.0 * sin)) * skew
+
+    elastic_force = -gains[0] * center
+    elastic_torque = -gains[1] * rotvec
+    grasp_wrench = np.empty(6)
+    grasp_wrench[:3] = -elastic_force
+    grasp_wrench[3:] = -(elastic_torque + _cross(center, elastic_force))
+
+    # Damping acts on the velocity of the material point at the grasp centre, relative to
+    # the gripper, so a gripper moving in free space carries the object without lag at rest.
+    center_world = world_p_gripper + _rotate(world_R_gripper, center)
+    v_center = v_object + _cross(w_object, center_world - com_world_m)
+    v_held = v_gripper + _cross(w_gripper, center_world - world_p_gripper)
+    v_rel = _rotate_back(world_R_gripper, v_center - v_held)
+    w_rel = _rotate_back(world_R_gripper, w_object - w_gripper)
+    force = elastic_force - gains[2] * v_rel
+    torque = elastic_torque - gains[3] * w_rel
+
+    force_world = _rotate(world_R_gripper, force)
+    torque_com_world = _rotate(world_R_gripper, torque) + _cross(
+        center_world - com_world_m, force_world
+    )
+    return in_hand_T, grasp_wrench, force_world, torque_com_world
+
+
+@njit(inline="always")
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+@njit(inline="always")
+def _rotate(rotation: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``rotation @ v`` for a (3, 3) matrix and a (3,) vector."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = rotation[i, 0] * v[0] + rotation[i, 1] * v[1] + rotation[i, 2] * v[2]
+    return out
+
+
+@njit(inline="always")
+def _rotate_back(rotation: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``rotation.T @ v`` for a (3, 3) matrix and a (3,) vector."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = rotation[0, i] * v[0] + rotation[1, i] * v[1] + rotation[2, i] * v[2]
+    return out

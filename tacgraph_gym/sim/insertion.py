@@ -39,6 +39,9 @@ class InsertionConfig:
         force_limit_n: The descent stops when the fixture's force on the object exceeds this.
         release_height_m: Height of the estimated tip above the hole floor where it stops.
         depth_tolerance_m: How far short of the release depth the true tip may stop.
+        standoff_m: The descent through free space is skipped up to this far short of the
+            object's first touch of the fixture (all of it when there is none): what the
+            descent would reach there, without its simulation steps.
     """
 
     start_height_m: float = 0.008
@@ -46,6 +49,7 @@ class InsertionConfig:
     force_limit_n: float = 5.0
     release_height_m: float = 0.005
     depth_tolerance_m: float = 0.002
+    standoff_m: float = 0.002
 
 
 @dataclass(frozen=True)

@@ -288,18 +288,9 @@ class TactileWorld:
         if self._sim.closest_distance("object", "environment", 0.01) < 0.002:
             raise RuntimeError("the poke's start pose touches the environment")
         travel_max = POKE_START_DISTANCE_M + poke.travel_limit_m
-        free = self._free_travel_m(direction)
-        skip = max(0.0, min(free, travel_max) - motion.poke_standoff_m)
-        start_m = world_T_gripper[:3, 3].copy()
-        while True:
-            # Vertex rays can miss an edge-on-edge first contact: check the skip, and back off
-            # until the object is clear by a millimetre.
-            world_T_gripper[:3, 3] = start_m + direction * skip
-            self._teleport(world_T_gripper)
-            clear = self._sim.closest_distance("object", "environment", 0.002) > 0.001
-            if clear or skip == 0.0:
-                break
-            skip = max(0.0, skip - 0.002)
+        skip = self._skip_free_space(
+            world_T_gripper, direction, travel_max, "environment", motion.poke_standoff_m, 0.001
+        )
         guarded = self._guarded_move(
             direction,
             travel_max - skip,
@@ -314,15 +305,51 @@ class TactileWorld:
         self._teleport(self._home_T)
         return frame
 
-    def _free_travel_m(self, direction: np.ndarray) -> float:
-        """How far the object can move along ``direction`` before it meets the environment.
+    def _skip_free_space(
+        self,
+        world_T_gripper: np.ndarray,
+        direction: np.ndarray,
+        distance_m: float,
+        obstacle: str,
+        standoff_m: float,
+        clear_m: float,
+        whole: bool = False,
+    ) -> float:
+        """Teleports gripper and object along ``direction`` through the free space before a move.
 
-        In m, inf if never: see :func:`tacgraph_gym.sim.pokes.free_travel_m`.
+        What a move through free space would reach, without its steps: the object goes to
+        ``standoff_m`` short of its first touch of ``obstacle`` (found by casting the meshes'
+        vertices at each other along the direction,
+        :func:`tacgraph_gym.sim.pokes.free_travel_m`), at most ``distance_m``; with ``whole``,
+        all of ``distance_m`` when the object touches nothing on the way. Vertex rays can
+        miss an edge-on-edge first touch, so the skip backs off by 2 mm until the object is
+        more than ``clear_m`` from the obstacle.
+
+        Args:
+            world_T_gripper: (4, 4) the gripper's pose, moved in place.
+            direction: (3,) unit direction, world frame.
+            distance_m: The move's length, m.
+            obstacle: ``"environment"`` or ``"fixture"``.
+            standoff_m: How far short of the first touch the skip stops, m.
+            clear_m: The least distance to the obstacle after the skip, m.
+            whole: Skip the whole move when nothing is in the way.
+
+        Returns:
+            The distance skipped, m.
         """
-        travel_m, _ = free_travel_m(
-            self.object.mesh, self._sim.pose("object"), self.environment.mesh, direction
-        )
-        return travel_m
+        mesh = self.environment.mesh if obstacle == "environment" else self.fixture.mesh
+        free_m, _ = free_travel_m(self.object.mesh, self._sim.pose("object"), mesh, direction)
+        if whole and free_m > distance_m + standoff_m:
+            skip = distance_m
+        else:
+            skip = max(0.0, min(free_m, distance_m) - standoff_m)
+        start_m = world_T_gripper[:3, 3].copy()
+        while True:
+            world_T_gripper[:3, 3] = start_m + direction * skip
+            self._teleport(world_T_gripper)
+            if skip == 0.0 or self._sim.closest_distance("object", obstacle, 0.002) > clear_m:
+                return skip
+            skip = max(0.0, skip - 0.002)
 
     def insert(self, gripper_T_object_rest: np.ndarray) -> InsertionResult:
         """Open-loop insertion from a rest-pose estimate (the paper's protocol); ends the episode.
@@ -351,6 +378,10 @@ class TactileWorld:
             lift += 0.005
             self._teleport(world_T_gripper)
         descent = rise + lift - cfg.release_height_m
+        down = np.array([0.0, 0.0, -1.0])
+        skip = self._skip_free_space(
+            world_T_gripper, down, descent, "fixture", cfg.standoff_m, 0.0, whole=True
+        )
         max_force_n = 0.0
 
         def over_force(_state: SpringState) -> bool:
@@ -362,8 +393,8 @@ class TactileWorld:
             return force > cfg.force_limit_n
 
         self._guarded_move(
-            np.array([0.0, 0.0, -1.0]),
-            descent,
+            down,
+            descent - skip,
             stop=over_force,
             obstacle=None,
             speed_m_s=cfg.speed_m_s,
