@@ -82,10 +82,22 @@ def _evaluation_config(args: argparse.Namespace) -> EvaluationConfig:
         regimes=tuple(_split(args.regimes)),
         tactile=args.tactile,
         policies=tuple(_split(args.policies)),
+        budgets=tuple(_numbers("--budgets", args.budgets, int)),
+        clearances_mm=tuple(_numbers("--clearances", args.clearances, float)),
         episodes=args.episodes,
         seed=args.seed,
         workers=args.workers,
     )
+
+
+def _numbers(flag: str, text: str, kind: type) -> list:
+    """A comma-separated list of numbers, or ValueError naming the flag."""
+    try:
+        return [kind(item) for item in _split(text)]
+    except ValueError:
+        raise ValueError(
+            f"{flag} takes comma-separated {kind.__name__}s (e.g. 1,2,3), got {text!r}"
+        ) from None
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -93,7 +105,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from policies.evaluation.runner import run_evaluation
 
     config = _evaluation_config(args)
-    outputs = _prepare_outputs(args.json, args.markdown)
+    outputs = _prepare_outputs(args.json, args.markdown, args.figure)
     result = run_evaluation(config, command=args.command_line)
     report = evaluation_markdown(result)
     print(report)
@@ -101,6 +113,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")
     if args.markdown:
         Path(args.markdown).write_text(report)
+    if args.figure:
+        from policies.evaluation.active_touch import active_touch_figure
+
+        active_touch_figure(result, args.figure)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -300,7 +316,19 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policies",
         default=_joined(defaults.policies),
-        help="scripted, random, info-gain, or ALGO:PATH of a trained model",
+        help="scripted, random, info-gain, hindsight (the ceiling: picks each poke knowing "
+        "the outcome), or ALGO:PATH of a trained model",
+    )
+    parser.add_argument(
+        "--budgets",
+        default=_joined(map(str, defaults.budgets)),
+        help="poke budgets, the most pokes a policy may make (e.g. 1,2,3); add random,hindsight "
+        "to --policies for the floor and the ceiling",
+    )
+    parser.add_argument(
+        "--clearances",
+        default=_joined(f"{c:g}" for c in defaults.clearances_mm),
+        help="the fixture's total clearance, mm (e.g. 3,2,1)",
     )
     parser.add_argument(
         "--episodes", type=int, default=defaults.episodes, help="grasps per object and regime"
@@ -397,6 +425,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", default=None, help="write every episode and step here (with the stamp)"
     )
     evaluate.add_argument("--markdown", default=None, help="write the tables here")
+    evaluate.add_argument(
+        "--figure",
+        default=None,
+        help="write a PNG of insertion success and final ADD against budget and clearance",
+    )
     evaluate.set_defaults(func=_evaluate)
 
     headline = command(

@@ -7,14 +7,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from estimation.registry import ESTIMATORS
-from estimation.validate import check_choice, check_int
+from estimation.validate import check_choice, check_int, check_positive
 from policies.scripted import POLICIES, make_policy
+from tacgraph_gym.sim.environment import EnvironmentConfig
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
 from tacgraph_gym.sim.world import WorldConfig
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
 
-__all__ = ["OBJECT_GROUPS", "REGIMES", "EvaluationConfig", "object_label"]
+__all__ = ["HINDSIGHT", "OBJECT_GROUPS", "REGIMES", "EvaluationConfig", "object_label"]
+
+#: The reference policy that picks each poke knowing its outcome (the ceiling).
+HINDSIGHT = "hindsight"
 
 #: The paper's two sensing regimes; ``vision+tactile`` adds the external camera's cloud at t = 0.
 REGIMES = ("tactile", "vision+tactile")
@@ -35,8 +39,12 @@ class EvaluationConfig:
         regimes: Any of :data:`REGIMES`.
         tactile: A tactile source from :data:`tacgraph_gym.tactile.source.TACTILE_SOURCES`;
             default ``learned`` where the trained models are present, else ``oracle``.
-        policies: Names from :data:`policies.scripted.POLICIES`, or ``ALGO:PATH`` of a
-            trained model.
+        policies: Names from :data:`policies.scripted.POLICIES`, ``hindsight`` (the
+            reference that chooses its pokes knowing the outcome,
+            :mod:`policies.evaluation.hindsight`), or ``ALGO:PATH`` of a trained model.
+        budgets: Poke budgets: each policy stops after at most this many pokes (a policy
+            may stop earlier). The paper's protocol is 3.
+        clearances_mm: The fixture's total clearance, mm (the paper's is 3).
         episodes: Episodes (grasps) per object and regime.
         seed: Episode i grasps with seed ``seed + i``; non-negative.
         workers: Processes that run episodes in parallel (1: in this process). The results
@@ -54,6 +62,8 @@ class EvaluationConfig:
     regimes: tuple[str, ...] = ("tactile",)
     tactile: str = field(default_factory=default_tactile_source)
     policies: tuple[str, ...] = ("scripted", "info-gain")
+    budgets: tuple[int, ...] = (3,)
+    clearances_mm: tuple[float, ...] = (3.0,)
     episodes: int = 10
     seed: int = 0
     workers: int = 2
@@ -71,9 +81,19 @@ class EvaluationConfig:
         _set(self, "regimes", _choices("regime", self.regimes, REGIMES))
         policies = _as_tuple("policy", self.policies)
         for name in policies:
-            if name not in POLICIES:
+            if name not in POLICIES and name != HINDSIGHT:
                 make_policy(name)  # a trained model: check now that it loads
         _set(self, "policies", _unique("policy", policies))
+        budgets = _as_numbers("budgets", self.budgets)
+        for budget in budgets:
+            check_int("budget", budget, 0)
+        _set(self, "budgets", tuple(int(budget) for budget in _unique_numbers("budget", budgets)))
+        clearances = _as_numbers("clearances_mm", self.clearances_mm)
+        for clearance in clearances:
+            check_positive("clearance_mm", clearance)
+        _set(
+            self, "clearances_mm", tuple(float(c) for c in _unique_numbers("clearance", clearances))
+        )
         check_choice("tactile source", self.tactile, TACTILE_SOURCES)
         check_int("episodes", self.episodes, 1)
         check_int("workers", self.workers, 1)
@@ -81,9 +101,23 @@ class EvaluationConfig:
         if not isinstance(self.oracle_noise, OracleNoiseConfig):
             raise ValueError("oracle_noise must be an OracleNoiseConfig")
 
-    def world_config(self, object_spec: str, regime: str) -> WorldConfig:
-        """The world for one object and regime."""
-        return WorldConfig(object=object_spec, vision=regime == "vision+tactile")
+    def world_config(self, object_spec: str, regime: str, clearance_mm: float = 3.0) -> WorldConfig:
+        """The world for one object, regime and fixture clearance (mm)."""
+        return WorldConfig(
+            object=object_spec,
+            vision=regime == "vision+tactile",
+            env=EnvironmentConfig(clearance_m=1e-3 * clearance_mm),
+        )
+
+    @property
+    def protocol(self) -> tuple[int, float]:
+        """The (budget, clearance_mm) whose episodes the paper's tables show.
+
+        The paper's (3 pokes, 3 mm) where it was run, else the largest budget and clearance.
+        """
+        budget = 3 if 3 in self.budgets else max(self.budgets)
+        clearance = 3.0 if 3.0 in self.clearances_mm else max(self.clearances_mm)
+        return budget, clearance
 
 
 def object_label(spec: str) -> str:
@@ -116,6 +150,21 @@ def _unique(
                 + (f" (same name as {seen[key(item)]!r})" if seen[key(item)] != item else "")
             )
         seen[key(item)] = item
+    return tuple(items)
+
+
+def _as_numbers(what: str, items: float | Iterable[float]) -> tuple[float, ...]:
+    if isinstance(items, int | float):
+        items = (items,)
+    items = tuple(items)
+    if not items:
+        raise ValueError(f"no {what} given")
+    return items
+
+
+def _unique_numbers(what: str, items: Sequence[float]) -> tuple[float, ...]:
+    if len(set(items)) != len(items):
+        raise ValueError(f"{what}s: a value is listed twice in {list(items)}")
     return tuple(items)
 
 

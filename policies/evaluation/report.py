@@ -16,6 +16,7 @@ from functools import cache
 from importlib import resources
 from typing import Any
 
+from policies.evaluation.active_touch import active_touch_markdown, wanted
 from policies.evaluation.config import object_label
 from policies.evaluation.results import EpisodeResult, EvaluationResult
 from policies.markdown import mean_std, section
@@ -64,12 +65,16 @@ def evaluation_markdown(result: EvaluationResult) -> str:
         _REFERENCE_NOTE,
     ]
     tables = _Tables(result)
+    if tables.protocol_note:
+        parts += ["", tables.protocol_note]
     parts += tables.pose()
     parts += tables.contact()
     parts += tables.force()
     parts += tables.insertion()
     parts += tables.add_t0_vs_final()
     parts += tables.update_time()
+    if wanted(result):
+        parts += active_touch_markdown(result)
     return "\n".join(parts) + "\n"
 
 
@@ -129,7 +134,20 @@ class _Tables:
 
     def __init__(self, result: EvaluationResult, level: int = 3):
         self.config = result.config
-        self.episodes = result.episodes
+        # The paper's tables show its protocol (3 pokes, 3 mm) where it was run.
+        budget, clearance = result.config.protocol
+        self.episodes = tuple(
+            episode
+            for episode in result.episodes
+            if episode.budget == budget and episode.clearance_mm == clearance
+        )
+        several = len(result.config.budgets) > 1 or len(result.config.clearances_mm) > 1
+        self.protocol_note = (
+            f"Tables I-IV show the episodes at a budget of {budget} pokes and {clearance:g} mm "
+            "clearance; the active-touch section at the end shows every budget and clearance."
+            if several
+            else ""
+        )
         self.labels = [object_label(spec) for spec in self.config.objects]
         self.level = level
         self.paper = paper_results()

@@ -69,6 +69,8 @@ class EpisodeResult:
         tactile: The tactile source's name.
         policy: The policy's name.
         seed: The grasp seed.
+        budget: The most pokes the policy was allowed.
+        clearance_mm: The fixture's total clearance, mm.
         steps: One per estimator update (reset, then each poke).
         final_add_mm: ADD at the last step, mm.
         inserted: The open-loop insertion from the final rest-pose estimate succeeded.
@@ -84,6 +86,8 @@ class EpisodeResult:
     tactile: str
     policy: str
     seed: int
+    budget: int
+    clearance_mm: float
     steps: tuple[StepResult, ...]
     final_add_mm: float
     inserted: bool
@@ -101,7 +105,8 @@ class EpisodeResult:
 class EvaluationResult:
     """Every episode of a run, in a fixed order.
 
-    The order is objects, regimes, estimators, policies, episodes, each in the config's order.
+    The order is objects, regimes, clearances, budgets, estimators, policies, episodes, each
+    in the config's order.
 
     Attributes:
         config: What was run.
@@ -125,21 +130,30 @@ class EvaluationResult:
         }
 
     def summary(self) -> list[dict[str, Any]]:
-        """Per object, regime, estimator and policy (the episodes' order): the aggregates.
+        """Per object, regime, clearance, budget, estimator and policy: the aggregates.
 
-        Each row has the episode count, the mean final ADD (mm), the insertions that
-        succeeded and the mean number of pokes.
+        In the episodes' order. Each row has the episode count, the mean final ADD (mm), the
+        insertions that succeeded and the mean number of pokes.
         """
-        groups: dict[tuple[str, str, str, str], list[EpisodeResult]] = {}
+        groups: dict[tuple, list[EpisodeResult]] = {}
         for episode in self.episodes:
-            key = (episode.object, episode.regime, episode.estimator, episode.policy)
+            key = (
+                episode.object,
+                episode.regime,
+                episode.clearance_mm,
+                episode.budget,
+                episode.estimator,
+                episode.policy,
+            )
             groups.setdefault(key, []).append(episode)
         return [
             {
                 "object": key[0],
                 "regime": key[1],
-                "estimator": key[2],
-                "policy": key[3],
+                "clearance_mm": key[2],
+                "budget": key[3],
+                "estimator": key[4],
+                "policy": key[5],
                 "episodes": len(episodes),
                 "final_add_mm_mean": float(np.mean([e.final_add_mm for e in episodes])),
                 "inserted": sum(e.inserted for e in episodes),

@@ -7,7 +7,10 @@ during each, then the open-loop insertion from the final rest-pose estimate; the
 :class:`tacgraph_gym.envs.episode.EpisodeRunner`'s, as in the env, and each is scored
 against the simulator's ground truth.
 
-Runs cover objects × regimes × estimators × policies × episodes, for one tactile source::
+Runs cover objects × regimes × clearances × budgets × estimators × policies × episodes, for
+one tactile source. A budget caps the policy's pokes; the ``hindsight`` reference
+(:mod:`policies.evaluation.hindsight`) replays each grasp with every candidate poke and runs
+once per grasp for all budgets together::
 
     if __name__ == "__main__":  # the default two workers are processes of their own
         result = run_evaluation(EvaluationConfig(objects=("wrench",), episodes=2))
@@ -31,15 +34,17 @@ import itertools
 import multiprocessing
 import time
 import zlib
+from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from tqdm import tqdm
 
 from estimation.interface import Estimator
 from estimation.registry import ESTIMATORS, EstimatorSpec
-from policies.evaluation.config import EvaluationConfig, object_label
+from policies.evaluation.config import HINDSIGHT, EvaluationConfig, object_label
+from policies.evaluation.hindsight import hindsight_best
 from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
 from policies.scripted import make_policy
 from policies.stamp import Stamp
@@ -83,20 +88,46 @@ def _keyed_rng(episode_seed: int, *names: str) -> np.random.Generator:
 
 @dataclass(frozen=True)
 class _Task:
-    """One episode to run; ``index`` is its place in the result."""
+    """One grasp to run for one policy: at one budget, or at every budget for hindsight."""
 
-    index: int
     object_spec: str
     regime: str
+    clearance_mm: float
+    budgets: tuple[int, ...]
     estimator: str
     policy: str
     seed: int
 
 
-def _run_episode(
+def _run_task(
     config: EvaluationConfig, estimator_specs: dict[str, EstimatorSpec], task: _Task
+) -> list[EpisodeResult]:
+    """The task's episodes: the policy's at its budget, or the hindsight search's at each.
+
+    Args:
+        config: The run's config.
+        estimator_specs: name -> its :class:`~estimation.registry.EstimatorSpec`, resolved in
+            the parent process so that estimators registered at run time reach the workers
+            too.
+        task: Which grasp, policy and budget(s).
+    """
+    if task.policy == HINDSIGHT:
+        best = hindsight_best(
+            lambda pokes: _play(config, estimator_specs, task, len(pokes), pokes),
+            task.budgets,
+        )
+        return [replace(best[budget], budget=budget) for budget in task.budgets]
+    return [_play(config, estimator_specs, task, task.budgets[0], None)]
+
+
+def _play(
+    config: EvaluationConfig,
+    estimator_specs: dict[str, EstimatorSpec],
+    task: _Task,
+    budget: int,
+    pokes_given: Sequence[Poke] | None,
 ) -> EpisodeResult:
-    """Runs one episode: grasp, reset, the policy's pokes with updates, insertion.
+    """Runs one episode: grasp, reset, pokes with updates, insertion.
 
     Every episode gets a world of its own: a reused world's t = 0 truth still reports the
     previous episode's last contact (PyBullet's contact points are only refreshed by a
@@ -105,10 +136,11 @@ def _run_episode(
 
     Args:
         config: The run's config.
-        estimator_specs: name -> its :class:`~estimation.registry.EstimatorSpec`, resolved in
-            the parent process so that
-            estimators registered at run time reach the workers too.
+        estimator_specs: The estimators' specs, by name.
         task: Which episode.
+        budget: The most pokes the policy may make.
+        pokes_given: Make exactly these pokes instead of asking the task's policy (the
+            hindsight search's replays).
     """
     start = time.perf_counter()
     label = object_label(task.object_spec)
@@ -118,20 +150,28 @@ def _run_episode(
     kwargs = {"config": config.oracle_noise} if config.tactile == "oracle" else {}
     source: TactileSource = make_tactile_source(config.tactile, **kwargs)
     estimator: Estimator = estimator_specs[task.estimator].build(task.estimator)
-    policy = make_policy(task.policy)
-    with TactileWorld(config.world_config(task.object_spec, task.regime)) as world:
+    world_config = config.world_config(task.object_spec, task.regime, task.clearance_mm)
+    with TactileWorld(world_config) as world:
         episode = EpisodeRunner(world, source, estimator)
-        policy.reset(
-            episode.scene, policy_rng(task.seed, label, task.regime, config.tactile, task.policy)
-        )
+        policy = None
+        if pokes_given is None:
+            policy = make_policy(task.policy)
+            rng = policy_rng(task.seed, label, task.regime, config.tactile, task.policy)
+            policy.reset(episode.scene, rng)
         step = episode.reset(task.seed, sensor_rng, estimator_rng)
-        policy.observe(step.observation)
         steps = [StepResult.of(step)]
         pokes: list[Poke] = []
-        while (poke := policy.next_poke(step.estimate, len(pokes))) is not None:
+        while len(pokes) < budget:
+            if policy is None:
+                assert pokes_given is not None
+                poke: Poke | None = pokes_given[len(pokes)]
+            else:
+                policy.observe(step.observation)
+                poke = policy.next_poke(step.estimate, len(pokes))
+            if poke is None:
+                break
             step = episode.poke(poke)
             pokes.append(poke)
-            policy.observe(step.observation)
             steps.append(StepResult.of(step))
         insertion = episode.insert()
     return EpisodeResult(
@@ -141,6 +181,8 @@ def _run_episode(
         tactile=config.tactile,
         policy=task.policy,
         seed=task.seed,
+        budget=budget,
+        clearance_mm=task.clearance_mm,
         steps=tuple(steps),
         final_add_mm=steps[-1].add_mm,
         inserted=insertion.success,
@@ -152,18 +194,43 @@ def _run_episode(
 
 
 def _tasks(config: EvaluationConfig) -> list[_Task]:
-    """Every episode, in the result's order (which keeps each (object, regime) together)."""
-    combinations = itertools.product(
-        config.objects, config.regimes, config.estimators, config.policies, range(config.episodes)
+    """Every task: per object, regime, clearance, budget (but hindsight's), estimator, policy."""
+    tasks = []
+    for object_spec, regime, clearance, estimator, policy, episode in itertools.product(
+        config.objects,
+        config.regimes,
+        config.clearances_mm,
+        config.estimators,
+        config.policies,
+        range(config.episodes),
+    ):
+        seed = config.seed + episode
+        groups = [config.budgets] if policy == HINDSIGHT else [(b,) for b in config.budgets]
+        tasks += [
+            _Task(object_spec, regime, clearance, budgets, estimator, policy, seed)
+            for budgets in groups
+        ]
+    return tasks
+
+
+def _order(config: EvaluationConfig, episode: EpisodeResult) -> tuple[int, ...]:
+    """Where an episode goes in the result (see :class:`EvaluationResult`)."""
+    labels = [object_label(spec) for spec in config.objects]
+    return (
+        labels.index(episode.object),
+        config.regimes.index(episode.regime),
+        config.clearances_mm.index(episode.clearance_mm),
+        config.budgets.index(episode.budget),
+        config.estimators.index(episode.estimator),
+        config.policies.index(episode.policy),
+        episode.seed,
     )
-    return [
-        _Task(index, object_spec, regime, estimator, policy, config.seed + episode)
-        for index, (object_spec, regime, estimator, policy, episode) in enumerate(combinations)
-    ]
 
 
 def _preflight(config: EvaluationConfig) -> dict[str, EstimatorSpec]:
-    """Fails fast, before any episode: every estimator imports, every object builds a world.
+    """Fails fast, before any episode: every estimator imports, every world builds.
+
+    A world per object and clearance (its fixture must fit).
 
     Returns:
         The estimators' specs, by name.
@@ -176,8 +243,8 @@ def _preflight(config: EvaluationConfig) -> dict[str, EstimatorSpec]:
             raise RuntimeError(
                 f"estimator {name!r} ({spec.target}) cannot be loaded: {error}"
             ) from error
-    for object_spec in config.objects:
-        TactileWorld(config.world_config(object_spec, "tactile")).close()
+    for object_spec, clearance_mm in itertools.product(config.objects, config.clearances_mm):
+        TactileWorld(config.world_config(object_spec, "tactile", clearance_mm)).close()
     return specs
 
 
@@ -203,16 +270,16 @@ def run_evaluation(
     start = time.perf_counter()
     specs = _preflight(config)
     tasks = _tasks(config)
-    results: list[EpisodeResult | None] = [None] * len(tasks)
+    results: list[EpisodeResult] = []
     workers = min(config.workers, len(tasks))
-    with tqdm(total=len(tasks), desc="evaluate", unit="episode", disable=not progress) as bar:
+    with tqdm(total=len(tasks), desc="evaluate", unit="grasp", disable=not progress) as bar:
         if workers == 1:
             for task in tasks:
-                results[task.index] = _run_episode(config, specs, task)
+                results += _run_task(config, specs, task)
                 bar.update()
         else:
             _run_parallel(config, specs, tasks, results, workers, bar)
-    episodes = tuple(result for result in results if result is not None)
+    episodes = tuple(sorted(results, key=lambda episode: _order(config, episode)))
     return EvaluationResult(config, episodes, time.perf_counter() - start, stamp)
 
 
@@ -220,18 +287,16 @@ def _run_parallel(
     config: EvaluationConfig,
     specs: dict[str, EstimatorSpec],
     tasks: list[_Task],
-    results: list[EpisodeResult | None],
+    results: list[EpisodeResult],
     workers: int,
     bar: tqdm,
 ) -> None:
-    """Runs the tasks in ``workers`` spawned processes, filling ``results`` by task index."""
+    """Runs the tasks in ``workers`` spawned processes, adding their episodes to ``results``."""
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures: dict[Future, int] = {
-            pool.submit(_run_episode, config, specs, task): task.index for task in tasks
-        }
+        futures: list[Future] = [pool.submit(_run_task, config, specs, task) for task in tasks]
         for future in as_completed(futures):
-            results[futures[future]] = future.result()
+            results += future.result()
             bar.update()
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)

@@ -9,7 +9,9 @@ euclidean errors. The env takes each step from an action; the evaluation
 
 from __future__ import annotations
 
+import functools
 import time
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -78,22 +80,32 @@ class StepScorer:
         )
 
 
-class EpisodeStep(NamedTuple):
+@dataclass(frozen=True)
+class EpisodeStep:
     """One step of an episode: what the world gave, what the estimator made of it.
 
     Attributes:
         frame: The world's frame (the reading and the truth behind it).
         observation: The tactile source's observation of it (the estimator's input).
         estimate: The estimator's output.
-        errors: The estimate scored against the frame's truth.
         update_ms: Wall time of the estimator's reset (t = 0) or update, ms.
+        scorer: Scores the estimate against the frame's truth, for :attr:`errors`.
     """
 
     frame: Frame
     observation: Observation
     estimate: Estimate
-    errors: StepErrors
     update_ms: float
+    scorer: StepScorer = field(repr=False)
+
+    @functools.cached_property
+    def errors(self) -> StepErrors:
+        """The estimate scored against the frame's truth, computed when first read.
+
+        Scoring costs a few ms an object, up to 25 ms for one with many symmetries (the
+        cylinder's 64): a training loop that never reads it never pays for it.
+        """
+        return self.scorer.score(self.frame.truth, self.estimate)
 
 
 class EpisodeRunner:
@@ -161,5 +173,4 @@ class EpisodeRunner:
     ) -> EpisodeStep:
         update_ms = 1e3 * (time.perf_counter() - start_s)
         self._estimate = estimate
-        errors = self.scorer.score(frame.truth, estimate)
-        return EpisodeStep(frame, observation, estimate, errors, update_ms)
+        return EpisodeStep(frame, observation, estimate, update_ms, self.scorer)

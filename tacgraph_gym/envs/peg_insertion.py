@@ -52,17 +52,23 @@ from tacgraph_gym.tactile.source import (
 __all__ = ["PegInsertionConfig", "PegInsertionDiscreteEnv", "PegInsertionEnv", "decode_action"]
 
 
+#: ``action[4]`` above this commits (see :func:`decode_action`).
+COMMIT_THRESHOLD = 0.8
+
+
 def decode_action(
     action: np.ndarray,
     force_threshold_n: float,
     region_m: tuple[tuple[float, float], tuple[float, float]] = DEFAULT_POKE_REGION_M,
+    commit_threshold: float = COMMIT_THRESHOLD,
 ) -> Poke | None:
     """The poke a continuous action in [-1, 1]^5 asks for, or None for a commit.
 
     ``action[:4]`` is the poke (:meth:`Poke.from_action` over ``region_m``, world frame, m);
-    ``action[4] > 0`` commits to the insertion. The env and trained policies decode alike.
+    ``action[4] > commit_threshold`` commits to the insertion. The env and trained policies
+    decode alike.
     """
-    if action[POKE_ACTION_DIM] > 0:
+    if action[POKE_ACTION_DIM] > commit_threshold:
         return None
     return Poke.from_action(
         action[:POKE_ACTION_DIM], region_m=region_m, force_threshold_n=force_threshold_n
@@ -87,8 +93,16 @@ class PegInsertionConfig:
         tactile_kwargs: Passed to the tactile source, e.g. ``{"config": OracleNoiseConfig()}``
             (copied).
         vision: Add the external camera's cloud at t = 0 (the paper's vision+tactile regime).
-        max_pokes: Pokes per episode; the poke that reaches it also inserts (0: the first
-            step inserts).
+        max_pokes: Pokes per episode (the budget); the poke that reaches it also inserts (0:
+            the first step inserts).
+        clearance_mm: The fixture's total clearance, mm (the hole is the object's
+            cross-section grown by half of it on every side).
+        commit_threshold: The continuous env commits when ``action[4]`` exceeds this, in
+            [-1, 1): at 0.8 a uniformly random action commits one time in ten.
+        score_steps: Score every step's estimate against the truth for ``info``
+            (``add_mm``, ``contact_error_mm``, ``force_error_n``); False scores only the
+            last step of an episode (training reads none of it, and scoring costs up to
+            25 ms a step).
         poke_force_threshold_n: Every poke stops at this grasp force, N.
         tactile_images: Add both pads' RGB images to the observation.
         tactile_image_stride: The images keep every n-th pixel row and column (2: a 120 x 160
@@ -100,8 +114,8 @@ class PegInsertionConfig:
         render_size_px: (H, W) of ``render()``.
         render_camera: Viewpoint of ``render()`` (distance, yaw, pitch); it looks at the true
             object's centre.
-        world: The world's other settings; its ``object`` and ``vision`` are replaced by the
-            fields above.
+        world: The world's other settings; its ``object``, ``vision`` and
+            ``env.clearance_m`` are replaced by the fields above.
 
     Raises:
         ValueError: For an unknown estimator or tactile source (the message lists the known
@@ -115,6 +129,9 @@ class PegInsertionConfig:
     tactile_kwargs: dict[str, Any] = field(default_factory=dict)
     vision: bool = False
     max_pokes: int = 3
+    clearance_mm: float = 3.0
+    commit_threshold: float = COMMIT_THRESHOLD
+    score_steps: bool = True
     poke_force_threshold_n: float = 3.0
     tactile_images: bool = False
     tactile_image_stride: int = 2
@@ -140,8 +157,13 @@ class PegInsertionConfig:
         check_int("tactile_image_stride", self.tactile_image_stride, 1)
         for name in ("information_weight", "poke_cost", "success_bonus"):
             check_number(name, getattr(self, name))
-        for name in ("poke_force_threshold_n", "max_information_nats"):
+        for name in ("poke_force_threshold_n", "max_information_nats", "clearance_mm"):
             check_positive(name, getattr(self, name))
+        if not -1.0 <= check_number("commit_threshold", self.commit_threshold) < 1.0:
+            raise ValueError(f"commit_threshold must be in [-1, 1), got {self.commit_threshold}")
+        for name in ("vision", "tactile_images", "score_steps"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         size = self.render_size_px
         if len(size) != 2 or not all(isinstance(n, int | np.integer) and n > 0 for n in size):
             raise ValueError(f"render_size_px must be two positive integers, got {size!r}")
@@ -152,7 +174,10 @@ class PegInsertionConfig:
 
     def world_config(self) -> WorldConfig:
         """The world of this env."""
-        return dataclasses.replace(self.world, object=self.object, vision=bool(self.vision))
+        env = dataclasses.replace(self.world.env, clearance_m=1e-3 * self.clearance_mm)
+        return dataclasses.replace(
+            self.world, object=self.object, vision=bool(self.vision), env=env
+        )
 
 
 @dataclass
@@ -174,7 +199,8 @@ class PegInsertionEnv(gym.Env):
     A parallel-jaw gripper with two gel pads holds an object in an elastic grasp
     (:class:`~tacgraph_gym.sim.world.TactileWorld`). Each step either pokes the object against a
     known plate-and-step environment or commits to an open-loop insertion into a fixture
-    with 3 mm clearance, placed from the estimator's rest-pose estimate. The estimator
+    with ``clearance_mm`` of clearance (3 mm by default), placed from the estimator's
+    rest-pose estimate. The estimator
     (TacGraph by default) is updated after every poke with the tactile source's
     measurements; its estimate, expressed in the gripper frame, is what the agent observes.
     The paper's protocol is three fixed pokes, then insert; an active-touch policy chooses
@@ -185,9 +211,11 @@ class PegInsertionEnv(gym.Env):
     ``Box(-1, 1, (5,), float32)``: ``[tilt, azimuth, target_x, target_y, commit]``. The first
     four are :meth:`tacgraph_gym.sim.pokes.Poke.from_action`'s: tilt from vertical over
     [0, 35] deg, azimuth over [-180, 180] deg, the aim point over the environment's poke
-    region (x in [-30, 30] mm, y in [-40, 40] mm for the built-in one). ``commit > 0`` inserts
-    now, without poking. Actions must be finite and within [-1, 1] (``ValueError``
-    otherwise). ``PegInsertionDiscrete-v0`` has ``Discrete(8)`` instead
+    region (x in [-30, 30] mm, y in [-40, 40] mm for the built-in one).
+    ``commit > commit_threshold`` (0.8 by default) inserts now, without poking: a uniformly
+    random action commits one time in ten (at a threshold of 0, half of all random and early
+    policy actions ended the episode at once). Actions must be finite and within [-1, 1]
+    (``ValueError`` otherwise). ``PegInsertionDiscrete-v0`` has ``Discrete(8)`` instead
     (:class:`PegInsertionDiscreteEnv`).
 
     ## Observation Space
@@ -265,7 +293,8 @@ class PegInsertionEnv(gym.Env):
 
     After ``reset`` and every step: ``truth`` (``gripper_T_object_rest``, ``world_T_object``,
     ``contact_point_world``, ``contact_force_world`` (None without contact), ``in_contact``),
-    the estimator's errors ``add_mm`` (ADD of the object pose o_t over
+    the estimator's errors (every step with ``score_steps``, else the last step only, None
+    before it) ``add_mm`` (ADD of the object pose o_t over
     :data:`~tacgraph_gym.envs.episode.ADD_POINTS` surface points,
     up to the object's symmetries), ``contact_error_mm`` and ``force_error_n`` (None unless
     both the truth and the estimate have a contact), ``estimate_trusted``, ``pokes_used``;
@@ -285,7 +314,10 @@ class PegInsertionEnv(gym.Env):
     | ``estimator``, ``estimator_kwargs`` | ``"tacgraph"``, ``{}`` | the estimator in the loop |
     | ``tactile``, ``tactile_kwargs`` | ``learned`` (else ``oracle``), ``{}`` | tactile source |
     | ``vision`` | False | add the camera's cloud at t = 0 |
-    | ``max_pokes`` | 3 | pokes before the insertion is forced |
+    | ``max_pokes`` | 3 | the poke budget: pokes before the insertion is forced |
+    | ``clearance_mm`` | 3.0 | the fixture's total clearance, mm |
+    | ``commit_threshold`` | 0.8 | ``action[4]`` above it commits (continuous env) |
+    | ``score_steps`` | True | score every step for ``info`` (False: only the last) |
     | ``poke_force_threshold_n`` | 3.0 N | every poke stops at this grasp force |
     | ``tactile_images``, ``tactile_image_stride`` | False, 2 | add the pads' images, strided |
     | ``information_weight``, ``max_information_nats`` | 1.0, 10.0 nats | the information term |
@@ -431,7 +463,10 @@ class PegInsertionEnv(gym.Env):
         if np.any(np.abs(a) > 1.0 + 1e-6):
             raise ValueError(f"action must lie in [-1, 1]^{POKE_ACTION_DIM + 1}, got {a}")
         return decode_action(
-            a, self.config.poke_force_threshold_n, self._world.environment.poke_region_m
+            a,
+            self.config.poke_force_threshold_n,
+            self._world.environment.poke_region_m,
+            self.config.commit_threshold,
         )
 
     # ------------------------------------------------------------------------- observation
@@ -459,8 +494,10 @@ class PegInsertionEnv(gym.Env):
     # ------------------------------------------------------------------------- info
     def _info(self) -> dict[str, Any]:
         episode = self._latest()
-        frame, estimate, errors = episode.step.frame, episode.step.estimate, episode.step.errors
+        frame, estimate = episode.step.frame, episode.step.estimate
         truth = frame.truth
+        scored = self.config.score_steps or episode.done
+        errors = episode.step.errors if scored else None
         return {
             "truth": {
                 "gripper_T_object_rest": truth.gripper_T_object_rest.copy(),
@@ -469,9 +506,9 @@ class PegInsertionEnv(gym.Env):
                 "contact_force_world": _copy_or_none(truth.contact_force_world),
                 "in_contact": frame.in_contact,
             },
-            "add_mm": errors.add_mm,
-            "contact_error_mm": errors.contact_error_mm,
-            "force_error_n": errors.force_error_n,
+            "add_mm": None if errors is None else errors.add_mm,
+            "contact_error_mm": None if errors is None else errors.contact_error_mm,
+            "force_error_n": None if errors is None else errors.force_error_n,
             "estimate_trusted": bool(estimate.trusted),
             "pokes_used": episode.pokes_used,
         }

@@ -119,6 +119,8 @@ def test_tables_aggregate_as_hand_computed(tmp_path):
             tactile="oracle",
             policy="scripted",
             seed=0,
+            budget=3,
+            clearance_mm=3.0,
             steps=steps,
             final_add_mm=adds[1],
             inserted=inserted,

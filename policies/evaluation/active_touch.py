@@ -1,0 +1,195 @@
+"""Does the choice of poke matter? Insertion and final ADD against poke budget and clearance.
+
+Every policy is shown beside two references run on the same grasps: ``random`` pokes (the
+floor) and ``hindsight`` (the ceiling, :mod:`policies.evaluation.hindsight`). The share of
+the floor-to-ceiling gap that a policy closes is
+
+    gap closed = (policy's successes − random's) / (hindsight's − random's)
+
+over the same grasps, undefined (—) where the ceiling does not rise above the floor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from policies.evaluation.config import HINDSIGHT
+from policies.evaluation.results import EpisodeResult, EvaluationResult
+from policies.markdown import section
+
+__all__ = ["RANDOM", "active_touch_figure", "active_touch_markdown", "gap_closed", "wanted"]
+
+#: The floor's policy name.
+RANDOM = "random"
+
+
+def wanted(result: EvaluationResult) -> bool:
+    """Whether a run measured what this section reports.
+
+    Several budgets or clearances, or the hindsight reference.
+    """
+    config = result.config
+    return len(config.budgets) > 1 or len(config.clearances_mm) > 1 or HINDSIGHT in config.policies
+
+
+def _cell(result: EvaluationResult, policy: str, budget: int, clearance_mm: float,
+          objects: Iterable[str] | None = None) -> list[EpisodeResult]:  # fmt: skip
+    chosen = None if objects is None else set(objects)
+    return [
+        episode
+        for episode in result.episodes
+        if episode.policy == policy
+        and episode.budget == budget
+        and episode.clearance_mm == clearance_mm
+        and (chosen is None or episode.object in chosen)
+    ]
+
+
+def gap_closed(policy: int, floor: int, ceiling: int) -> float | None:
+    """The share of the floor-to-ceiling gap a policy's success count closes, or None.
+
+    Args:
+        policy: The policy's successes.
+        floor: The random policy's, on the same grasps.
+        ceiling: The hindsight policy's, on the same grasps.
+    """
+    return None if ceiling <= floor else (policy - floor) / (ceiling - floor)
+
+
+def active_touch_markdown(result: EvaluationResult, level: int = 3) -> list[str]:
+    """The section's tables, as Markdown lines: success and ADD, gap closed, per object."""
+    config = result.config
+    labels = list(dict.fromkeys(episode.object for episode in result.episodes))
+    lines = ["", f"{'#' * level} Active touch: insertion against poke budget and clearance", ""]
+    lines.append(
+        "Each cell: insertions that succeeded / episodes, then the mean final ADD (mm), over "
+        f"{', '.join(labels)} on the same grasps (seeds {config.seed}–"
+        f"{config.seed + config.episodes - 1}). `random`: uniformly random pokes (the floor); "
+        "`hindsight`: the candidate poke that turns out best, chosen with the truth "
+        "(exhaustive at budget 1, greedy beyond; the ceiling). A budget is the most pokes a "
+        "policy may make; the pokes column is the mean it made."
+    )
+    header = ["Policy"] + [f"{b} poke{'s' * (b != 1)}" for b in config.budgets] + ["pokes"]
+    for clearance in config.clearances_mm:
+        rows = []
+        for policy in config.policies:
+            cells, pokes = [], []
+            for budget in config.budgets:
+                episodes = _cell(result, policy, budget, clearance)
+                inserted = sum(episode.inserted for episode in episodes)
+                add = np.mean([episode.final_add_mm for episode in episodes])
+                cells.append(f"{inserted} / {len(episodes)} · {add:.2f}")
+                pokes.append(np.mean([len(episode.pokes) for episode in episodes]))
+            rows.append([policy, *cells, " / ".join(f"{p:.2f}" for p in pokes)])
+        lines += section(f"Clearance {clearance:g} mm", header, rows, level=level + 1)
+    lines += _gap_table(result, level)
+    lines += _object_table(result, level)
+    return lines
+
+
+def _gap_table(result: EvaluationResult, level: int) -> list[str]:
+    config = result.config
+    if RANDOM not in config.policies or HINDSIGHT not in config.policies:
+        return [
+            "",
+            "(Run `random` and `hindsight` among the policies for the share of the gap each "
+            "policy closes.)",
+        ]
+    columns = [(c, b) for c in config.clearances_mm for b in config.budgets]
+    header = ["Policy"] + [f"{c:g} mm, {b} poke{'s' * (b != 1)}" for c, b in columns]
+    rows = []
+    for policy in config.policies:
+        if policy in (RANDOM, HINDSIGHT):
+            continue
+        cells = []
+        for clearance, budget in columns:
+            counts = [
+                sum(e.inserted for e in _cell(result, name, budget, clearance))
+                for name in (policy, RANDOM, HINDSIGHT)
+            ]
+            share = gap_closed(*counts)
+            cells.append("—" if share is None else f"{100 * share:.0f} %")
+        rows.append([policy, *cells])
+    note = (
+        "(policy − random) / (hindsight − random) in successes on the same grasps; — where "
+        "hindsight does no better than random."
+    )
+    return section("Share of the random-to-hindsight gap closed", header, rows, note, level + 1)
+
+
+def _object_table(result: EvaluationResult, level: int) -> list[str]:
+    config = result.config
+    labels = list(dict.fromkeys(episode.object for episode in result.episodes))
+    header = ["Object", "Clearance", "Budget", *config.policies]
+    rows = []
+    for label in labels:
+        for clearance in config.clearances_mm:
+            for budget in config.budgets:
+                cells = []
+                for policy in config.policies:
+                    episodes = _cell(result, policy, budget, clearance, [label])
+                    cells.append(f"{sum(e.inserted for e in episodes)} / {len(episodes)}")
+                rows.append([label, f"{clearance:g} mm", str(budget), *cells])
+    return section("Insertions per object", header, rows, level=level + 1)
+
+
+def active_touch_figure(result: EvaluationResult, path: str | Path) -> Path:
+    """A PNG: success rate and final ADD against the poke budget.
+
+    Success rate on top, mean final ADD below, a panel per clearance, a line per policy (the
+    references dashed).
+
+    Returns:
+        The path written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    config = result.config
+    budgets = list(config.budgets)
+    columns = len(config.clearances_mm)
+    figure, axes = plt.subplots(
+        2, columns, figsize=(3.6 * columns + 1.2, 5.6), sharex=True, squeeze=False,
+        constrained_layout=True,
+    )  # fmt: skip
+    styles = {RANDOM: ("0.45", "--", "s"), HINDSIGHT: ("black", "--", "^")}
+    palette = iter(f"C{i}" for i in range(10))
+    colors = {policy: styles.get(policy, (next(palette), "-", "o")) for policy in config.policies}
+    episodes_per_point = 0
+    for column, clearance in enumerate(config.clearances_mm):
+        top, bottom = axes[0, column], axes[1, column]
+        for policy in config.policies:
+            color, line, marker = colors[policy]
+            rates, adds = [], []
+            for budget in budgets:
+                episodes = _cell(result, policy, budget, clearance)
+                episodes_per_point = max(episodes_per_point, len(episodes))
+                rates.append(np.mean([e.inserted for e in episodes]))
+                adds.append(np.mean([e.final_add_mm for e in episodes]))
+            top.plot(budgets, rates, line, color=color, marker=marker, label=policy)
+            bottom.plot(budgets, adds, line, color=color, marker=marker, label=policy)
+        top.set_title(f"clearance {clearance:g} mm")
+        top.set_ylim(min(0.5, top.get_ylim()[0]), 1.02)
+        top.grid(alpha=0.3)
+        bottom.set_yscale("log")  # a few lost grasps would flatten everything else
+        bottom.grid(alpha=0.3, which="both")
+        bottom.set_xlabel("poke budget")
+        bottom.set_xticks(budgets)
+    axes[0, 0].set_ylabel("insertion success rate")
+    axes[1, 0].set_ylabel("final ADD (mm)")
+    axes[0, -1].legend(loc="lower right", fontsize=8)
+    labels = ", ".join(dict.fromkeys(episode.object for episode in result.episodes))
+    figure.suptitle(
+        f"Active touch ({labels}), episodes per point: {episodes_per_point}; "
+        f"{config.tactile} tactile inputs",
+        fontsize=9,
+    )
+    target = Path(path)
+    figure.savefig(target, dpi=110)
+    plt.close(figure)
+    return target
