@@ -2,7 +2,8 @@
 
 Vectorised envs (``SubprocVecEnv`` for more than one), TensorBoard logs, an evaluation
 callback, periodic checkpoints, ``--resume`` from the newest checkpoint, a progress bar, and
-at the end the model, its config and a learning-curve PNG in ``--out``.
+at the end the model, its config and a learning curve (evaluation return and insertion
+success rate over steps) in ``--out``.
 """
 
 from __future__ import annotations
@@ -12,13 +13,14 @@ import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from estimation.validate import check_positive_int
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
     from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -85,6 +87,19 @@ class TrainConfig:
             check_positive_int("n_steps", self.n_steps)
 
 
+def env_id_of(config: TrainConfig) -> str:
+    """The registered env id that ``config.algo`` trains on."""
+    return ALGORITHMS[config.algo]
+
+
+def run_title(config: TrainConfig) -> str:
+    """The run in a line: algorithm, env id, object and budget."""
+    return (
+        f"{config.algo.upper()} on {env_id_of(config)}, {Path(config.object).stem}, "
+        f"{config.timesteps:,} steps"
+    )
+
+
 def import_sb3() -> ModuleType:
     """The ``stable_baselines3`` package, or RuntimeError with the command that installs it."""
     try:
@@ -111,6 +126,52 @@ def latest_checkpoint(out: Path) -> tuple[Path, int] | None:
         if match and (best is None or int(match.group(1)) > best[1]):
             best = (path, int(match.group(1)))
     return best
+
+
+class Evaluations(NamedTuple):
+    """The points of ``eval/evaluations.npz`` (SB3's EvalCallback log), one row each.
+
+    Attributes:
+        timesteps: (N,) environment steps at each evaluation.
+        results: (N, E) return of each of the E episodes.
+        ep_lengths: (N, E) steps of each episode.
+        successes: (N, E) whether each episode inserted; None where the log has none.
+    """
+
+    timesteps: np.ndarray
+    results: np.ndarray
+    ep_lengths: np.ndarray
+    successes: np.ndarray | None
+
+    @property
+    def episodes(self) -> int:
+        """Episodes per evaluation (E)."""
+        return int(self.results.shape[1])
+
+
+def load_evaluations(path: Path, up_to: int | None = None) -> Evaluations | None:
+    """The evaluations saved at ``path``, those after step ``up_to`` left out.
+
+    Returns:
+        None if the file is missing or no evaluation is left.
+    """
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        timesteps = np.asarray(data["timesteps"])
+        arrays = [np.asarray(data[key]) for key in ("results", "ep_lengths")]
+        successes = np.asarray(data["successes"], dtype=bool) if "successes" in data else None
+    if successes is not None and len(successes) != len(timesteps):
+        successes = None  # SB3 logs them only where the env reported them: they would not align
+    keep = timesteps <= up_to if up_to is not None else np.ones(len(timesteps), dtype=bool)
+    if not keep.any():
+        return None
+    return Evaluations(
+        timesteps[keep],
+        arrays[0][keep],
+        arrays[1][keep],
+        None if successes is None else successes[keep],
+    )
 
 
 def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> BaseAlgorithm:
@@ -204,7 +265,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> B
             tb_log_name=config.algo,
         )
         model.save(out / "model.zip")
-        plot_learning_curve(out)
+        if (out / "eval" / "evaluations.npz").exists():
+            plot_learning_curve(out, config)
     finally:
         env.close()
         eval_env.close()
@@ -230,28 +292,58 @@ def _progress_callback(total: int, initial: int) -> BaseCallback:
     return Progress()
 
 
-def plot_learning_curve(out: Path) -> Path | None:
-    """learning_curve.png: evaluation return (mean ± std) and the insertion rate over steps."""
-    import matplotlib
+def learning_curve_figure(evaluations: Evaluations, title: str) -> Figure:
+    """Evaluation return (mean ± std) above the insertion success rate, over steps.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Args:
+        evaluations: The points to draw; without successes the lower panel says so.
+        title: The figure's title (see :func:`run_title`).
 
-    path = out / "eval" / "evaluations.npz"
-    if not path.exists():
-        return None
-    data = np.load(path)
-    steps, results = data["timesteps"], data["results"]
-    figure, axis = plt.subplots(figsize=(6, 3.6), constrained_layout=True)
-    mean, std = results.mean(axis=1), results.std(axis=1)
-    axis.plot(steps, mean, color="tab:blue", label="evaluation return")
-    axis.fill_between(steps, mean - std, mean + std, color="tab:blue", alpha=0.2)
-    axis.set_xlabel("environment steps")
-    axis.set_ylabel("return (deterministic policy)")
-    axis.set_title(f"{out.name}: PegInsertion-v0 learning curve")
-    axis.grid(alpha=0.3)
-    axis.legend(loc="lower right")
+    Returns:
+        A figure of two panels sharing the step axis: the return (a mean line and a ±std
+        band) and the success rate in [0, 1]; each legend states the episodes per point.
+    """
+    from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
+
+    steps, episodes = evaluations.timesteps, evaluations.episodes
+    per_point = f"{episodes} episode{'s' if episodes > 1 else ''} per point"
+    figure = Figure(figsize=(6.4, 5.0), layout="constrained")
+    returns, rate = figure.subplots(2, 1, sharex=True, height_ratios=(3, 2))
+    mean, std = evaluations.results.mean(axis=1), evaluations.results.std(axis=1)
+    returns.plot(steps, mean, "o-", color="tab:blue", ms=3, label=f"mean return ({per_point})")
+    returns.fill_between(steps, mean - std, mean + std, color="tab:blue", alpha=0.2, label="± std")
+    returns.set_ylabel("return (deterministic policy)")
+    returns.legend(loc="best", fontsize="small")
+    if evaluations.successes is not None:
+        rate.plot(
+            steps,
+            evaluations.successes.mean(axis=1),
+            "o-",
+            color="tab:green",
+            ms=3,
+            label=f"insertion success rate ({per_point})",
+        )
+        rate.legend(loc="best", fontsize="small")
+    else:
+        rate.text(0.5, 0.5, "no success information", ha="center", transform=rate.transAxes)
+    rate.set_ylim(-0.05, 1.05)
+    rate.set_ylabel("success rate")
+    rate.set_xlabel("environment steps")
+    for axis in (returns, rate):
+        axis.grid(alpha=0.3)
+    figure.suptitle(title)
+    return figure
+
+
+def plot_learning_curve(out: Path, config: TrainConfig) -> Path:
+    """Writes ``learning_curve.png`` in ``out`` from ``eval/evaluations.npz`` and returns it.
+
+    Raises:
+        FileNotFoundError: If ``out`` holds no evaluations.
+    """
+    evaluations = load_evaluations(out / "eval" / "evaluations.npz")
+    if evaluations is None:
+        raise FileNotFoundError(f"no evaluations in {out / 'eval'}: train a run there first")
     target = out / "learning_curve.png"
-    figure.savefig(target, dpi=110)
-    plt.close(figure)
+    learning_curve_figure(evaluations, f"{out.name}: {run_title(config)}").savefig(target, dpi=110)
     return target

@@ -8,7 +8,13 @@ import pytest
 
 import tacgraph_gym  # noqa: F401  (registers the envs)
 from policies.cli import main
-from policies.train import TrainConfig, latest_checkpoint
+from policies.train import (
+    Evaluations,
+    TrainConfig,
+    latest_checkpoint,
+    learning_curve_figure,
+    run_title,
+)
 
 
 def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
@@ -46,6 +52,28 @@ def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
     action, _ = model.predict(observation, deterministic=True)
     assert env.action_space.contains(action.astype(np.float32))
     env.close()
+
+
+def test_the_curve_draws_the_return_band_and_the_success_rate():
+    evaluations = Evaluations(
+        timesteps=np.array([8, 16, 24]),
+        results=np.array([[1.0, 3.0, 2.0], [4.0, 4.0, 1.0], [9.0, 7.0, 8.0]]),
+        ep_lengths=np.full((3, 3), 4),
+        successes=np.array([[False, False, True], [True, False, True], [True, True, True]]),
+    )
+    config = TrainConfig(algo="sac", object="meshes/peg.obj", timesteps=24)
+    figure = learning_curve_figure(evaluations, run_title(config))
+    returns, rate = figure.axes
+    (mean,) = returns.get_lines()
+    assert np.allclose(mean.get_ydata(), [2.0, 3.0, 8.0])
+    assert "3 episodes per point" in mean.get_label()
+    assert len(returns.collections) == 1  # the ± std band
+    (success,) = rate.get_lines()
+    assert np.allclose(success.get_ydata(), [1 / 3, 2 / 3, 1.0])
+    assert "success" in success.get_label() and "3 episodes per point" in success.get_label()
+    low, high = rate.get_ylim()
+    assert low <= 0.0 and 1.0 <= high < 1.1
+    assert figure.get_suptitle() == "SAC on TacGraph/PegInsertion-v0, peg, 24 steps"
 
 
 def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
