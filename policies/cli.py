@@ -152,11 +152,39 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from policies.train import train
+    from policies.train import run_title, train
 
     config = _train_config(args)
-    train(config, resume=args.resume)
-    print(f"wrote {args.out}/model.zip, checkpoints/, tb/ (tensorboard --logdir {args.out}/tb)")
+    run = train(config, resume=args.resume, progress=not args.quiet)
+    rows = [
+        (run.model_path, "the final model"),
+        (
+            run.checkpoint,
+            f"the final checkpoint ({_count(run.checkpoints, 'checkpoint')} in all, "
+            f"every {run.checkpoint_every} steps and at the end)",
+        ),
+    ]
+    if run.replay_buffer is not None:
+        rows.append((run.replay_buffer, "its replay buffer"))
+    if run.best_model is not None:
+        rows.append((run.best_model, "the model of the best mean evaluation return"))
+    rows += [
+        (
+            run.evaluations,
+            f"{_count(run.evaluation_points, 'evaluation')} of "
+            f"{_count(config.eval_episodes, 'episode')} (every {run.eval_every} steps "
+            "and at the end)",
+        ),
+        (run.curve, "evaluation return and success rate over steps"),
+        (run.config_path, "this run's config"),
+        (run.monitor, f"{_count(run.monitor_episodes, 'training episode')}, one CSV per env"),
+        (run.tensorboard, f"TensorBoard: tensorboard --logdir {run.tensorboard}"),
+    ]
+    start = "" if run.resumed_from is None else f"from step {run.resumed_from} "
+    print(f"{run_title(config)}: trained {start}to step {run.steps}; wrote")
+    width = max(len(str(path)) for path, _ in rows)
+    for path, what in rows:
+        print(f"  {str(path):<{width}}  {what}")
     return 0
 
 
@@ -250,6 +278,11 @@ CONFIG_OF = {
 
 def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def _count(number: int, noun: str) -> str:
+    """The count and the noun, plural unless one: 1 episode, 2 episodes."""
+    return f"{number} {noun}{'' if number == 1 else 's'}"
 
 
 def _joined(items: Iterable[object]) -> str:
@@ -427,7 +460,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--n-envs", type=int, default=train_defaults.n_envs, help="parallel envs (processes)"
     )
-    train.add_argument("--out", default=train_defaults.out, help="output folder")
+    train.add_argument(
+        "--out",
+        default=train_defaults.out,
+        help="output folder of the run (checked before training: not a file, writable)",
+    )
     train.add_argument(
         "--seed", type=int, default=train_defaults.seed, help="seed of envs and algorithm"
     )
@@ -442,10 +479,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint-every",
         type=int,
         default=train_defaults.checkpoint_every,
-        help="steps per checkpoint",
+        help="env steps per checkpoint, over all envs (default: about a tenth of --timesteps); "
+        "a final checkpoint is always written",
     )
     train.add_argument(
-        "--eval-every", type=int, default=train_defaults.eval_every, help="steps per evaluation"
+        "--eval-every",
+        type=int,
+        default=train_defaults.eval_every,
+        help="env steps per evaluation (default: about a tenth of --timesteps); "
+        "a final evaluation is always made",
     )
     train.add_argument(
         "--eval-episodes",
@@ -460,8 +502,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="on-policy rollout length per env (default: from the budget)",
     )
     train.add_argument(
-        "--resume", action="store_true", help="continue from the newest checkpoint in --out"
+        "--resume",
+        action="store_true",
+        help="continue from the newest checkpoint in --out, appending to its logs",
     )
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
     data_defaults = TactileDataConfig()

@@ -1,9 +1,17 @@
 """``tacgraph train``: a Stable-Baselines3 policy on the PegInsertion env, resumable.
 
 Vectorised envs (``SubprocVecEnv`` for more than one), TensorBoard logs, an evaluation
-callback, periodic checkpoints, ``--resume`` from the newest checkpoint, a progress bar, and
-at the end the model, its config and a learning curve (evaluation return and insertion
-success rate over steps) in ``--out``.
+callback, periodic checkpoints, ``--resume`` from the newest checkpoint, a progress bar. A run
+writes, in ``--out``:
+
+- ``model.zip``: the final model; ``best_model.zip``: the one of the best evaluation so far;
+- ``checkpoints/model_<steps>_steps.zip`` (with ``model_replay_buffer_<steps>_steps.pkl``
+  for the off-policy algorithms): every ``checkpoint_every`` steps and at the end;
+- ``eval/evaluations.npz``: SB3's evaluation log (``timesteps``, ``results``,
+  ``ep_lengths``, ``successes``), every ``eval_every`` steps and at the end;
+- ``monitor/<env>.monitor.csv``: every training episode (return, length, time);
+- ``tb/``: TensorBoard logs; ``config.json``: the :class:`TrainConfig`;
+- ``learning_curve.png``: evaluation return and insertion success rate over steps.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ from estimation.validate import check_positive_int
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.base_class import BaseAlgorithm
-    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 
 #: Algorithms by name, and the env id whose action space each fits.
 ALGORITHMS = {
@@ -35,6 +43,9 @@ ALGORITHMS = {
 }
 _ON_POLICY = ("ppo", "a2c")
 
+#: Checkpoints, and evaluations, in a run whose intervals are left to its length.
+POINTS_PER_RUN = 10
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -44,13 +55,14 @@ class TrainConfig:
         algo: An SB3 algorithm name (see :data:`ALGORITHMS`).
         timesteps: Total environment steps (a step is a poke or the insertion).
         n_envs: Parallel envs (processes when more than one).
-        out: Output folder: checkpoints/, tb/ (TensorBoard), eval/, model.zip, config.json,
-            learning_curve.png.
+        out: Output folder (see the module docstring for what a run writes there).
         seed: Seeds the envs and the algorithm.
         object: The env's object (a name or a mesh path).
         particles: TacGraph's K inside the env (small K trains faster).
-        checkpoint_every: Steps between checkpoints (per run, over all envs).
-        eval_every: Steps between evaluations of the current policy.
+        checkpoint_every: Steps between checkpoints, over all envs (None: chosen from the
+            budget, see :attr:`checkpoint_interval`). A final checkpoint is always written.
+        eval_every: Steps between evaluations of the current policy (None: chosen from the
+            budget, see :attr:`eval_interval`). A final evaluation is always made.
         eval_episodes: Episodes per evaluation.
         n_steps: Rollout length per env for on-policy algorithms (None: chosen from the
             budget, ``timesteps // (4 n_envs)`` clipped to [8, 256]).
@@ -66,25 +78,53 @@ class TrainConfig:
     seed: int = 0
     object: str = "wrench"
     particles: int = 4
-    checkpoint_every: int = 1_000
-    eval_every: int = 1_000
+    checkpoint_every: int | None = None
+    eval_every: int | None = None
     eval_episodes: int = 5
     n_steps: int | None = None
 
     def __post_init__(self):
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGORITHMS)}")
-        for name in (
-            "timesteps",
-            "n_envs",
-            "checkpoint_every",
-            "eval_every",
-            "eval_episodes",
-            "particles",
-        ):
+        for name in ("timesteps", "n_envs", "eval_episodes", "particles"):
             check_positive_int(name, getattr(self, name))
-        if self.n_steps is not None:
-            check_positive_int("n_steps", self.n_steps)
+        for name in ("checkpoint_every", "eval_every", "n_steps"):
+            if getattr(self, name) is not None:
+                check_positive_int(name, getattr(self, name))
+
+    @property
+    def checkpoint_interval(self) -> int:
+        """Steps between checkpoints: ``checkpoint_every`` or :func:`interval_for` the run."""
+        return _whole_calls(self.checkpoint_every, self.timesteps, self.n_envs)
+
+    @property
+    def eval_interval(self) -> int:
+        """Steps between evaluations: ``eval_every`` or :func:`interval_for` the run."""
+        return _whole_calls(self.eval_every, self.timesteps, self.n_envs)
+
+
+def interval_for(timesteps: int, n_envs: int, points: int = POINTS_PER_RUN) -> int:
+    """About ``timesteps / points`` steps, to one significant digit, in whole steps of every env.
+
+    Args:
+        timesteps: The run's budget in environment steps, over all envs.
+        n_envs: Parallel envs: the callbacks count steps of all of them at once.
+        points: How many intervals the run should hold.
+
+    Returns:
+        A positive multiple of ``n_envs`` (20,000 steps on 2 envs: 2,000; 16 on 1: 2).
+    """
+    target = max(1, round(timesteps / points))
+    magnitude = 10 ** (len(str(target)) - 1)
+    rounded = (target + magnitude // 2) // magnitude * magnitude
+    return max(1, round(rounded / n_envs)) * n_envs
+
+
+def _whole_calls(every: int | None, timesteps: int, n_envs: int) -> int:
+    """``every`` (or the run's default) as the whole env-steps the callbacks can count."""
+    if every is None:
+        return interval_for(timesteps, n_envs)
+    return max(1, every // n_envs) * n_envs
 
 
 def env_id_of(config: TrainConfig) -> str:
@@ -174,19 +214,76 @@ def load_evaluations(path: Path, up_to: int | None = None) -> Evaluations | None
     )
 
 
-def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> BaseAlgorithm:
-    """Trains (or resumes) and returns the SB3 model (see the module docstring).
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` made: the model and the files of the run.
+
+    Attributes:
+        model: The trained SB3 model.
+        steps: Environment steps the model has taken, over every resume.
+        resumed_from: The step of the checkpoint this call resumed from (None: a new run).
+        out: The run's folder; the paths below are in it.
+        model_path: ``model.zip``, the final model.
+        checkpoint: ``checkpoints/model_<steps>_steps.zip``, the final checkpoint.
+        replay_buffer: The final checkpoint's replay buffer (off-policy algorithms only).
+        checkpoints: Checkpoints in ``checkpoints/``, the final one included.
+        best_model: ``best_model.zip``, the model of the best mean evaluation return.
+        evaluations: ``eval/evaluations.npz``.
+        evaluation_points: Evaluations in it.
+        curve: ``learning_curve.png``.
+        config_path: ``config.json``.
+        monitor: ``monitor/``, one episode log per env.
+        monitor_episodes: Training episodes in the Monitor logs, over every resume.
+        tensorboard: ``tb/``.
+        checkpoint_every: Steps between checkpoints in this run.
+        eval_every: Steps between evaluations in this run.
+    """
+
+    model: BaseAlgorithm
+    steps: int
+    resumed_from: int | None
+    out: Path
+    model_path: Path
+    checkpoint: Path
+    replay_buffer: Path | None
+    checkpoints: int
+    best_model: Path | None
+    evaluations: Path
+    evaluation_points: int
+    curve: Path
+    config_path: Path
+    monitor: Path
+    monitor_episodes: int
+    tensorboard: Path
+    checkpoint_every: int
+    eval_every: int
+
+
+def monitor_episodes(folder: Path) -> int:
+    """Episode rows in the ``*.monitor.csv`` files in ``folder`` (two header lines each)."""
+    rows = 0
+    for path in folder.glob("*.monitor.csv"):
+        with path.open() as file:
+            rows += max(0, sum(1 for _ in file) - 2)
+    return rows
+
+
+def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Trains (or resumes) a model and writes the run's files (see the module docstring).
 
     Args:
         config: The run.
         resume: Continue from the newest checkpoint in ``config.out``.
         progress: Show a tqdm progress bar over environment steps.
 
+    Returns:
+        The model and where each file of the run is.
+
     Raises:
         RuntimeError: Without stable-baselines3, or for ``resume`` without a checkpoint.
     """
     sb3 = import_sb3()
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
+    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -197,80 +294,139 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> B
             f"--resume: no checkpoint in {out / 'checkpoints'}; train without --resume"
         )
     out.mkdir(parents=True, exist_ok=True)
-    env_id = "tacgraph_gym:" + ALGORITHMS[config.algo]
+    done_steps = 0 if checkpoint is None else checkpoint[1]
+    env_id = "tacgraph_gym:" + env_id_of(config)
     env_kwargs = _env_kwargs(config)
-    vec_cls = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
     env = make_vec_env(
         env_id,
         n_envs=config.n_envs,
         seed=config.seed,
-        vec_env_cls=vec_cls,
+        vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
         env_kwargs=env_kwargs,
         monitor_dir=str(out / "monitor"),
     )
     eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=env_kwargs)
     algorithm = getattr(sb3, config.algo.upper())
-
-    done_steps = 0
-    if checkpoint is not None:
-        model = algorithm.load(checkpoint[0], env=env, tensorboard_log=str(out / "tb"))
-        done_steps = checkpoint[1]
-        buffer = out / "checkpoints" / f"model_replay_buffer_{done_steps}_steps.pkl"
-        if buffer.exists() and hasattr(model, "load_replay_buffer"):
-            model.load_replay_buffer(buffer)
-    else:
-        kwargs: dict[str, int] = {}
-        if config.algo in _ON_POLICY:
-            n_steps = config.n_steps or int(
-                np.clip(config.timesteps // (4 * config.n_envs), 8, 256)
-            )
-            kwargs["n_steps"] = n_steps
-            if config.algo == "ppo":
-                kwargs["batch_size"] = min(64, n_steps * config.n_envs)
-        model = algorithm(
-            "MultiInputPolicy",
-            env,
-            seed=config.seed,
-            verbose=0,
-            tensorboard_log=str(out / "tb"),
-            **kwargs,
-        )
-    (out / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str) + "\n")
-
-    callbacks: list[BaseCallback] = [
-        CheckpointCallback(
-            save_freq=max(1, config.checkpoint_every // config.n_envs),
-            save_path=str(out / "checkpoints"),
-            name_prefix="model",
-            save_replay_buffer=config.algo not in _ON_POLICY,
-        ),
-        EvalCallback(
-            eval_env,
-            best_model_save_path=str(out),
-            log_path=str(out / "eval"),
-            eval_freq=max(1, config.eval_every // config.n_envs),
-            n_eval_episodes=config.eval_episodes,
-            deterministic=True,
-            verbose=0,
-        ),
-    ]
-    if progress:
-        callbacks.append(_progress_callback(config.timesteps, done_steps))
-    remaining = max(0, config.timesteps - done_steps)
     try:
+        if checkpoint is not None:
+            model = algorithm.load(checkpoint[0], env=env, tensorboard_log=str(out / "tb"))
+            buffer = out / "checkpoints" / f"model_replay_buffer_{done_steps}_steps.pkl"
+            if buffer.exists() and hasattr(model, "load_replay_buffer"):
+                model.load_replay_buffer(buffer)
+        else:
+            model = algorithm(
+                "MultiInputPolicy",
+                env,
+                seed=config.seed,
+                verbose=0,
+                tensorboard_log=str(out / "tb"),
+                **_on_policy_kwargs(config),
+            )
+        config_path = out / "config.json"
+        config_path.write_text(json.dumps(asdict(config), indent=2, default=str) + "\n")
+
+        checkpoints = _final_checkpoint_callback(config, out)
+        evaluation = _final_eval_callback(config, out, eval_env)
+        callbacks: list[BaseCallback] = [checkpoints, evaluation]
+        if progress:
+            callbacks.append(_progress_callback(config.timesteps, done_steps))
         model.learn(
-            total_timesteps=remaining,
+            total_timesteps=max(0, config.timesteps - done_steps),
             callback=CallbackList(callbacks),
             reset_num_timesteps=checkpoint is None,
             tb_log_name=config.algo,
         )
-        model.save(out / "model.zip")
-        if (out / "eval" / "evaluations.npz").exists():
-            plot_learning_curve(out, config)
+        model_path = out / "model.zip"
+        model.save(model_path)
+        curve = plot_learning_curve(out, config)
     finally:
         env.close()
         eval_env.close()
-    return model
+    steps = int(model.num_timesteps)
+    final = out / "checkpoints" / f"model_{steps}_steps.zip"
+    buffer = out / "checkpoints" / f"model_replay_buffer_{steps}_steps.pkl"
+    best = out / "best_model.zip"
+    return TrainResult(
+        model=model,
+        steps=steps,
+        resumed_from=None if checkpoint is None else done_steps,
+        out=out,
+        model_path=model_path,
+        checkpoint=final,
+        replay_buffer=buffer if buffer.exists() else None,
+        checkpoints=len(list((out / "checkpoints").glob("model_*_steps.zip"))),
+        best_model=best if best.exists() else None,
+        evaluations=out / "eval" / "evaluations.npz",
+        evaluation_points=len(evaluation.evaluations_timesteps),
+        curve=curve,
+        config_path=config_path,
+        monitor=out / "monitor",
+        monitor_episodes=monitor_episodes(out / "monitor"),
+        tensorboard=out / "tb",
+        checkpoint_every=config.checkpoint_interval,
+        eval_every=config.eval_interval,
+    )
+
+
+def _on_policy_kwargs(config: TrainConfig) -> dict[str, int]:
+    """``n_steps`` (and PPO's ``batch_size``) for a new on-policy model; nothing otherwise."""
+    if config.algo not in _ON_POLICY:
+        return {}
+    n_steps = config.n_steps or int(np.clip(config.timesteps // (4 * config.n_envs), 8, 256))
+    kwargs = {"n_steps": n_steps}
+    if config.algo == "ppo":
+        kwargs["batch_size"] = min(64, n_steps * config.n_envs)
+    return kwargs
+
+
+def _final_checkpoint_callback(config: TrainConfig, out: Path) -> CheckpointCallback:
+    """SB3's CheckpointCallback, which also saves the model as training ends."""
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    class FinalCheckpoint(CheckpointCallback):
+        def _on_training_end(self) -> None:
+            self.num_timesteps = self.model.num_timesteps
+            if not Path(self._checkpoint_path(extension="zip")).exists():
+                # The parent saves when n_calls is a multiple of save_freq: make it one.
+                every, self.save_freq = self.save_freq, max(1, self.n_calls)
+                try:
+                    self._on_step()
+                finally:
+                    self.save_freq = every
+
+    return FinalCheckpoint(
+        save_freq=config.checkpoint_interval // config.n_envs,
+        save_path=str(out / "checkpoints"),
+        name_prefix="model",
+        save_replay_buffer=config.algo not in _ON_POLICY,
+    )
+
+
+def _final_eval_callback(config: TrainConfig, out: Path, eval_env: Any) -> EvalCallback:
+    """SB3's EvalCallback, which also evaluates as training ends."""
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    class FinalEval(EvalCallback):
+        def _on_training_end(self) -> None:
+            self.num_timesteps = self.model.num_timesteps
+            if self.evaluations_timesteps[-1:] != [self.num_timesteps]:
+                # The parent evaluates when n_calls is a multiple of eval_freq: make it one.
+                every, self.eval_freq = self.eval_freq, max(1, self.n_calls)
+                try:
+                    self._on_step()
+                finally:
+                    self.eval_freq = every
+
+    callback = FinalEval(
+        eval_env,
+        best_model_save_path=str(out),
+        log_path=str(out / "eval"),
+        eval_freq=config.eval_interval // config.n_envs,
+        n_eval_episodes=config.eval_episodes,
+        deterministic=True,
+        verbose=0,
+    )
+    return callback
 
 
 def _progress_callback(total: int, initial: int) -> BaseCallback:

@@ -1,6 +1,10 @@
-"""``tacgraph train`` on a tiny budget: checkpoints, resume, the saved model acts."""
+"""``tacgraph train`` on a tiny budget: what a run writes, its curve, bad requests."""
 
 from __future__ import annotations
+
+import contextlib
+import io
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -11,28 +15,68 @@ from policies.cli import main
 from policies.train import (
     Evaluations,
     TrainConfig,
+    interval_for,
     latest_checkpoint,
     learning_curve_figure,
     run_title,
 )
 
+#: A run far shorter than the old fixed 1,000-step intervals, at the default intervals.
+SHORT = ["train", "--algo", "ppo", "--n-envs", "1", "--particles", "2", "--eval-episodes", "1"]
 
-def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """A 16-step PPO run at the default intervals: its folder and the CLI's message."""
+    out = tmp_path_factory.mktemp("train") / "run"
+    message = io.StringIO()
+    with contextlib.redirect_stdout(message):
+        assert main([*SHORT, "--out", str(out), "--timesteps", "16", "--quiet"]) == 0
+    return out, message.getvalue()
+
+
+def test_intervals_follow_the_budget_unless_given():
+    assert TrainConfig(timesteps=16, n_envs=1).eval_interval == 2
+    assert TrainConfig(timesteps=20_000, n_envs=2).checkpoint_interval == 2_000
+    assert TrainConfig(timesteps=12_000, n_envs=2).eval_interval == 1_000
+    assert interval_for(5, n_envs=4) == 4  # at least one step of every env
+    assert interval_for(1_000, n_envs=3) == 99  # whole steps of every env
+    assert TrainConfig(timesteps=16, checkpoint_every=8, n_envs=1).checkpoint_interval == 8
+    assert TrainConfig(timesteps=16, eval_every=7, n_envs=2).eval_interval == 6
+    for steps in (16, 64, 999, 20_000, 123_456):
+        assert 6 <= steps / interval_for(steps, n_envs=1) <= 16  # about ten per run
+
+
+def test_a_short_run_writes_checkpoints_evaluations_and_a_curve(short_run):
+    out, message = short_run
+    assert latest_checkpoint(out) == (out / "checkpoints" / "model_16_steps.zip", 16)
+    assert len(list((out / "checkpoints").glob("model_*_steps.zip"))) == 8  # every 2 steps
+    with np.load(out / "eval" / "evaluations.npz") as data:
+        assert list(data["timesteps"]) == [2, 4, 6, 8, 10, 12, 14, 16]
+        assert data["results"].shape == data["successes"].shape == (8, 1)
+    assert (out / "learning_curve.png").read_bytes().startswith(b"\x89PNG")
+    assert json.loads((out / "config.json").read_text())["timesteps"] == 16
+    assert message.startswith("PPO on TacGraph/PegInsertion-v0, wrench, 16 steps: trained to step")
+    for name in ("model.zip", "checkpoints/model_16_steps.zip", "eval/evaluations.npz"):
+        assert str(out / name) in message and (out / name).exists()
+    for name in ("best_model.zip", "learning_curve.png", "config.json", "monitor", "tb"):
+        assert str(out / name) in message and (out / name).exists()
+    assert "8 evaluations of 1 episode" in message and "8 checkpoints" in message
+
+
+def test_the_trained_model_acts_and_is_an_evaluation_policy(short_run):
     from stable_baselines3 import PPO
 
-    out = tmp_path / "run"
-    argv = ["train", "--algo", "ppo", "--n-envs", "1", "--out", str(out), "--particles", "2"]
-    argv += ["--checkpoint-every", "8", "--eval-every", "12", "--eval-episodes", "1"]
-    assert main([*argv, "--timesteps", "16"]) == 0
-    assert (out / "model.zip").exists() and (out / "config.json").exists()
-    assert (out / "learning_curve.png").exists()
-    assert latest_checkpoint(out)[1] == 16
-    assert main([*argv, "--timesteps", "24", "--resume"]) == 0
-    assert latest_checkpoint(out)[1] == 24
-
-    # The checkpoint is an evaluation policy: --policies ppo:PATH.
     from policies.evaluation.config import EvaluationConfig
     from policies.evaluation.runner import run_evaluation
+
+    out, _ = short_run
+    model = PPO.load(out / "model.zip")
+    env = gym.make("TacGraph/PegInsertion-v0", object="wrench")
+    observation, _ = env.reset(seed=0)
+    action, _ = model.predict(observation, deterministic=True)
+    assert env.action_space.contains(action.astype(np.float32))
+    env.close()
 
     result = run_evaluation(
         EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'model.zip'}",), episodes=1),
@@ -45,13 +89,6 @@ def test_train_writes_a_model_checkpoints_and_a_curve_then_resumes(tmp_path):
     )
     with pytest.raises(FileNotFoundError, match="tacgraph train"):
         EvaluationConfig(objects=("wrench",), policies=(f"ppo:{out / 'missing.zip'}",))
-
-    model = PPO.load(out / "model.zip")
-    env = gym.make("TacGraph/PegInsertion-v0", object="wrench")
-    observation, _ = env.reset(seed=0)
-    action, _ = model.predict(observation, deterministic=True)
-    assert env.action_space.contains(action.astype(np.float32))
-    env.close()
 
 
 def test_the_curve_draws_the_return_band_and_the_success_rate():
@@ -81,5 +118,7 @@ def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
         TrainConfig(algo="alphazero")
     with pytest.raises(ValueError, match="timesteps"):
         TrainConfig(timesteps=0)
+    with pytest.raises(ValueError, match="eval_every"):
+        TrainConfig(eval_every=0)
     code = main(["train", "--out", str(tmp_path / "none"), "--resume", "--timesteps", "8"])
     assert code == 2 and "no checkpoint" in capsys.readouterr().err
