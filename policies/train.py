@@ -12,6 +12,10 @@ writes, in ``--out``:
 - ``monitor/<env>.monitor.csv``: every training episode (return, length, time);
 - ``tb/``: TensorBoard logs; ``config.json``: the :class:`TrainConfig`;
 - ``learning_curve.png``: evaluation return and insertion success rate over steps.
+
+``--resume`` continues the run where its newest checkpoint left it: the Monitor logs are
+appended to, and the evaluations up to that checkpoint are kept, so the curve covers the whole
+run.
 """
 
 from __future__ import annotations
@@ -45,6 +49,10 @@ _ON_POLICY = ("ppo", "a2c")
 
 #: Checkpoints, and evaluations, in a run whose intervals are left to its length.
 POINTS_PER_RUN = 10
+
+#: The fields a resumed run must share with the run it continues (the checkpoint, the Monitor
+#: logs and the carried evaluations depend on them); the others may change.
+_FIXED_ON_RESUME = ("algo", "n_envs", "seed", "object", "particles", "eval_episodes", "n_steps")
 
 
 @dataclass(frozen=True)
@@ -229,7 +237,7 @@ class TrainResult:
         checkpoints: Checkpoints in ``checkpoints/``, the final one included.
         best_model: ``best_model.zip``, the model of the best mean evaluation return.
         evaluations: ``eval/evaluations.npz``.
-        evaluation_points: Evaluations in it.
+        evaluation_points: Evaluations in it, those before a resume included.
         curve: ``learning_curve.png``.
         config_path: ``config.json``.
         monitor: ``monitor/``, one episode log per env.
@@ -268,12 +276,32 @@ def monitor_episodes(folder: Path) -> int:
     return rows
 
 
+def _check_resumable(config: TrainConfig, out: Path) -> None:
+    """Raises ValueError if ``config`` differs from the run in ``out`` where it must not."""
+    path = out / "config.json"
+    if not path.exists():
+        return
+    earlier = json.loads(path.read_text())
+    now = asdict(config)
+    changed = [
+        f"{name} was {earlier[name]!r}, now {now[name]!r}"
+        for name in _FIXED_ON_RESUME
+        if name in earlier and earlier[name] != now[name]
+    ]
+    if changed:
+        raise ValueError(
+            f"--resume continues the run in {out} as it began: {'; '.join(changed)} "
+            "(only --timesteps, --checkpoint-every and --eval-every may change)"
+        )
+
+
 def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> TrainResult:
     """Trains (or resumes) a model and writes the run's files (see the module docstring).
 
     Args:
         config: The run.
-        resume: Continue from the newest checkpoint in ``config.out``.
+        resume: Continue from the newest checkpoint in ``config.out``: its Monitor logs are
+            appended to and its evaluations up to that checkpoint kept.
         progress: Show a tqdm progress bar over environment steps.
 
     Returns:
@@ -281,6 +309,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
 
     Raises:
         RuntimeError: Without stable-baselines3, or for ``resume`` without a checkpoint.
+        ValueError: Before any training, for ``resume`` with a config that differs from the
+            run's where it must not.
     """
     sb3 = import_sb3()
     from stable_baselines3.common.callbacks import CallbackList
@@ -294,7 +324,14 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
             f"--resume: no checkpoint in {out / 'checkpoints'}; train without --resume"
         )
     out.mkdir(parents=True, exist_ok=True)
+    if checkpoint is not None:
+        _check_resumable(config, out)
     done_steps = 0 if checkpoint is None else checkpoint[1]
+    earlier = (
+        None
+        if checkpoint is None  # a fresh run: SB3 overwrites the earlier log
+        else load_evaluations(out / "eval" / "evaluations.npz", up_to=done_steps)
+    )
     env_id = "tacgraph_gym:" + env_id_of(config)
     env_kwargs = _env_kwargs(config)
     env = make_vec_env(
@@ -304,6 +341,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
         env_kwargs=env_kwargs,
         monitor_dir=str(out / "monitor"),
+        monitor_kwargs={"override_existing": checkpoint is None},
     )
     eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=env_kwargs)
     algorithm = getattr(sb3, config.algo.upper())
@@ -326,7 +364,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         config_path.write_text(json.dumps(asdict(config), indent=2, default=str) + "\n")
 
         checkpoints = _final_checkpoint_callback(config, out)
-        evaluation = _final_eval_callback(config, out, eval_env)
+        evaluation = _final_eval_callback(config, out, eval_env, earlier)
         callbacks: list[BaseCallback] = [checkpoints, evaluation]
         if progress:
             callbacks.append(_progress_callback(config.timesteps, done_steps))
@@ -402,8 +440,15 @@ def _final_checkpoint_callback(config: TrainConfig, out: Path) -> CheckpointCall
     )
 
 
-def _final_eval_callback(config: TrainConfig, out: Path, eval_env: Any) -> EvalCallback:
-    """SB3's EvalCallback, which also evaluates as training ends."""
+def _final_eval_callback(
+    config: TrainConfig, out: Path, eval_env: Any, earlier: Evaluations | None
+) -> EvalCallback:
+    """SB3's EvalCallback, which starts from ``earlier`` and also evaluates as training ends.
+
+    SB3 rewrites ``evaluations.npz`` from its own lists at each evaluation, so a resumed run's
+    callback starts with the earlier points in them; its best return starts at theirs, so
+    ``best_model.zip`` is replaced only by a better one.
+    """
     from stable_baselines3.common.callbacks import EvalCallback
 
     class FinalEval(EvalCallback):
@@ -426,6 +471,13 @@ def _final_eval_callback(config: TrainConfig, out: Path, eval_env: Any) -> EvalC
         deterministic=True,
         verbose=0,
     )
+    if earlier is not None:
+        callback.evaluations_timesteps = [int(step) for step in earlier.timesteps]
+        callback.evaluations_results = [list(row) for row in earlier.results]
+        callback.evaluations_length = [list(row) for row in earlier.ep_lengths]
+        if earlier.successes is not None:
+            callback.evaluations_successes = [list(row) for row in earlier.successes]
+        callback.best_mean_reward = float(earlier.results.mean(axis=1).max())
     return callback
 
 

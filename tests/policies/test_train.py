@@ -1,10 +1,12 @@
-"""``tacgraph train`` on a tiny budget: what a run writes, its curve, bad requests."""
+"""``tacgraph train`` on a tiny budget: what a run writes, its curve, resume, bad requests."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -18,6 +20,7 @@ from policies.train import (
     interval_for,
     latest_checkpoint,
     learning_curve_figure,
+    load_evaluations,
     run_title,
 )
 
@@ -33,6 +36,10 @@ def short_run(tmp_path_factory):
     with contextlib.redirect_stdout(message):
         assert main([*SHORT, "--out", str(out), "--timesteps", "16", "--quiet"]) == 0
     return out, message.getvalue()
+
+
+def _monitor_rows(out):
+    return (out / "monitor" / "0.monitor.csv").read_text().splitlines()
 
 
 def test_intervals_follow_the_budget_unless_given():
@@ -113,6 +120,24 @@ def test_the_curve_draws_the_return_band_and_the_success_rate():
     assert figure.get_suptitle() == "SAC on TacGraph/PegInsertion-v0, peg, 24 steps"
 
 
+def test_resume_appends_to_the_monitor_log_and_keeps_the_evaluations(short_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(short_run[0], out)
+    rows = _monitor_rows(out)
+    earlier = load_evaluations(out / "eval" / "evaluations.npz")
+    argv = [*SHORT, "--out", str(out), "--timesteps", "24", "--eval-every", "4", "--resume"]
+    assert main([*argv, "--checkpoint-every", "4", "--quiet"]) == 0
+
+    after = _monitor_rows(out)
+    assert after[: len(rows)] == rows and len(after) > len(rows)  # earlier rows kept, new added
+    assert sum(row.startswith("#") for row in after) == 1  # one header
+    evaluations = load_evaluations(out / "eval" / "evaluations.npz")
+    assert list(evaluations.timesteps) == [*earlier.timesteps, 20, 24]
+    assert np.array_equal(evaluations.results[: len(earlier.timesteps)], earlier.results)
+    assert evaluations.successes is not None and len(evaluations.successes) == 10
+    assert latest_checkpoint(out)[1] == 24
+
+
 def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="algo"):
         TrainConfig(algo="alphazero")
@@ -122,3 +147,12 @@ def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
         TrainConfig(eval_every=0)
     code = main(["train", "--out", str(tmp_path / "none"), "--resume", "--timesteps", "8"])
     assert code == 2 and "no checkpoint" in capsys.readouterr().err
+
+    # A resume continues the run as it began: another --n-envs is refused before training.
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "model_8_steps.zip").write_bytes(b"")
+    config = TrainConfig(n_envs=1, out=str(run))
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
+    code = main(["train", "--out", str(run), "--n-envs", "2", "--resume", "--timesteps", "16"])
+    assert code == 2 and "n_envs was 1, now 2" in capsys.readouterr().err
