@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import re
+import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
@@ -276,6 +277,29 @@ def monitor_episodes(folder: Path) -> int:
     return rows
 
 
+def _check_out(out: Path, resume: bool) -> tuple[Path, int] | None:
+    """Fails on an unusable ``out`` before any work; returns the checkpoint to resume from.
+
+    Raises:
+        ValueError: If ``out`` is a file, or a folder that cannot be written to.
+        RuntimeError: For ``resume`` without a checkpoint in ``out``.
+    """
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a folder for the run")
+    checkpoint = latest_checkpoint(out) if resume else None
+    if resume and checkpoint is None:
+        raise RuntimeError(
+            f"--resume: no checkpoint in {out / 'checkpoints'}; train without --resume"
+        )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as error:
+        raise ValueError(f"--out {out}: cannot write there ({error.strerror or error})") from error
+    return checkpoint
+
+
 def _check_resumable(config: TrainConfig, out: Path) -> None:
     """Raises ValueError if ``config`` differs from the run in ``out`` where it must not."""
     path = out / "config.json"
@@ -309,8 +333,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
 
     Raises:
         RuntimeError: Without stable-baselines3, or for ``resume`` without a checkpoint.
-        ValueError: Before any training, for ``resume`` with a config that differs from the
-            run's where it must not.
+        ValueError: Before any training, for an ``out`` that is a file or cannot be written
+            to, or for ``resume`` with a config that differs from the run's where it must not.
     """
     sb3 = import_sb3()
     from stable_baselines3.common.callbacks import CallbackList
@@ -318,12 +342,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     out = Path(config.out)
-    checkpoint = latest_checkpoint(out) if resume else None
-    if resume and checkpoint is None:
-        raise RuntimeError(
-            f"--resume: no checkpoint in {out / 'checkpoints'}; train without --resume"
-        )
-    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = _check_out(out, resume)
     if checkpoint is not None:
         _check_resumable(config, out)
     done_steps = 0 if checkpoint is None else checkpoint[1]

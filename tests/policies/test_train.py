@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import os
 import shutil
 
 import gymnasium as gym
@@ -136,6 +137,30 @@ def test_resume_appends_to_the_monitor_log_and_keeps_the_evaluations(short_run, 
     assert np.array_equal(evaluations.results[: len(earlier.timesteps)], earlier.results)
     assert evaluations.successes is not None and len(evaluations.successes) == 10
     assert latest_checkpoint(out)[1] == 24
+
+
+def test_an_unusable_out_is_refused_before_training(tmp_path, monkeypatch, capsys):
+    from stable_baselines3.common import env_util
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("training started")
+
+    monkeypatch.setattr(env_util, "make_vec_env", no_training)
+    taken = tmp_path / "taken.txt"
+    taken.write_text("not a run\n")
+    for out in (taken, taken / "run"):
+        assert main(["train", "--out", str(out), "--timesteps", "16"]) == 2
+        error = capsys.readouterr().err
+        assert str(taken) in error and ("is a file" in error or "cannot write" in error)
+    assert taken.read_text() == "not a run\n"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_out_is_refused_before_training(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    assert main(["train", "--out", str(locked / "run"), "--timesteps", "16"]) == 2
+    assert "cannot write" in capsys.readouterr().err
 
 
 def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
