@@ -167,7 +167,7 @@ def _train(args: argparse.Namespace) -> int:
     if run.replay_buffer is not None:
         rows.append((run.replay_buffer, "its replay buffer"))
     if run.best_model is not None:
-        rows.append((run.best_model, "the model of the best mean evaluation return"))
+        rows.append((run.best_model, "the model of the best mean evaluation return so far"))
     rows += [
         (
             run.evaluations,
