@@ -358,6 +358,42 @@ def bench_episode(name: str, episodes: int) -> dict[str, Any]:
     return row
 
 
+def bench_env(name: str, episodes: int) -> dict[str, Any]:
+    """Env steps a second in the configuration ``tacgraph train`` uses.
+
+    ``TacGraph/PegInsertionDiscrete-v0`` with :func:`policies.train.env_kwargs` at the
+    defaults (learned tactile inputs where they ship, TacGraph at K = 4, no per-step
+    scoring), the paper's three pokes (the third inserts); resets count in the time. One
+    warm-up episode first (the compiled kernels load).
+    """
+    import gymnasium as gym
+
+    from policies.train import TrainConfig, env_kwargs
+
+    env = gym.make("TacGraph/PegInsertionDiscrete-v0", **env_kwargs(TrainConfig(object=name)))
+    try:
+        actions = range(len(PAPER_POKES))  # the discrete env's first actions are the paper's
+        for seed in (10_000, *range(episodes)):
+            if seed == 0:
+                steps, start = 0, time.perf_counter()
+            env.reset(seed=seed)
+            for action in actions:
+                steps += seed != 10_000
+                _, _, terminated, _, _ = env.step(action)
+                if terminated:
+                    break
+        seconds = time.perf_counter() - start
+    finally:
+        env.close()
+    return {
+        "object": name,
+        "episodes": episodes,
+        "steps": steps,
+        "steps_per_s": steps / seconds,
+        "episode_ms": 1e3 * seconds / episodes,
+    }
+
+
 def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, Any]:
     """Times everything ``config`` asks for and returns the figures, stamped.
 
@@ -367,8 +403,8 @@ def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, 
 
     Returns:
         A JSON-ready dict: ``stamp``, ``one_core``, ``repeats``, ``targets_ms``, ``rows`` (per
-        object), ``median_over_objects``, ``tactile_models``, ``estimator``, ``policy`` and
-        ``episode`` (lists of rows, empty where not run).
+        object), ``median_over_objects``, ``tactile_models``, ``estimator``, ``policy``,
+        ``episode`` and ``env`` (lists of rows, empty where not run).
     """
     stamp = Stamp.collect(command)
     names = list(config.object_names)
@@ -385,11 +421,12 @@ def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, 
     estimator_rows = []
     for name in config.estimators:
         estimator_rows += bench_estimator(name, particles=config.particles, steps=config.steps)
-    policy_rows, episode_rows = [], []
+    policy_rows, episode_rows, env_rows = [], [], []
     if "tacgraph" in config.estimators:
         episodes = min(config.repeats, POLICY_EPISODES)
         policy_rows = [bench_policy(name, episodes) for name in names]
         episode_rows = [bench_episode(name, episodes) for name in names]
+        env_rows = [bench_env(name, episodes) for name in names]
     return {
         "stamp": stamp.to_json(),
         "one_core": config.one_core,
@@ -401,6 +438,7 @@ def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, 
         "estimator": estimator_rows,
         "policy": policy_rows,
         "episode": episode_rows,
+        "env": env_rows,
     }
 
 
@@ -465,6 +503,18 @@ def bench_markdown(result: dict[str, Any]) -> str:
             for row in result["episode"]
         ]  # fmt: skip
         parts += section("A scripted episode", header, rows)
+    if result.get("env"):
+        header = ["object", "episodes", "steps", "steps / s", "episode ms"]
+        rows = [
+            [row["object"], str(row["episodes"]), str(row["steps"]),
+             f"{row['steps_per_s']:.2f}", f"{row['episode_ms']:.0f}"]
+            for row in result["env"]
+        ]  # fmt: skip
+        note = (
+            "TacGraph/PegInsertionDiscrete-v0 as `tacgraph train` makes it (learned tactile "
+            "inputs, K = 4, no per-step scoring), the paper's three pokes, resets included."
+        )
+        parts += section("The env in its training configuration", header, rows, note=note)
     targets = result["targets_ms"]
     parts += [
         "",

@@ -158,12 +158,18 @@ def import_sb3() -> ModuleType:
     return stable_baselines3
 
 
-def _env_kwargs(config: TrainConfig) -> dict[str, Any]:
+def env_kwargs(config: TrainConfig) -> dict[str, Any]:
+    """The env's fields for a training run: its object and K, no per-step scoring.
+
+    Training reads no per-step errors from ``info``, so the env scores only the last step
+    of each episode (``score_steps=False``). ``tacgraph bench`` times this configuration.
+    """
     from estimation.tacgraph.config import TacGraphConfig
 
     return {
         "object": config.object,
         "estimator_kwargs": {"config": TacGraphConfig(particles=config.particles)},
+        "score_steps": False,
     }
 
 
@@ -352,17 +358,17 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         else load_evaluations(out / "eval" / "evaluations.npz", up_to=done_steps)
     )
     env_id = "tacgraph_gym:" + env_id_of(config)
-    env_kwargs = _env_kwargs(config)
+    kwargs_of_env = env_kwargs(config)
     env = make_vec_env(
         env_id,
         n_envs=config.n_envs,
         seed=config.seed,
         vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
-        env_kwargs=env_kwargs,
+        env_kwargs=kwargs_of_env,
         monitor_dir=str(out / "monitor"),
         monitor_kwargs={"override_existing": checkpoint is None},
     )
-    eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=env_kwargs)
+    eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env)
     algorithm = getattr(sb3, config.algo.upper())
     try:
         if checkpoint is not None:

@@ -299,3 +299,41 @@ def test_headline_is_tables_one_and_four_under_the_stamp(cli_run):
     assert block.splitlines()[0] == STAMP.markdown() + "."
     assert "#### Table I" in block and "#### Table IV" in block
     assert "Table II" not in block and "Update time" not in block
+
+
+def test_budgets_and_clearances_with_the_references(tmp_path):
+    """One grasp at budget 1 and 2 mm: every policy capped, hindsight's search, the report."""
+    json_path, figure = tmp_path / "eval.json", tmp_path / "touch.png"
+    argv = ["evaluate", "--objects", "wrench", "--episodes", "1", "--seed", "5", "--workers", "1"]
+    argv += ["--policies", "scripted,random,hindsight", "--budgets", "1", "--clearances", "2"]
+    assert main([*argv, "--json", str(json_path), "--figure", str(figure)]) == 0
+    result = json.loads(json_path.read_text())
+    episodes = {episode["policy"]: episode for episode in result["episodes"]}
+    assert {(e["budget"], e["clearance_mm"]) for e in episodes.values()} == {(1, 2.0)}
+    assert len(episodes["scripted"]["pokes"]) == 1 and len(episodes["random"]["pokes"]) == 1
+    assert len(episodes["hindsight"]["pokes"]) <= 1
+    markdown = evaluation_markdown(
+        run_evaluation(
+            EvaluationConfig(
+                objects=("wrench",), policies=("scripted", "random", "hindsight"), budgets=(1,),
+                clearances_mm=(2.0,), episodes=1, seed=5, workers=1,
+            ),
+            progress=False,
+        )
+    )  # fmt: skip
+    assert "Active touch" in markdown and "Share of the random-to-hindsight gap" in markdown
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("fields", "words"),
+    [
+        ({"budgets": (-1,)}, "budget must be at least 0"),
+        ({"budgets": (1, 1)}, "listed twice"),
+        ({"budgets": ()}, "no budgets"),
+        ({"clearances_mm": (0.0,)}, "clearance_mm"),
+    ],
+)
+def test_bad_budgets_and_clearances_are_refused(fields, words):
+    with pytest.raises(ValueError, match=words):
+        EvaluationConfig(**fields)

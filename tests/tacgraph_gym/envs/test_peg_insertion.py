@@ -332,3 +332,52 @@ def test_sb3_ppo_trains_on_the_tactile_images():
         extractors = model.policy.features_extractor.extractors
         assert isinstance(extractors["tactile_left"], NatureCNN)  # SB3 sees them as images
         assert model.num_timesteps == 8
+
+
+def test_a_commit_needs_the_threshold_so_random_actions_rarely_commit():
+    env = gym.make("TacGraph/PegInsertion-v0", **FAST)
+    try:
+        env.reset(seed=0)
+        half = np.array([2 * 20 / 35 - 1, 1.0, -0.5, 0.0, 0.5], np.float32)
+        _, _, terminated, _, info = env.step(half)  # above 0, below 0.8: a poke
+        assert not terminated and info["poke"] is not None
+        _, _, terminated, _, info = env.step(np.array([0, 0, 0, 0, 0.9], np.float32))
+        assert terminated and info["poke"] is None
+        env.action_space.seed(0)
+        commits = np.mean([env.action_space.sample()[4] > 0.8 for _ in range(2000)])
+        assert commits == pytest.approx(0.1, abs=0.03)
+    finally:
+        env.close()
+    for bad in (1.0, -1.5, float("nan")):
+        with pytest.raises(ValueError, match="commit_threshold"):
+            PegInsertionConfig(commit_threshold=bad)
+
+
+def test_the_clearance_sets_the_fixtures_hole():
+    areas = {}
+    for clearance_mm in (3.0, 1.0):
+        env = gym.make("TacGraph/PegInsertionDiscrete-v0", clearance_mm=clearance_mm, **FAST)
+        areas[clearance_mm] = env.unwrapped._world.fixture.hole_world.area
+        env.close()
+    section = gym.make("TacGraph/PegInsertionDiscrete-v0", **FAST)
+    cross_section_m2 = section.unwrapped._world.object.cross_section.area
+    section.close()
+    # The hole is the cross-section grown by half the clearance: the extra area ~ perimeter * c / 2.
+    assert cross_section_m2 < areas[1.0] < areas[3.0]
+    with pytest.raises(ValueError, match="clearance_mm"):
+        PegInsertionConfig(clearance_mm=0.0)
+
+
+def test_without_per_step_scoring_only_the_last_step_has_errors():
+    env = gym.make("TacGraph/PegInsertionDiscrete-v0", score_steps=False, **FAST)
+    try:
+        _, info = env.reset(seed=3)
+        assert info["add_mm"] is None and info["truth"]["world_T_object"].shape == (4, 4)
+        _, _, _, _, info = env.step(0)
+        assert info["add_mm"] is None
+        _, _, terminated, _, info = env.step(INSERT_INDEX)
+        assert terminated and info["add_mm"] > 0.0
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="score_steps"):
+        PegInsertionConfig(score_steps="no")

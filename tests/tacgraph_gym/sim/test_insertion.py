@@ -124,3 +124,27 @@ def test_a_jammed_insertion_leaves_no_contact_for_the_next_grasp():
         frame = world.reset(seed=2)
         assert not frame.in_contact
         np.testing.assert_array_equal(frame.truth.grasp_wrench, np.zeros(6))
+
+
+@pytest.mark.parametrize("name", INSERTION_OBJECTS)
+def test_the_skipped_free_descent_gives_the_full_descents_verdict(name):
+    """The descent through free space is skipped; simulating all of it gives the same verdict.
+
+    Estimates 0 to 2.5 mm off, across the 1.5 mm a side the hole leaves: some go in, some jam
+    on the rim.
+    """
+    full = WorldConfig(object=name, insertion=InsertionConfig(standoff_m=float("inf")))
+    rng = np.random.default_rng(7)
+    with TactileWorld(WorldConfig(object=name)) as fast, TactileWorld(full) as slow:
+        for seed, error_m in enumerate((0.0, 0.001, 0.0015, 0.002, 0.0025)):
+            rest = fast.reset(seed=seed).truth.gripper_T_object_rest
+            slow.reset(seed=seed)
+            angle = rng.uniform(0, 2 * np.pi)
+            estimate = rest.copy()
+            estimate[:3, 3] += rest[:3, :3] @ (
+                error_m * np.array([np.cos(angle), np.sin(angle), 0])
+            )
+            a, b = fast.insert(estimate), slow.insert(estimate)
+            assert a.success == b.success, (seed, error_m)
+            # Where a jam stops differs a little: the force limit is met a step or two apart.
+            assert a.depth_m == pytest.approx(b.depth_m, abs=3e-4 if a.success else 1e-3)
