@@ -32,14 +32,19 @@ name                   shape (mm)                                           sect
 "section" is the cross-section area for the default 25 mm insertion depth. The smallest
 grasp widths are 25, 20, 32, 20, 6 and 26 mm, all within the 70 mm opening.
 
+The procedural pegs of :mod:`tacgraph_gym.sim.procedural` (``procedural-train-000`` …,
+``procedural-test-000`` …) load by name too, are built in code the same way (exact convex
+parts, tip at z = 0, centred) and are cached like the built-ins; :data:`OBJECT_NAMES` stays the
+six paper objects.
+
 Custom objects are loaded from STL/OBJ/PLY files (in metres, watertight) and keep the file's
 own frame: the insertion axis is still object -z, :attr:`ObjectModel.tip_z_m` says where the
 tip is, and their convex parts come from PyBullet's V-HACD (cached on disk by mesh hash under
 ``$TACGRAPH_CACHE/vhacd`` or ``~/.cache/tacgraph_gym/vhacd``).
 
-Built-in models are cached per (name, insertion depth) and shared between callers: treat an
-:class:`ObjectModel` and its mesh as read-only (never call an in-place trimesh method on it;
-``obj.mesh.copy()`` first).
+Built-in and procedural models are cached per (name, insertion depth) and shared between
+callers: treat an :class:`ObjectModel` and its mesh as read-only (never call an in-place trimesh
+method on it; ``obj.mesh.copy()`` first).
 """
 
 from __future__ import annotations
@@ -66,6 +71,7 @@ from shapely.geometry import MultiPolygon, Polygon, box
 from estimation.cache import atomic_write, cache_dir
 from estimation.geometry.sdf import mesh_hash
 from estimation.validate import check_positive
+from tacgraph_gym.sim import procedural
 
 __all__ = [
     "INSERTION_OBJECTS",
@@ -106,14 +112,15 @@ class ObjectModel:
     """A rigid object that the gripper holds and inserts along its -z axis.
 
     Attributes:
-        name: The built-in name, or the file's stem for a custom mesh.
+        name: The built-in or procedural name, or the file's stem for a custom mesh.
         mesh: Watertight surface, object frame, m. Shared; do not mutate.
         convex_parts: (V_i, 3) vertex arrays, object frame, m, of convex pieces whose union
-            is the mesh (exact for built-ins, V-HACD approximation for custom meshes).
+            is the mesh (exact for built-in and procedural objects, V-HACD approximation for
+            custom meshes).
         cross_section: The xy silhouette, object frame, m, of the part of the mesh with
             z <= tip_z_m + insertion_depth_m; a simple polygon (holes filled).
         insertion_depth_m: How much of the bottom enters the hole, m.
-        source: ``"builtin"`` or the resolved file path.
+        source: ``"builtin"``, ``"procedural"`` or the resolved file path.
     """
 
     name: str
@@ -125,7 +132,7 @@ class ObjectModel:
 
     @property
     def tip_z_m(self) -> float:
-        """The lowest z of the mesh, object frame, m (0 for built-ins)."""
+        """The lowest z of the mesh, object frame, m (0 for built-in and procedural objects)."""
         return float(self.mesh.bounds[0, 2])
 
     @functools.cached_property
@@ -140,10 +147,12 @@ def load_object(
     max_width_m: float = 0.07,
     insertion_depth_m: float = 0.025,
 ) -> ObjectModel:
-    """Loads a built-in object by name, or a custom watertight mesh from a file.
+    """Loads a built-in or procedural object by name, or a custom watertight mesh from a file.
 
     Args:
-        spec: One of :data:`OBJECT_NAMES`, or a path to an STL/OBJ/PLY file in metres.
+        spec: One of :data:`OBJECT_NAMES`, a procedural peg's name
+            (:func:`tacgraph_gym.sim.procedural.peg_names`), or a path to an STL/OBJ/PLY file
+            in metres.
         max_width_m: The gripper's largest opening, m; the object must be graspable with it.
         insertion_depth_m: How much of the bottom enters the hole, m; sets the cross-section.
 
@@ -152,13 +161,14 @@ def load_object(
 
     Raises:
         FileNotFoundError: If ``spec`` looks like a path and no such file exists.
-        ValueError: If ``spec`` is neither a built-in name nor a path, if the file is not a
+        ValueError: If ``spec`` is neither a built-in or procedural name nor a path (a name
+            ``procedural-…`` outside the sets included), if the file is not a
             usable mesh (not a mesh, empty, not watertight, degenerate, in millimetres), or if
             the object is wider than ``max_width_m`` in every closing direction.
     """
     max_width_m = check_positive("max_width_m", max_width_m)
     insertion_depth_m = check_positive("insertion_depth_m", insertion_depth_m)
-    if isinstance(spec, str) and spec in OBJECT_NAMES:
+    if isinstance(spec, str) and (spec in OBJECT_NAMES or procedural.is_peg_name(spec)):
         model = _builtin_object(spec, insertion_depth_m)
         _check_graspable(model.mesh, f"object {spec!r}", max_width_m)
         return model
@@ -284,9 +294,12 @@ def _object_path(spec: str | os.PathLike) -> Path:
         not isinstance(spec, str) or os.sep in text or "/" in text or path.suffix != ""
     )
     if not path.exists() and not looks_like_path:
+        if text.startswith("procedural-"):
+            procedural.parse_peg_name(text)  # not a peg of the sets: it says which are
         raise ValueError(
-            f"unknown object {text!r}: use one of {', '.join(OBJECT_NAMES)}, "
-            f"or a path to an STL/OBJ/PLY mesh file in metres"
+            f"unknown object {text!r}: use one of {', '.join(OBJECT_NAMES)}, a procedural "
+            "peg (procedural-train-NNN, procedural-test-NNN), or a path to an STL/OBJ/PLY "
+            "mesh file in metres"
         )
     return path
 
@@ -378,7 +391,11 @@ def _flush_c_stdout() -> None:
 
 @functools.cache
 def _builtin_object(name: str, insertion_depth_m: float) -> ObjectModel:
-    parts = _BUILDERS[name]()
+    """A built-in or procedural object, built once per (name, depth) from its convex parts."""
+    if name in _BUILDERS:
+        parts, source = _BUILDERS[name](), "builtin"
+    else:
+        parts, source = procedural.build_peg(*procedural.parse_peg_name(name)), "procedural"
     mesh = parts[0] if len(parts) == 1 else trimesh.boolean.union(parts, engine="manifold")
     return ObjectModel(
         name=name,
@@ -386,7 +403,7 @@ def _builtin_object(name: str, insertion_depth_m: float) -> ObjectModel:
         convex_parts=freeze_parts(tuple(np.array(part.vertices) for part in parts)),
         cross_section=cross_section_of(mesh, insertion_depth_m),
         insertion_depth_m=insertion_depth_m,
-        source="builtin",
+        source=source,
     )
 
 

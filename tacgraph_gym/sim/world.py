@@ -80,8 +80,9 @@ class WorldConfig:
     """Everything that defines a world. Frozen: build a new world to change it.
 
     Attributes:
-        object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``) or a path to a
-            watertight STL/OBJ/PLY mesh in metres.
+        object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``), a
+            procedural peg's name (``tacgraph_gym.sim.procedural``), or a path to a watertight
+            STL/OBJ/PLY mesh in metres.
         environment: None for the built-in plate with a step, or a path to a mesh file.
         vision: Render the external camera's point cloud at reset (vision+tactile regime).
         friction: Coulomb friction between object and environment.
