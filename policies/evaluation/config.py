@@ -10,6 +10,7 @@ from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int
 from policies.scripted import POLICIES, make_policy
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
+from tacgraph_gym.sim.procedural import is_peg_name, peg_names
 from tacgraph_gym.sim.world import WorldConfig
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
@@ -18,8 +19,14 @@ __all__ = ["OBJECT_GROUPS", "REGIMES", "EvaluationConfig", "object_label"]
 
 #: The paper's two sensing regimes; ``vision+tactile`` adds the external camera's cloud at t = 0.
 REGIMES = ("tactile", "vision+tactile")
-#: Names that stand for several objects: the six built-in ones, the four insertion ones.
-OBJECT_GROUPS = {"all": OBJECT_NAMES, "insertion": INSERTION_OBJECTS}
+#: Names that stand for several objects: the six built-in ones, the four insertion ones, and
+#: each set of procedural pegs (:mod:`tacgraph_gym.sim.procedural`).
+OBJECT_GROUPS = {
+    "all": OBJECT_NAMES,
+    "insertion": INSERTION_OBJECTS,
+    "procedural-train": peg_names("train"),
+    "procedural-test": peg_names("test"),
+}
 
 
 @dataclass(frozen=True)
@@ -29,8 +36,10 @@ class EvaluationConfig:
     Lists are stored as tuples; object groups (:data:`OBJECT_GROUPS`) are expanded.
 
     Attributes:
-        objects: Built-in names, paths to watertight meshes in metres, ``"all"`` (the six)
-            or ``"insertion"`` (the four insertion objects).
+        objects: Built-in names, procedural peg names (``procedural-test-007``), paths to
+            watertight meshes in metres, ``"all"`` (the six), ``"insertion"`` (the four
+            insertion objects), ``"procedural-train"`` or ``"procedural-test"`` (every peg of
+            that set).
         estimators: Names from :data:`estimation.registry.ESTIMATORS`.
         regimes: Any of :data:`REGIMES`.
         tactile: A tactile source from :data:`tacgraph_gym.tactile.source.TACTILE_SOURCES`;
@@ -87,8 +96,8 @@ class EvaluationConfig:
 
 
 def object_label(spec: str) -> str:
-    """How an object is called in results: its name, or its mesh file's stem."""
-    return spec if spec in OBJECT_NAMES else Path(spec).stem
+    """How an object is called in results: its built-in or procedural name, or its file's stem."""
+    return spec if spec in OBJECT_NAMES or is_peg_name(spec) else Path(spec).stem
 
 
 def _set(config: EvaluationConfig, name: str, value: object) -> None:
@@ -127,9 +136,11 @@ def _choices(what: str, items: str | Iterable[str], valid: Iterable[str]) -> tup
 
 
 def _check_object(spec: str) -> None:
-    if spec in OBJECT_NAMES or Path(spec).is_file():
+    if spec in OBJECT_NAMES or is_peg_name(spec) or Path(spec).is_file():
         return
+    groups = ", ".join(f'"{group}"' for group in OBJECT_GROUPS)
     raise ValueError(
-        f"unknown object {spec!r}: not one of {', '.join(OBJECT_NAMES)}, "
-        f'"all", "insertion", nor an existing mesh file'
+        f"unknown object {spec!r}: not one of {', '.join(OBJECT_NAMES)}, {groups}, "
+        "a procedural peg (procedural-train-NNN, procedural-test-NNN), "
+        "nor an existing mesh file"
     )
