@@ -42,6 +42,7 @@ from tacgraph_gym.envs.observation import (
 from tacgraph_gym.sim.camera import CameraConfig
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import DEFAULT_POKE_REGION_M, POKE_ACTION_DIM, Poke
+from tacgraph_gym.sim.procedural import peg_names
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 from tacgraph_gym.tactile.source import (
     TACTILE_SOURCES,
@@ -49,8 +50,21 @@ from tacgraph_gym.tactile.source import (
     make_tactile_source,
 )
 
-__all__ = ["PegInsertionConfig", "PegInsertionDiscreteEnv", "PegInsertionEnv", "decode_action"]
+__all__ = [
+    "COMMIT_THRESHOLD",
+    "OBJECT_SETS",
+    "PegInsertionConfig",
+    "PegInsertionDiscreteEnv",
+    "PegInsertionEnv",
+    "decode_action",
+]
 
+
+#: Object names that stand for a set: each reset draws one of its objects.
+OBJECT_SETS: dict[str, tuple[str, ...]] = {
+    "procedural-train": peg_names("train"),
+    "procedural-test": peg_names("test"),
+}
 
 #: ``action[4]`` above this commits (see :func:`decode_action`).
 COMMIT_THRESHOLD = 0.8
@@ -83,8 +97,10 @@ class PegInsertionConfig:
     ``env.spec.kwargs``).
 
     Attributes:
-        object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``) or a path to a
-            watertight mesh in metres.
+        object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``), a
+            procedural peg's (``procedural-train-012``), a path to a watertight mesh in metres,
+            or ``procedural-train`` / ``procedural-test``: each reset then draws one peg of
+            that set (:data:`OBJECT_SETS`) from ``np_random``.
         estimator: A name from :data:`estimation.registry.ESTIMATORS`.
         estimator_kwargs: Passed to the estimator, e.g. ``{"config": TacGraphConfig(particles=4)}``
             (copied).
@@ -172,12 +188,11 @@ class PegInsertionConfig:
         if not isinstance(self.world, WorldConfig):
             raise ValueError("world must be a WorldConfig")
 
-    def world_config(self) -> WorldConfig:
-        """The world of this env."""
+    def world_config(self, object_spec: str | os.PathLike | None = None) -> WorldConfig:
+        """The world of this env, holding ``object_spec`` (default: ``object``)."""
         env = dataclasses.replace(self.world.env, clearance_m=1e-3 * self.clearance_mm)
-        return dataclasses.replace(
-            self.world, object=self.object, vision=bool(self.vision), env=env
-        )
+        held = self.object if object_spec is None else object_spec
+        return dataclasses.replace(self.world, object=held, vision=bool(self.vision), env=env)
 
 
 @dataclass
@@ -310,7 +325,7 @@ class PegInsertionEnv(gym.Env):
 
     | field | default | meaning |
     |---|---|---|
-    | ``object`` | ``"cylinder"`` | built-in object name or watertight mesh path (m) |
+    | ``object`` | ``"cylinder"`` | built-in or procedural name, mesh path (m), or a set |
     | ``estimator``, ``estimator_kwargs`` | ``"tacgraph"``, ``{}`` | the estimator in the loop |
     | ``tactile``, ``tactile_kwargs`` | ``learned`` (else ``oracle``), ``{}`` | tactile source |
     | ``vision`` | False | add the camera's cloud at t = 0 |
@@ -361,7 +376,9 @@ class PegInsertionEnv(gym.Env):
         self.render_mode = render_mode
         self._closed = False
         self._episode: _Episode | None = None
-        self._world = TactileWorld(self.config.world_config())
+        self._object_set = OBJECT_SETS.get(str(self.config.object))
+        held = self.config.object if self._object_set is None else self._object_set[0]
+        self._world = TactileWorld(self.config.world_config(held))
         try:
             cfg = self.config
             estimator = make_estimator(cfg.estimator, **cfg.estimator_kwargs)
@@ -378,6 +395,8 @@ class PegInsertionEnv(gym.Env):
         """Grasps the object anew and resets the estimator; returns (observation, info)."""
         super().reset(seed=seed)
         self._check_open()
+        if self._object_set is not None:
+            self._hold(self._object_set[int(self.np_random.integers(len(self._object_set)))])
         world_seed = int(self.np_random.integers(2**32))
         tactile_rng = np.random.default_rng(self.np_random.integers(2**63))
         estimator_rng = np.random.default_rng(self.np_random.integers(2**63))
@@ -441,6 +460,21 @@ class PegInsertionEnv(gym.Env):
             self._world.close()
             self._episode = None
             self._closed = True
+
+    @property
+    def object_name(self) -> str:
+        """The object held in this episode (a set's draw, or the configured object)."""
+        return self._world.object.name
+
+    def _hold(self, object_spec: str) -> None:
+        """Builds the world around another object (the first reset of each new draw)."""
+        if object_spec == self._world.config.object:
+            return
+        self._episode = None
+        world = TactileWorld(self.config.world_config(object_spec))
+        self._world.close()
+        self._world = world
+        self._runner = EpisodeRunner(world, self._runner.source, self._runner.estimator)
 
     # ------------------------------------------------------------------------- actions
     def _make_action_space(self) -> spaces.Space:

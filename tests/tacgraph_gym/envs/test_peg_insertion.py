@@ -381,3 +381,21 @@ def test_without_per_step_scoring_only_the_last_step_has_errors():
         env.close()
     with pytest.raises(ValueError, match="score_steps"):
         PegInsertionConfig(score_steps="no")
+
+
+def test_a_set_of_pegs_draws_one_each_reset_from_np_random():
+    env = gym.make(
+        "TacGraph/PegInsertionDiscrete-v0", object="procedural-test", score_steps=False, **{
+            key: value for key, value in FAST.items() if key != "object"
+        },
+    )  # fmt: skip
+    try:
+        drawn = []
+        for seed in (0, 1, 0):
+            env.reset(seed=seed)
+            drawn.append(env.unwrapped.object_name)
+            _, _, terminated, _, info = env.step(INSERT_INDEX)
+            assert terminated and isinstance(info["is_success"], bool)
+        assert drawn[0] == drawn[2] and all(name.startswith("procedural-test-") for name in drawn)
+    finally:
+        env.close()
