@@ -371,17 +371,18 @@ def bench_env(name: str, episodes: int) -> dict[str, Any]:
     from policies.train import TrainConfig, env_kwargs
 
     env = gym.make("TacGraph/PegInsertionDiscrete-v0", **env_kwargs(TrainConfig(object=name)))
+
+    def episode(seed: int) -> int:
+        env.reset(seed=seed)
+        for step, action in enumerate(range(len(PAPER_POKES)), 1):  # the paper's pokes
+            if env.step(action)[2]:
+                return step
+        raise RuntimeError("the env did not insert after its max_pokes")
+
     try:
-        actions = range(len(PAPER_POKES))  # the discrete env's first actions are the paper's
-        for seed in (10_000, *range(episodes)):
-            if seed == 0:
-                steps, start = 0, time.perf_counter()
-            env.reset(seed=seed)
-            for action in actions:
-                steps += seed != 10_000
-                _, _, terminated, _, _ = env.step(action)
-                if terminated:
-                    break
+        episode(10_000)
+        start = time.perf_counter()
+        steps = sum(episode(seed) for seed in range(episodes))
         seconds = time.perf_counter() - start
     finally:
         env.close()

@@ -164,13 +164,37 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         n_steps=args.n_steps,
+        discrete=args.discrete,
+        init=args.init,
+        grasps=args.grasps,
     )
+
+
+def _imitate(config: TrainConfig, quiet: bool) -> int:
+    from policies.imitation import TRAINING_OBJECTS, ImitationConfig, train_imitation
+
+    objects = TRAINING_OBJECTS if config.object == "training" else (config.object,)
+    imitation = ImitationConfig(
+        objects=objects, grasps=config.grasps, seed=config.seed, particles=config.particles
+    )
+    summary = train_imitation(imitation, config.out, progress=not quiet)
+    print(
+        f"behaviour cloning on {summary['examples']} decisions of {summary['grasps']} grasps "
+        f"(the teacher inserted {summary['teacher_inserted']}): accuracy "
+        f"{summary['train_accuracy']:.2f} on them, {summary['validation_accuracy']:.2f} on "
+        f"held-out grasps; wrote {config.out}/model.zip (a PPO zip: --policies "
+        f"ppo:{config.out}/model.zip, or fine-tune with --algo ppo --discrete --init), "
+        "demonstrations.npz, config.json, curve.json and learning_curve.png"
+    )
+    return 0
 
 
 def _train(args: argparse.Namespace) -> int:
     from policies.train import run_title, train
 
     config = _train_config(args)
+    if config.algo == "bc":
+        return _imitate(config, quiet=args.quiet)
     run = train(config, resume=args.resume, progress=not args.quiet)
     rows = [
         (run.model_path, "the final model"),
@@ -485,7 +509,10 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train a Stable-Baselines3 policy on TacGraph/PegInsertion (resumable)"
     )
     train.add_argument(
-        "--algo", default=train_defaults.algo, help="ppo, a2c, sac, td3, ddpg or dqn"
+        "--algo",
+        default=train_defaults.algo,
+        help="ppo, a2c, sac, td3, ddpg, dqn, or bc (behaviour cloning from the hindsight "
+        "search; --object training: the paper's training objects and procedural-train)",
     )
     train.add_argument(
         "--timesteps", type=int, default=train_defaults.timesteps, help="total env steps"
@@ -501,7 +528,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--seed", type=int, default=train_defaults.seed, help="seed of envs and algorithm"
     )
-    train.add_argument("--object", default=train_defaults.object, help="object name or mesh path")
+    train.add_argument(
+        "--object",
+        default=train_defaults.object,
+        help="object name, mesh path, a set (procedural-train, training: each reset draws one)",
+    )
     train.add_argument(
         "--particles",
         type=int,
@@ -538,6 +569,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume",
         action="store_true",
         help="continue from the newest checkpoint in --out, appending to its logs",
+    )
+    train.add_argument(
+        "--discrete",
+        action="store_true",
+        help="train on TacGraph/PegInsertionDiscrete-v0 (dqn and bc always do)",
+    )
+    train.add_argument(
+        "--init", default=train_defaults.init, help="start from this saved model (e.g. bc's)"
+    )
+    train.add_argument(
+        "--grasps",
+        type=int,
+        default=train_defaults.grasps,
+        help="bc: demonstration grasps (the hindsight search on each)",
     )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)

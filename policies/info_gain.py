@@ -170,12 +170,14 @@ class InfoGainPolicy:
         self._scene: Scene | None = None
         self._made: list[int] = []
 
-    def reset(self, scene: Scene, rng: np.random.Generator | None = None) -> None:
+    def reset(self, scene: Scene, rng: np.random.Generator | None = None, budget: int = 3) -> None:
         """Starts an episode: the known meshes, and each candidate's start pose.
 
         Args:
             scene: The object and environment meshes.
             rng: Unused (the policy is deterministic); accepted like every policy's.
+            budget: Unused: the evaluation stops the policy at its budget (its own
+                ``max_pokes`` caps it too).
 
         Raises:
             ValueError: If a candidate's target is not above the environment.

@@ -11,17 +11,23 @@ import os
 from pathlib import Path
 
 import numpy as np
+from gymnasium import spaces
 
 from estimation.interface import Estimate, Observation, Scene
 from tacgraph_gym.envs.observation import estimate_observation, float_observation_space
 from tacgraph_gym.envs.peg_insertion import PegInsertionConfig, decode_action
+from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import Poke
 
 __all__ = ["LearnedPolicy"]
 
 
 class LearnedPolicy:
-    """Acts with a saved SB3 model trained on ``TacGraph/PegInsertion-v0``.
+    """Acts with a saved SB3 model trained on ``TacGraph/PegInsertion-v0`` or its discrete twin.
+
+    A model with ``Discrete(8)`` actions (the discrete env's: a canonical poke, or insert)
+    picks among the canonical pokes; a continuous one is decoded as the env decodes it. It
+    sees ``pokes_left`` of the evaluation's budget, clipped to the env's default ``max_pokes``.
 
     Args:
         algo: The SB3 algorithm that saved the model (``ppo``, ``sac``, ...).
@@ -47,7 +53,13 @@ class LearnedPolicy:
         self.max_pokes = PegInsertionConfig.max_pokes
         self.force_threshold_n = PegInsertionConfig.poke_force_threshold_n
         self._model = getattr(import_sb3(), algo.upper()).load(path, device="cpu")
+        self._discrete = isinstance(self._model.action_space, spaces.Discrete)
+        if self._discrete and self._model.action_space.n != len(CANONICAL_POKES) + 1:
+            raise ValueError(
+                f"{path} has {self._model.action_space} actions, not the discrete env's"
+            )
         self._space = float_observation_space(self.max_pokes)
+        self._budget = self.max_pokes
         if self._model.observation_space != self._space:
             raise ValueError(
                 f"{path} was trained on a different observation space; retrain it with this "
@@ -55,9 +67,10 @@ class LearnedPolicy:
             )
         self._observation: Observation | None = None
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
-        """Deterministic actions: nothing to draw."""
+    def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
+        """Deterministic actions: nothing to draw; the model sees the budget's pokes left."""
         self._observation = None
+        self._budget = budget
 
     def observe(self, observation: Observation) -> None:
         """The latest tactile observation (the model reads the measured wrench and contact)."""
@@ -73,9 +86,15 @@ class LearnedPolicy:
             raise RuntimeError(
                 f"{self.name}: next_poke() before observe(); the evaluation calls it"
             )
-        if pokes_done >= self.max_pokes:
+        if pokes_done >= self._budget:
             return None
-        observation = estimate_observation(estimate, self._observation, pokes_done, self._space)
+        pokes_left = self._budget - pokes_done
+        observation = estimate_observation(
+            estimate, self._observation, pokes_done, self._space, pokes_left
+        )
         action, _ = self._model.predict(observation, deterministic=True)
+        if self._discrete:
+            index = int(np.asarray(action).ravel()[0])
+            return CANONICAL_POKES[index].poke if index < len(CANONICAL_POKES) else None
         action = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
         return decode_action(action, self.force_threshold_n)

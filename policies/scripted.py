@@ -25,8 +25,14 @@ class Policy(Protocol):
 
     name: str
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
-        """Starts an episode (the meshes; the only randomness the policy may draw from)."""
+    def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
+        """Starts an episode.
+
+        Args:
+            scene: The known meshes.
+            rng: The only randomness the policy may draw from.
+            budget: The most pokes it may make (the evaluation stops it there in any case).
+        """
 
     def observe(self, observation: Observation) -> None:
         """The latest tactile observation (only learned policies read it)."""
@@ -40,7 +46,7 @@ class ScriptedPolicy:
 
     name = "scripted"
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+    def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
         """Nothing to prepare: the pokes are fixed."""
 
     def observe(self, observation: Observation) -> None:
@@ -57,7 +63,7 @@ class ScriptedPolicy:
 
 
 class RandomPolicy:
-    """A baseline: as many pokes as the paper makes, each uniformly random, then insert.
+    """A baseline: as many pokes as the budget allows, each uniformly random, then insert.
 
     Each poke is ``Poke.from_action`` of an action drawn uniformly from [-1, 1]^4, over the
     built-in environment's poke region.
@@ -67,16 +73,18 @@ class RandomPolicy:
 
     def __init__(self) -> None:
         self._rng: np.random.Generator | None = None
+        self._budget = len(PAPER_POKES)
 
-    def reset(self, scene: Scene, rng: np.random.Generator) -> None:
+    def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
         """Keeps ``rng``: every poke is drawn from it, so a seeded generator repeats them."""
         self._rng = rng
+        self._budget = budget
 
     def observe(self, observation: Observation) -> None:
         """Unused: the pokes are random."""
 
     def next_poke(self, estimate: Estimate, pokes_done: int) -> Poke | None:
-        """A fresh random poke, or None once ``len(PAPER_POKES)`` have been made.
+        """A fresh random poke, or None once the budget's pokes have been made.
 
         Args:
             estimate: The estimator's latest output (unused).
@@ -87,7 +95,7 @@ class RandomPolicy:
         """
         if self._rng is None:
             raise RuntimeError("RandomPolicy: next_poke() before reset(); call reset() first")
-        if pokes_done >= len(PAPER_POKES):
+        if pokes_done >= self._budget:
             return None
         return Poke.random(self._rng)
 

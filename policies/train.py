@@ -45,7 +45,10 @@ ALGORITHMS = {
     "td3": "TacGraph/PegInsertion-v0",
     "ddpg": "TacGraph/PegInsertion-v0",
     "dqn": "TacGraph/PegInsertionDiscrete-v0",
+    "bc": "TacGraph/PegInsertionDiscrete-v0",
 }
+#: The imitation algorithms (:mod:`policies.imitation`): no SB3 ``learn``, no env steps.
+IMITATION = ("bc",)
 _ON_POLICY = ("ppo", "a2c")
 
 #: Checkpoints, and evaluations, in a run whose intervals are left to its length.
@@ -53,7 +56,9 @@ POINTS_PER_RUN = 10
 
 #: The fields a resumed run must share with the run it continues (the checkpoint, the Monitor
 #: logs and the carried evaluations depend on them); the others may change.
-_FIXED_ON_RESUME = ("algo", "n_envs", "seed", "object", "particles", "eval_episodes", "n_steps")
+_FIXED_ON_RESUME = (
+    "algo", "n_envs", "seed", "object", "particles", "eval_episodes", "n_steps", "discrete",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -75,6 +80,11 @@ class TrainConfig:
         eval_episodes: Episodes per evaluation.
         n_steps: Rollout length per env for on-policy algorithms (None: chosen from the
             budget, ``timesteps // (4 n_envs)`` clipped to [8, 256]).
+        discrete: Train on ``TacGraph/PegInsertionDiscrete-v0`` (the canonical pokes, or
+            insert); ``dqn`` and ``bc`` always do.
+        init: Start from this saved model of the same algorithm (e.g. a ``bc`` run's
+            ``model.zip``, for ``ppo`` with ``discrete``) instead of a fresh network.
+        grasps: ``bc`` only: the demonstration grasps (:mod:`policies.imitation`).
 
     Raises:
         ValueError: For an unknown algorithm or a count that is not a positive integer.
@@ -91,11 +101,18 @@ class TrainConfig:
     eval_every: int | None = None
     eval_episodes: int = 5
     n_steps: int | None = None
+    discrete: bool = False
+    init: str | None = None
+    grasps: int = 60
 
     def __post_init__(self):
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGORITHMS)}")
-        for name in ("timesteps", "n_envs", "eval_episodes", "particles"):
+        if self.init is not None and not Path(self.init).is_file():
+            raise ValueError(f"--init {self.init}: no such model file")
+        if self.init is not None and self.algo in IMITATION:
+            raise ValueError("--init starts an SB3 algorithm from a model; bc starts afresh")
+        for name in ("timesteps", "n_envs", "eval_episodes", "particles", "grasps"):
             check_positive_int(name, getattr(self, name))
         for name in ("checkpoint_every", "eval_every", "n_steps"):
             if getattr(self, name) is not None:
@@ -138,7 +155,7 @@ def _whole_calls(every: int | None, timesteps: int, n_envs: int) -> int:
 
 def env_id_of(config: TrainConfig) -> str:
     """The registered env id that ``config.algo`` trains on."""
-    return ALGORITHMS[config.algo]
+    return "TacGraph/PegInsertionDiscrete-v0" if config.discrete else ALGORITHMS[config.algo]
 
 
 def run_title(config: TrainConfig) -> str:
@@ -342,6 +359,11 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         ValueError: Before any training, for an ``out`` that is a file or cannot be written
             to, or for ``resume`` with a config that differs from the run's where it must not.
     """
+    if config.algo in IMITATION:
+        raise ValueError(
+            f"--algo {config.algo} is imitation: policies.imitation.train_imitation runs it "
+            "(tacgraph train --algo bc does)"
+        )
     sb3 = import_sb3()
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.env_util import make_vec_env
@@ -371,7 +393,13 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
     eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env)
     algorithm = getattr(sb3, config.algo.upper())
     try:
-        if checkpoint is not None:
+        if checkpoint is None and config.init is not None:
+            # This run's rollout sizes replace the saved model's (kwargs of load do).
+            model = algorithm.load(
+                config.init, env=env, tensorboard_log=str(out / "tb"), seed=config.seed,
+                **_on_policy_kwargs(config),
+            )  # fmt: skip
+        elif checkpoint is not None:
             model = algorithm.load(checkpoint[0], env=env, tensorboard_log=str(out / "tb"))
             buffer = out / "checkpoints" / f"model_replay_buffer_{done_steps}_steps.pkl"
             if buffer.exists() and hasattr(model, "load_replay_buffer"):

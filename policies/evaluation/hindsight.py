@@ -13,20 +13,65 @@ candidates could reach, and greedy makes it a lower bound of the true ceiling be
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 from policies.evaluation.results import EpisodeResult
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import Poke
 
-__all__ = ["CANDIDATES", "better", "hindsight_best"]
+__all__ = ["CANDIDATES", "better", "greedy_search", "hindsight_best", "outcome_key"]
+
+C = TypeVar("C")
+T = TypeVar("T")
 
 #: What the hindsight policy chooses from: the discrete env's pokes.
 CANDIDATES: tuple[Poke, ...] = tuple(named.poke for named in CANONICAL_POKES)
 
 
+def outcome_key(episode: EpisodeResult) -> tuple[bool, float]:
+    """Orders episodes by outcome, the best largest: inserted, then a lower final ADD."""
+    return episode.inserted, -episode.final_add_mm
+
+
 def better(a: EpisodeResult, b: EpisodeResult) -> bool:
     """Whether episode ``a`` turned out better than ``b``: inserted, then a lower final ADD."""
-    return (a.inserted, -a.final_add_mm) > (b.inserted, -b.final_add_mm)
+    return outcome_key(a) > outcome_key(b)
+
+
+def greedy_search(
+    play: Callable[[tuple[C, ...]], T],
+    budgets: Sequence[int],
+    candidates: Sequence[C],
+    key: Callable[[T], tuple],
+) -> dict[int, tuple[tuple[C, ...], T]]:
+    """The best sequence of at most b candidates for every budget b, as described above.
+
+    Args:
+        play: The outcome of a sequence (the same sequence must give the same outcome).
+        budgets: The budgets to report (non-negative).
+        candidates: What each step chooses from, each at most once a sequence.
+        key: Orders outcomes: the largest is the best.
+
+    Returns:
+        budget -> (the best sequence, its outcome). Plays ``1 + C + (C − 1) + ...``
+        sequences for C candidates, up to the largest budget.
+    """
+    best: tuple[tuple[C, ...], T] = ((), play(()))
+    results = {0: best}
+    prefix: tuple[C, ...] = ()
+    for budget in range(1, max(budgets, default=0) + 1):
+        remaining = [item for item in candidates if item not in prefix]
+        if remaining:
+            trials = [((*prefix, item), play((*prefix, item))) for item in remaining]
+            best_here = trials[0]
+            for trial in trials[1:]:
+                if key(trial[1]) > key(best_here[1]):  # the first, on a tie
+                    best_here = trial
+            prefix = best_here[0]
+            if key(best_here[1]) > key(best[1]):
+                best = best_here
+        results[budget] = best
+    return {budget: results[budget] for budget in budgets}
 
 
 def hindsight_best(
@@ -34,7 +79,7 @@ def hindsight_best(
     budgets: Sequence[int],
     candidates: Sequence[Poke] = CANDIDATES,
 ) -> dict[int, EpisodeResult]:
-    """The hindsight-best episode of one grasp at every budget.
+    """The hindsight-best episode of one grasp at every budget (:func:`greedy_search`).
 
     Args:
         play: Runs the grasp's episode with the given pokes, then inserts; the same pokes
@@ -43,25 +88,7 @@ def hindsight_best(
         candidates: The pokes to choose from, each made at most once an episode.
 
     Returns:
-        budget -> the best episode of at most that many pokes. Plays
-        ``1 + C + (C − 1) + ...`` episodes for C candidates, up to the largest budget.
+        budget -> the best episode of at most that many pokes.
     """
-    best_overall = play(())
-    results = {0: best_overall}
-    prefix: tuple[Poke, ...] = ()
-    for budget in range(1, max(budgets, default=0) + 1):
-        remaining = [poke for poke in candidates if poke not in prefix]
-        if not remaining:
-            results[budget] = best_overall
-            continue
-        best_here: EpisodeResult | None = None
-        for poke in remaining:
-            trial = play((*prefix, poke))
-            if best_here is None or better(trial, best_here):
-                best_here = trial
-        assert best_here is not None
-        prefix = best_here.pokes
-        if better(best_here, best_overall):
-            best_overall = best_here
-        results[budget] = best_overall
-    return {budget: results[budget] for budget in budgets}
+    found = greedy_search(play, budgets, candidates, outcome_key)
+    return {budget: episode for budget, (_, episode) in found.items()}

@@ -157,7 +157,7 @@ def _play(
         if pokes_given is None:
             policy = make_policy(task.policy)
             rng = policy_rng(task.seed, label, task.regime, config.tactile, task.policy)
-            policy.reset(episode.scene, rng)
+            policy.reset(episode.scene, rng, budget)
         step = episode.reset(task.seed, sensor_rng, estimator_rng)
         steps = [StepResult.of(step)]
         pokes: list[Poke] = []

@@ -92,6 +92,7 @@ def _observation_bounds(max_pokes: int) -> dict[str, tuple[tuple[int, ...], Any,
         "grasp_wrench": ((6,), -wrench, wrench),
         "in_contact": ((1,), 0.0, 1.0),
         "pokes_used": ((1,), 0.0, float(max(max_pokes, 1))),  # a Box needs high > low
+        "pokes_left": ((1,), 0.0, float(max(max_pokes, 1))),
     }
 
 
@@ -100,6 +101,7 @@ def estimate_observation(
     observation: Observation,
     pokes_used: int,
     space: spaces.Dict,
+    pokes_left: int = 0,
 ) -> dict[str, np.ndarray]:
     """The env's float observations from one estimate.
 
@@ -108,6 +110,7 @@ def estimate_observation(
         observation: The estimator's input at that step (measured wrench, contact flag,
             gripper pose).
         pokes_used: Pokes made so far.
+        pokes_left: Pokes the budget still allows.
         space: The env's observation space; each value is clipped into its ``Box`` (and
             non-finite entries set to 0). Keys the space has beyond these are left out.
 
@@ -135,6 +138,7 @@ def estimate_observation(
         "grasp_wrench": observation.grasp_wrench,
         "in_contact": [float(observation.in_contact)],
         "pokes_used": [float(pokes_used)],
+        "pokes_left": [float(pokes_left)],
     }
     result = {}
     for key, value in values.items():

@@ -40,6 +40,7 @@ from tacgraph_gym.envs.observation import (
     tactile_image_space,
 )
 from tacgraph_gym.sim.camera import CameraConfig
+from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import DEFAULT_POKE_REGION_M, POKE_ACTION_DIM, Poke
 from tacgraph_gym.sim.procedural import peg_names
@@ -64,6 +65,7 @@ __all__ = [
 OBJECT_SETS: dict[str, tuple[str, ...]] = {
     "procedural-train": peg_names("train"),
     "procedural-test": peg_names("test"),
+    "training": TRAIN_OBJECTS + peg_names("train"),
 }
 
 #: ``action[4]`` above this commits (see :func:`decode_action`).
@@ -99,8 +101,9 @@ class PegInsertionConfig:
     Attributes:
         object: A built-in object name (``tacgraph_gym.sim.objects.OBJECT_NAMES``), a
             procedural peg's (``procedural-train-012``), a path to a watertight mesh in metres,
-            or ``procedural-train`` / ``procedural-test``: each reset then draws one peg of
-            that set (:data:`OBJECT_SETS`) from ``np_random``.
+            or a set: ``procedural-train``, ``procedural-test``, or ``training`` (the paper's
+            three training objects and the procedural training set); each reset then draws
+            one of the set (:data:`OBJECT_SETS`) from ``np_random``.
         estimator: A name from :data:`estimation.registry.ESTIMATORS`.
         estimator_kwargs: Passed to the estimator, e.g. ``{"config": TacGraphConfig(particles=4)}``
             (copied).
@@ -251,6 +254,7 @@ class PegInsertionEnv(gym.Env):
     | ``grasp_wrench`` | (6,) | N, N·m | ±50, ±5 | measured grasp wrench w_t (6) |
     | ``in_contact`` | (1,) | – | {0, 1} | contact detected by the tactile source, b_t |
     | ``pokes_used`` | (1,) | – | [0, max(max_pokes, 1)] | pokes made so far |
+    | ``pokes_left`` | (1,) | – | [0, max(max_pokes, 1)] | pokes the budget still allows |
     | ``tactile_left`` | (60, 80, 3) uint8 | – | [0, 255] | left pad's RGB image (7) |
     | ``tactile_right`` | (60, 80, 3) uint8 | – | [0, 255] | right pad's RGB image (7) |
 
@@ -518,8 +522,9 @@ class PegInsertionEnv(gym.Env):
         episode = self._latest()
         step = episode.step
         space = cast(spaces.Dict, self.observation_space)
+        pokes_left = max(0, self.config.max_pokes - episode.pokes_used)
         observation = estimate_observation(
-            step.estimate, step.observation, episode.pokes_used, space
+            step.estimate, step.observation, episode.pokes_used, space, pokes_left
         )
         if self.config.tactile_images:
             observation |= tactile_image_observation(step.frame, self.config.tactile_image_stride)

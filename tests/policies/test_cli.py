@@ -61,6 +61,9 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     markdown = page.read_text()
     assert markdown.startswith("## TacGraph-Gym benchmark") and stamp["machine"] in markdown
     assert "### Estimator update by particles K and step T" in markdown
+    (env_row,) = result["env"]  # the env as tacgraph train makes it: three steps an episode
+    assert env_row["steps"] == 3 and env_row["steps_per_s"] > 0
+    assert "### The env in its training configuration" in markdown
 
 
 def test_bad_object_is_a_clear_error_not_a_traceback(tmp_path, capsys):
