@@ -149,6 +149,7 @@ def active_touch_figure(result: EvaluationResult, path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import ScalarFormatter
 
     config = result.config
     budgets = list(config.budgets)
@@ -177,6 +178,8 @@ def active_touch_figure(result: EvaluationResult, path: str | Path) -> Path:
         top.set_ylim(min(0.5, top.get_ylim()[0]), 1.02)
         top.grid(alpha=0.3)
         bottom.set_yscale("log")  # a few lost grasps would flatten everything else
+        bottom.yaxis.set_major_formatter(ScalarFormatter())
+        bottom.yaxis.set_minor_formatter(ScalarFormatter())
         bottom.grid(alpha=0.3, which="both")
         bottom.set_xlabel("poke budget")
         bottom.set_xticks(budgets)
