@@ -66,6 +66,7 @@ class LearnedPolicy:
                 "version's tacgraph train"
             )
         self._observation: Observation | None = None
+        self._actor = DiscreteActor.of(self._model.policy) if self._discrete else None
 
     def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
         """Deterministic actions: nothing to draw; the model sees the budget's pokes left."""
@@ -92,9 +93,64 @@ class LearnedPolicy:
         observation = estimate_observation(
             estimate, self._observation, pokes_done, self._space, pokes_left
         )
-        action, _ = self._model.predict(observation, deterministic=True)
-        if self._discrete:
-            index = int(np.asarray(action).ravel()[0])
+        if self._actor is not None:
+            index = self._actor.act(observation)
             return CANONICAL_POKES[index].poke if index < len(CANONICAL_POKES) else None
+        action, _ = self._model.predict(observation, deterministic=True)
         action = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
         return decode_action(action, self.force_threshold_n)
+
+
+class DiscreteActor:
+    """A discrete SB3 actor-critic's deterministic action, computed in numpy.
+
+    SB3's ``predict`` spends about 1.5 ms a call on tensors and checks for a network of two
+    small layers; the same arithmetic in numpy takes tens of microseconds. It covers
+    ``MultiInputPolicy`` with Box inputs flattened and concatenated (SB3's
+    ``CombinedExtractor``), then linear layers with Tanh or ReLU between them; :meth:`of`
+    gives None for anything else.
+
+    Args:
+        keys: The observation keys in the extractor's order.
+        layers: (weight (out, in), bias (out,), activation) of each layer, the action
+            logits' last (activation None).
+    """
+
+    def __init__(self, keys: list[str], layers: list[tuple[np.ndarray, np.ndarray, str | None]]):
+        self.keys = keys
+        self.layers = layers
+
+    @classmethod
+    def of(cls, policy) -> DiscreteActor | None:
+        """The numpy copy of an SB3 policy's actor, or None where it does not apply."""
+        import torch
+        from stable_baselines3.common.torch_layers import CombinedExtractor
+
+        extractor = getattr(policy, "pi_features_extractor", policy.features_extractor)
+        if not isinstance(extractor, CombinedExtractor) or not all(
+            isinstance(module, torch.nn.Flatten) for module in extractor.extractors.values()
+        ):
+            return None
+        layers: list[tuple[np.ndarray, np.ndarray, str | None]] = []
+        modules = [*policy.mlp_extractor.policy_net, policy.action_net]
+        for module in modules:
+            if isinstance(module, torch.nn.Linear):
+                weight = module.weight.detach().numpy().astype(np.float64)
+                layers.append((weight, module.bias.detach().numpy().astype(np.float64), None))
+            elif isinstance(module, torch.nn.Tanh | torch.nn.ReLU) and layers:
+                kind = "tanh" if isinstance(module, torch.nn.Tanh) else "relu"
+                layers[-1] = (*layers[-1][:2], kind)
+            else:
+                return None
+        return cls(list(extractor.extractors), layers)
+
+    def act(self, observation: dict[str, np.ndarray]) -> int:
+        """The action of the largest logit for one observation (key -> array)."""
+        x = np.concatenate([np.ravel(observation[key]).astype(np.float64) for key in self.keys])
+        for weight, bias, activation in self.layers:
+            x = weight @ x + bias
+            if activation == "tanh":
+                x = np.tanh(x)
+            elif activation == "relu":
+                x = np.maximum(x, 0.0)
+        return int(np.argmax(x))

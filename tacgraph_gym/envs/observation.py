@@ -14,7 +14,7 @@ from typing import Any, cast
 import numpy as np
 from gymnasium import spaces
 
-from estimation.geometry.se3 import invert_pose, rotation_angle_rad, transform_points
+from estimation.geometry.se3 import invert_pose, transform_points
 from estimation.interface import Estimate, Observation, Particle
 from tacgraph_gym.sim.world import Frame
 
@@ -140,11 +140,20 @@ def estimate_observation(
         "pokes_used": [float(pokes_used)],
         "pokes_left": [float(pokes_left)],
     }
+    # One vector for all keys: NaN to 0, then each value clipped into its box (±inf to the
+    # bounds), as one array operation rather than one per key.
+    arrays = [np.ravel(np.asarray(value, float)) for value in values.values()]
+    boxes = [cast(spaces.Box, space[key]) for key in values]
+    flat = np.concatenate(arrays)
+    flat[np.isnan(flat)] = 0.0
+    low = np.concatenate([np.ravel(box.low) for box in boxes])
+    high = np.concatenate([np.ravel(box.high) for box in boxes])
+    flat = np.minimum(np.maximum(flat, low), high)
     result = {}
-    for key, value in values.items():
-        box = cast(spaces.Box, space[key])
-        value = np.nan_to_num(np.asarray(value, float), nan=0.0, posinf=np.inf, neginf=-np.inf)
-        result[key] = np.clip(value, box.low, box.high).astype(box.dtype)
+    start = 0
+    for key, array, box in zip(values, arrays, boxes, strict=True):
+        result[key] = flat[start : start + array.size].reshape(box.shape).astype(box.dtype)
+        start += array.size
     return result
 
 
@@ -164,9 +173,11 @@ def particle_spread(particles: tuple[Particle, ...], rest_T: np.ndarray) -> tupl
     if not particles:
         return 0.0, 0.0
     weights = _weights(particles)
-    rest_inv = invert_pose(rest_T)
-    offsets_m = [np.linalg.norm(p.gripper_T_object_rest[:3, 3] - rest_T[:3, 3]) for p in particles]
-    angles_rad = [rotation_angle_rad(rest_inv @ p.gripper_T_object_rest) for p in particles]
+    poses = np.stack([p.gripper_T_object_rest for p in particles])
+    offsets_m = np.linalg.norm(poses[:, :3, 3] - rest_T[:3, 3], axis=1)
+    # trace(R*^T R_k) = sum of the elementwise product: the angle of R*^T R_k, batched.
+    cos = (np.einsum("ij,kij->k", rest_T[:3, :3], poses[:, :3, :3]) - 1.0) / 2.0
+    angles_rad = np.arccos(np.clip(cos, -1.0, 1.0))
     return (
         float(np.sqrt(weights @ np.square(offsets_m))),
         float(np.sqrt(weights @ np.square(angles_rad))),

@@ -84,3 +84,18 @@ def test_train_bc_then_evaluate_and_fine_tune_it(tmp_path, capsys):
     argv += ["--timesteps", "8", "--n-envs", "1", "--object", "cylinder", "--particles", "1"]
     assert main([*argv, "--eval-episodes", "1", "--out", str(tuned), "--quiet"]) == 0
     assert json.loads((tuned / "config.json").read_text())["init"] == str(out / "model.zip")
+
+
+def test_the_numpy_actor_acts_as_sb3s_predict(scripted_states):
+    from stable_baselines3 import PPO
+
+    from policies.learned import DiscreteActor
+
+    env, _ = scripted_states
+    model = PPO("MultiInputPolicy", env, seed=3, device="cpu", policy_kwargs={"net_arch": [16]})
+    actor = DiscreteActor.of(model.policy)
+    assert actor is not None
+    env.observation_space.seed(0)
+    for _ in range(200):
+        observation = env.observation_space.sample()
+        assert actor.act(observation) == int(model.predict(observation, deterministic=True)[0])
