@@ -58,13 +58,18 @@ class LearnedPolicy:
             raise ValueError(
                 f"{path} has {self._model.action_space} actions, not the discrete env's"
             )
-        self._space = float_observation_space(self.max_pokes)
         self._budget = self.max_pokes
-        if self._model.observation_space != self._space:
+        # A model saved before an observation key was added (pokes_left) still acts on the
+        # keys it has, if each is this version's.
+        ours, theirs = float_observation_space(self.max_pokes), self._model.observation_space
+        if not isinstance(theirs, spaces.Dict) or any(
+            key not in ours.spaces or ours[key] != box for key, box in theirs.spaces.items()
+        ):
             raise ValueError(
                 f"{path} was trained on a different observation space; retrain it with this "
                 "version's tacgraph train"
             )
+        self._space = theirs
         self._observation: Observation | None = None
         self._actor = DiscreteActor.of(self._model.policy) if self._discrete else None
 

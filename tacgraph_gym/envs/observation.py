@@ -112,7 +112,9 @@ def estimate_observation(
         pokes_used: Pokes made so far.
         pokes_left: Pokes the budget still allows.
         space: The env's observation space; each value is clipped into its ``Box`` (and
-            non-finite entries set to 0). Keys the space has beyond these are left out.
+            non-finite entries set to 0). Keys the space has beyond these are left out, and
+            so are these keys where the space lacks them (a model saved before a key was
+            added).
 
     Returns:
         key -> new float32 array, gripper frame.
@@ -142,6 +144,7 @@ def estimate_observation(
     }
     # One vector for all keys: NaN to 0, then each value clipped into its box (±inf to the
     # bounds), as one array operation rather than one per key.
+    values = {key: value for key, value in values.items() if key in space.spaces}
     arrays = [np.ravel(np.asarray(value, float)) for value in values.values()]
     boxes = [cast(spaces.Box, space[key]) for key in values]
     flat = np.concatenate(arrays)

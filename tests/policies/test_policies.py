@@ -273,3 +273,21 @@ def test_every_policy_is_registered_and_scripted_is_the_paper():
     policy = ScriptedPolicy()
     policy.reset(None, np.random.default_rng(0))
     assert [policy.next_poke(None, n) for n in range(4)] == [*PAPER_POKES, None]
+
+
+def test_the_shipped_checkpoint_still_loads_and_acts_on_the_keys_it_knows():
+    """It was saved before ``pokes_left`` joined the observation: it acts on its own keys."""
+    from estimation.registry import make_estimator
+    from tacgraph_gym.envs.episode import EpisodeRunner
+    from tacgraph_gym.sim.world import TactileWorld, WorldConfig
+    from tacgraph_gym.tactile.source import make_tactile_source
+
+    policy = make_policy("ppo:policies/checkpoints/ppo_wrench.zip")
+    with TactileWorld(WorldConfig(object="wrench")) as world:
+        runner = EpisodeRunner(world, make_tactile_source("oracle"), make_estimator("tacgraph"))
+        step = runner.reset(0, np.random.default_rng(0), np.random.default_rng(1))
+        policy.reset(runner.scene, np.random.default_rng(2), budget=1)
+        policy.observe(step.observation)
+        poke = policy.next_poke(step.estimate, 0)
+        assert poke is None or poke.tilt_rad >= 0.0
+        assert policy.next_poke(step.estimate, 1) is None  # the budget is spent
