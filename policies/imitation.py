@@ -131,17 +131,13 @@ class Demonstrations:
 
 
 def _make_env(object_spec: str, config: ImitationConfig):
+    """The discrete env as training makes it (:func:`policies.train.env_kwargs`)."""
     import gymnasium as gym
 
-    from estimation.tacgraph.config import TacGraphConfig
+    from policies.train import TrainConfig, env_kwargs
 
-    return gym.make(
-        "TacGraph/PegInsertionDiscrete-v0",
-        object=object_spec,
-        max_pokes=config.max_budget,
-        estimator_kwargs={"config": TacGraphConfig(particles=config.particles)},
-        score_steps=False,
-    )
+    kwargs = env_kwargs(TrainConfig(object=object_spec, particles=config.particles))
+    return gym.make("TacGraph/PegInsertionDiscrete-v0", max_pokes=config.max_budget, **kwargs)
 
 
 def _play(env, seed: int, actions: Sequence[int]) -> tuple[list[dict], dict]:
@@ -174,8 +170,12 @@ def collect_demonstrations(config: ImitationConfig, progress: bool = True) -> De
                 outcome, config.budgets, range(COMMIT_ACTION), key=lambda result: result
             )
             inserted.append(found[config.max_budget][1][0])
+            # Every budget's best sequence is a prefix of the greedy chain: one replay of the
+            # longest gives the observations of them all.
+            longest = max((sequence for sequence, _ in found.values()), key=len)
+            seen, _ = _play(env, seed, longest)
             for budget, (sequence, _) in found.items():
-                seen, _ = _play(env, seed, sequence)
+                assert sequence == longest[: len(sequence)]
                 for k in range(min(len(sequence) + 1, budget)):
                     action = sequence[k] if k < len(sequence) else COMMIT_ACTION
                     rows.append((seen[k], action, grasp, budget))

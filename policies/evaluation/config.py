@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int, check_positive
@@ -17,6 +18,8 @@ from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
 
 __all__ = ["HINDSIGHT", "OBJECT_GROUPS", "REGIMES", "EvaluationConfig", "object_label"]
+
+T = TypeVar("T")
 
 #: The reference policy that picks each poke knowing its outcome (the ceiling).
 HINDSIGHT = "hindsight"
@@ -96,13 +99,11 @@ class EvaluationConfig:
         budgets = _as_numbers("budgets", self.budgets)
         for budget in budgets:
             check_int("budget", budget, 0)
-        _set(self, "budgets", tuple(int(budget) for budget in _unique_numbers("budget", budgets)))
+        _set(self, "budgets", tuple(int(budget) for budget in _unique("budget", budgets)))
         clearances = _as_numbers("clearances_mm", self.clearances_mm)
         for clearance in clearances:
             check_positive("clearance_mm", clearance)
-        _set(
-            self, "clearances_mm", tuple(float(c) for c in _unique_numbers("clearance", clearances))
-        )
+        _set(self, "clearances_mm", tuple(float(c) for c in _unique("clearance", clearances)))
         check_choice("tactile source", self.tactile, TACTILE_SOURCES)
         check_int("episodes", self.episodes, 1)
         check_int("workers", self.workers, 1)
@@ -148,10 +149,10 @@ def _as_tuple(what: str, items: str | Iterable[str]) -> tuple[str, ...]:
 
 
 def _unique(
-    what: str, items: Sequence[str], key: Callable[[str], str] = lambda item: item
-) -> tuple[str, ...]:
+    what: str, items: Sequence[T], key: Callable[[T], object] = lambda item: item
+) -> tuple[T, ...]:
     """``items`` as a tuple, or ValueError for two with the same ``key``."""
-    seen: dict[str, str] = {}
+    seen: dict[object, T] = {}
     for item in items:
         if key(item) in seen:
             raise ValueError(
@@ -169,12 +170,6 @@ def _as_numbers(what: str, items: float | Iterable[float]) -> tuple[float, ...]:
     if not items:
         raise ValueError(f"no {what} given")
     return items
-
-
-def _unique_numbers(what: str, items: Sequence[float]) -> tuple[float, ...]:
-    if len(set(items)) != len(items):
-        raise ValueError(f"{what}s: a value is listed twice in {list(items)}")
-    return tuple(items)
 
 
 def _choices(what: str, items: str | Iterable[str], valid: Iterable[str]) -> tuple[str, ...]:

@@ -19,7 +19,7 @@ from policies.evaluation.results import EpisodeResult
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import Poke
 
-__all__ = ["CANDIDATES", "better", "greedy_search", "hindsight_best", "outcome_key"]
+__all__ = ["CANDIDATES", "greedy_search", "hindsight_best", "outcome_key"]
 
 C = TypeVar("C")
 T = TypeVar("T")
@@ -31,11 +31,6 @@ CANDIDATES: tuple[Poke, ...] = tuple(named.poke for named in CANONICAL_POKES)
 def outcome_key(episode: EpisodeResult) -> tuple[bool, float]:
     """Orders episodes by outcome, the best largest: inserted, then a lower final ADD."""
     return episode.inserted, -episode.final_add_mm
-
-
-def better(a: EpisodeResult, b: EpisodeResult) -> bool:
-    """Whether episode ``a`` turned out better than ``b``: inserted, then a lower final ADD."""
-    return outcome_key(a) > outcome_key(b)
 
 
 def greedy_search(

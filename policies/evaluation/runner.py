@@ -34,7 +34,7 @@ import itertools
 import multiprocessing
 import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 
@@ -213,18 +213,26 @@ def _tasks(config: EvaluationConfig) -> list[_Task]:
     return tasks
 
 
-def _order(config: EvaluationConfig, episode: EpisodeResult) -> tuple[int, ...]:
-    """Where an episode goes in the result (see :class:`EvaluationResult`)."""
-    labels = [object_label(spec) for spec in config.objects]
-    return (
-        labels.index(episode.object),
-        config.regimes.index(episode.regime),
-        config.clearances_mm.index(episode.clearance_mm),
-        config.budgets.index(episode.budget),
-        config.estimators.index(episode.estimator),
-        config.policies.index(episode.policy),
-        episode.seed,
-    )
+def _order(config: EvaluationConfig) -> Callable[[EpisodeResult], tuple[int, ...]]:
+    """The sort key that puts episodes in the result's order (see :class:`EvaluationResult`)."""
+    places = [
+        {value: index for index, value in enumerate(values)}
+        for values in (
+            [object_label(spec) for spec in config.objects],
+            config.regimes,
+            config.clearances_mm,
+            config.budgets,
+            config.estimators,
+            config.policies,
+        )
+    ]
+
+    def key(episode: EpisodeResult) -> tuple[int, ...]:
+        fields = (episode.object, episode.regime, episode.clearance_mm, episode.budget,
+                  episode.estimator, episode.policy)  # fmt: skip
+        return (*(place[field] for place, field in zip(places, fields, strict=True)), episode.seed)
+
+    return key
 
 
 def _preflight(config: EvaluationConfig) -> dict[str, EstimatorSpec]:
@@ -279,7 +287,7 @@ def run_evaluation(
                 bar.update()
         else:
             _run_parallel(config, specs, tasks, results, workers, bar)
-    episodes = tuple(sorted(results, key=lambda episode: _order(config, episode)))
+    episodes = tuple(sorted(results, key=_order(config)))
     return EvaluationResult(config, episodes, time.perf_counter() - start, stamp)
 
 

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 
 from policies.evaluation.active_touch import gap_closed
-from policies.evaluation.hindsight import better, hindsight_best
+from policies.evaluation.hindsight import hindsight_best, outcome_key
 from policies.evaluation.results import EpisodeResult
 from tacgraph_gym.sim.pokes import Poke
 
@@ -32,7 +32,11 @@ def outcome_table(table: dict[tuple[int, ...], tuple[bool, float]]):
     return play, calls
 
 
-def test_better_prefers_an_insertion_then_a_lower_add():
+def better(a: EpisodeResult, b: EpisodeResult) -> bool:
+    return outcome_key(a) > outcome_key(b)
+
+
+def test_outcomes_rank_an_insertion_first_then_a_lower_add():
     good = dataclasses.replace(BASE, inserted=True, final_add_mm=5.0)
     close = dataclasses.replace(BASE, inserted=False, final_add_mm=0.1)
     assert better(good, close) and not better(close, good)
