@@ -266,7 +266,13 @@ def train_imitation(
 
     Returns:
         A summary: examples, grasps, the teacher's insertions, final accuracies, paths.
+
+    Raises:
+        RuntimeError: Without stable-baselines3 (the ``train`` extra), before any work.
     """
+    from policies.train import import_sb3
+
+    import_sb3()  # fails before the demonstrations, with the command that installs it
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data_path = out / "demonstrations.npz"
