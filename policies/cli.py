@@ -374,7 +374,8 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--policies",
         default=_joined(defaults.policies),
         help="scripted, random, info-gain, hindsight (the ceiling: picks each poke knowing "
-        "the outcome), or ALGO:PATH of a trained model",
+        "the outcome), best-fixed (the best order of the paper's pokes per object), or "
+        "ALGO:PATH of a trained model",
     )
     parser.add_argument(
         "--budgets",

@@ -1,7 +1,9 @@
 """Does the choice of poke matter? Insertion and final ADD against poke budget and clearance.
 
 Every policy is shown beside two references run on the same grasps: ``random`` pokes (the
-floor) and ``hindsight`` (the ceiling, :mod:`policies.evaluation.hindsight`). The share of
+floor) and ``hindsight`` (the ceiling, :mod:`policies.evaluation.hindsight`), and, where run,
+``best-fixed``, the best order of the paper's pokes (:mod:`policies.evaluation.best_fixed`).
+The share of
 the floor-to-ceiling gap that a policy closes is
 
     gap closed = (policy's successes − random's) / (hindsight's − random's)
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.evaluation.config import HINDSIGHT
+from policies.evaluation.config import BEST_FIXED, HINDSIGHT
 from policies.evaluation.results import EpisodeResult, EvaluationResult
 from policies.markdown import section
 
@@ -69,7 +71,9 @@ def active_touch_markdown(result: EvaluationResult, level: int = 3) -> list[str]
         f"{', '.join(labels)} on the same grasps (seeds {config.seed}–"
         f"{config.seed + config.episodes - 1}). `random`: uniformly random pokes (the floor); "
         "`hindsight`: the candidate poke that turns out best, chosen with the truth "
-        "(exhaustive at budget 1, greedy beyond; the ceiling). A budget is the most pokes a "
+        "(exhaustive at budget 1, greedy beyond; the ceiling); `best-fixed`: the order of the "
+        "paper's pokes that inserts most often on these grasps, per object. A budget is the "
+        "most pokes a "
         "policy may make; the pokes column is the mean it made."
     )
     header = ["Policy"] + [f"{b} poke{'s' * (b != 1)}" for b in config.budgets] + ["pokes"]
@@ -158,7 +162,11 @@ def active_touch_figure(result: EvaluationResult, path: str | Path) -> Path:
         2, columns, figsize=(3.6 * columns + 1.2, 5.6), sharex=True, squeeze=False,
         constrained_layout=True,
     )  # fmt: skip
-    styles = {RANDOM: ("0.45", "--", "s"), HINDSIGHT: ("black", "--", "^")}
+    styles = {
+        RANDOM: ("0.45", "--", "s"),
+        HINDSIGHT: ("black", "--", "^"),
+        BEST_FIXED: ("0.3", ":", "D"),
+    }
     palette = iter(f"C{i}" for i in range(10))
     colors = {policy: styles.get(policy, (next(palette), "-", "o")) for policy in config.policies}
     episodes_per_point = 0

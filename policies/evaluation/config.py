@@ -17,12 +17,21 @@ from tacgraph_gym.sim.world import WorldConfig
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
 
-__all__ = ["HINDSIGHT", "OBJECT_GROUPS", "REGIMES", "EvaluationConfig", "object_label"]
+__all__ = [
+    "BEST_FIXED",
+    "HINDSIGHT",
+    "OBJECT_GROUPS",
+    "REGIMES",
+    "EvaluationConfig",
+    "object_label",
+]
 
 T = TypeVar("T")
 
 #: The reference policy that picks each poke knowing its outcome (the ceiling).
 HINDSIGHT = "hindsight"
+#: The reference that plays every order of the paper's pokes and keeps the best per object.
+BEST_FIXED = "best-fixed"
 
 #: The paper's two sensing regimes; ``vision+tactile`` adds the external camera's cloud at t = 0.
 REGIMES = ("tactile", "vision+tactile")
@@ -53,7 +62,9 @@ class EvaluationConfig:
             default ``learned`` where the trained models are present, else ``oracle``.
         policies: Names from :data:`policies.scripted.POLICIES`, ``hindsight`` (the
             reference that chooses its pokes knowing the outcome,
-            :mod:`policies.evaluation.hindsight`), or ``ALGO:PATH`` of a trained model.
+            :mod:`policies.evaluation.hindsight`), ``best-fixed`` (the best order of the
+            paper's pokes per object, :mod:`policies.evaluation.best_fixed`), or
+            ``ALGO:PATH`` of a trained model.
         budgets: Poke budgets: each policy stops after at most this many pokes (a policy
             may stop earlier). The paper's protocol is 3.
         clearances_mm: The fixture's total clearance, mm (the paper's is 3).
@@ -93,7 +104,7 @@ class EvaluationConfig:
         _set(self, "regimes", _choices("regime", self.regimes, REGIMES))
         policies = _as_tuple("policy", self.policies)
         for name in policies:
-            if name not in POLICIES and name != HINDSIGHT:
+            if name not in POLICIES and name not in (HINDSIGHT, BEST_FIXED):
                 make_policy(name)  # a trained model: check now that it loads
         _set(self, "policies", _unique("policy", policies))
         budgets = _as_numbers("budgets", self.budgets)

@@ -9,8 +9,9 @@ against the simulator's ground truth.
 
 Runs cover objects × regimes × clearances × budgets × estimators × policies × episodes, for
 one tactile source. A budget caps the policy's pokes; the ``hindsight`` reference
-(:mod:`policies.evaluation.hindsight`) replays each grasp with every candidate poke and runs
-once per grasp for all budgets together::
+(:mod:`policies.evaluation.hindsight`) replays each grasp with every candidate poke, and
+``best-fixed`` (:mod:`policies.evaluation.best_fixed`) with every order of the paper's pokes;
+each runs once per grasp for all budgets together::
 
     if __name__ == "__main__":  # the default two workers are processes of their own
         result = run_evaluation(EvaluationConfig(objects=("wrench",), episodes=2))
@@ -43,7 +44,8 @@ from tqdm import tqdm
 
 from estimation.interface import Estimator
 from estimation.registry import ESTIMATORS, EstimatorSpec
-from policies.evaluation.config import HINDSIGHT, EvaluationConfig, object_label
+from policies.evaluation.best_fixed import play_fixed_sequences, select_best_fixed
+from policies.evaluation.config import BEST_FIXED, HINDSIGHT, EvaluationConfig, object_label
 from policies.evaluation.hindsight import hindsight_best
 from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
 from policies.scripted import make_policy
@@ -88,7 +90,7 @@ def _keyed_rng(episode_seed: int, *names: str) -> np.random.Generator:
 
 @dataclass(frozen=True)
 class _Task:
-    """One grasp to run for one policy: at one budget, or at every budget for hindsight."""
+    """One grasp to run for one policy: at one budget, or at every budget for a reference."""
 
     object_spec: str
     regime: str
@@ -102,7 +104,9 @@ class _Task:
 def _run_task(
     config: EvaluationConfig, estimator_specs: dict[str, EstimatorSpec], task: _Task
 ) -> list[EpisodeResult]:
-    """The task's episodes: the policy's at its budget, or the hindsight search's at each.
+    """The task's episodes: the policy's at its budget, or a reference's at each.
+
+    ``best-fixed`` returns every sequence's episodes; :func:`run_evaluation` keeps the best.
 
     Args:
         config: The run's config.
@@ -117,6 +121,11 @@ def _run_task(
             task.budgets,
         )
         return [replace(best[budget], budget=budget) for budget in task.budgets]
+    if task.policy == BEST_FIXED:
+        return play_fixed_sequences(
+            lambda pokes, budget: _play(config, estimator_specs, task, budget, pokes),
+            task.budgets,
+        )
     return [_play(config, estimator_specs, task, task.budgets[0], None)]
 
 
@@ -164,7 +173,8 @@ def _play(
         while len(pokes) < budget:
             if policy is None:
                 assert pokes_given is not None
-                poke: Poke | None = pokes_given[len(pokes)]
+                given = len(pokes) < len(pokes_given)
+                poke: Poke | None = pokes_given[len(pokes)] if given else None
             else:
                 policy.observe(step.observation)
                 poke = policy.next_poke(step.estimate, len(pokes))
@@ -205,7 +215,8 @@ def _tasks(config: EvaluationConfig) -> list[_Task]:
         range(config.episodes),
     ):
         seed = config.seed + episode
-        groups = [config.budgets] if policy == HINDSIGHT else [(b,) for b in config.budgets]
+        references = (HINDSIGHT, BEST_FIXED)
+        groups = [config.budgets] if policy in references else [(b,) for b in config.budgets]
         tasks += [
             _Task(object_spec, regime, clearance, budgets, estimator, policy, seed)
             for budgets in groups
@@ -261,6 +272,9 @@ def run_evaluation(
 ) -> EvaluationResult:
     """Runs every episode of ``config`` and returns the results (see the module docstring).
 
+    ``best-fixed`` keeps, of the sequences it played, the best per object, clearance and
+    budget (:func:`~policies.evaluation.best_fixed.select_best_fixed`).
+
     With ``config.workers > 1`` the episodes run in spawned processes, which import the
     estimators by their ``"module:Class"`` spec; a script that calls this must do so under
     ``if __name__ == "__main__":`` (spawn re-imports the main module).
@@ -287,6 +301,10 @@ def run_evaluation(
                 bar.update()
         else:
             _run_parallel(config, specs, tasks, results, workers, bar)
+    fixed = [episode for episode in results if episode.policy == BEST_FIXED]
+    if fixed:
+        kept = select_best_fixed(fixed)
+        results = [episode for episode in results if episode.policy != BEST_FIXED] + kept
     episodes = tuple(sorted(results, key=_order(config)))
     return EvaluationResult(config, episodes, time.perf_counter() - start, stamp)
 
