@@ -14,10 +14,11 @@ import numpy as np
 from gymnasium import spaces
 
 from estimation.interface import Estimate, Observation, Scene
+from policies.model_file import load_model
 from tacgraph_gym.envs.observation import estimate_observation, float_observation_space
 from tacgraph_gym.envs.peg_insertion import PegInsertionConfig, decode_action
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
-from tacgraph_gym.sim.pokes import Poke
+from tacgraph_gym.sim.pokes import POKE_ACTION_DIM, Poke
 
 __all__ = ["LearnedPolicy"]
 
@@ -39,7 +40,7 @@ class LearnedPolicy:
     """
 
     def __init__(self, algo: str, path: str | os.PathLike):
-        from policies.train import ALGORITHMS, import_sb3
+        from policies.train import ALGORITHMS
 
         if algo not in ALGORITHMS or algo == "dqn":
             raise ValueError(
@@ -52,24 +53,22 @@ class LearnedPolicy:
         # The env defaults the model was trained with.
         self.max_pokes = PegInsertionConfig.max_pokes
         self.force_threshold_n = PegInsertionConfig.poke_force_threshold_n
-        self._model = getattr(import_sb3(), algo.upper()).load(path, device="cpu")
+        ours = float_observation_space(self.max_pokes)
+        actions = (
+            spaces.Box(-1.0, 1.0, (POKE_ACTION_DIM + 1,), np.float32),
+            spaces.Discrete(len(CANONICAL_POKES) + 1),
+        )
+        # Nothing pickled in the file is run: the spaces are ours (policies.model_file).
+        self._model = load_model(algo, path, ours, actions, device="cpu")
         self._discrete = isinstance(self._model.action_space, spaces.Discrete)
         if self._discrete and self._model.action_space.n != len(CANONICAL_POKES) + 1:
             raise ValueError(
                 f"{path} has {self._model.action_space} actions, not the discrete env's"
             )
         self._budget = self.max_pokes
-        # A model saved before an observation key was added (pokes_left) still acts on the
-        # keys it has, if each is this version's.
-        ours, theirs = float_observation_space(self.max_pokes), self._model.observation_space
-        if not isinstance(theirs, spaces.Dict) or any(
-            key not in ours.spaces or ours[key] != box for key, box in theirs.spaces.items()
-        ):
-            raise ValueError(
-                f"{path} was trained on a different observation space; retrain it with this "
-                "version's tacgraph train"
-            )
-        self._space = theirs
+        # A model saved before an observation key was added (pokes_left) acts on the keys it
+        # has: load_model checked that each is this version's.
+        self._space = self._model.observation_space
         self._observation: Observation | None = None
         self._actor = DiscreteActor.of(self._model.policy) if self._discrete else None
 

@@ -5,7 +5,7 @@ callback, periodic checkpoints, ``--resume`` from the newest checkpoint, a progr
 writes, in ``--out``:
 
 - ``model.zip``: the final model; ``best_model.zip``: the one of the best evaluation so far;
-- ``checkpoints/model_<steps>_steps.zip`` (with ``model_replay_buffer_<steps>_steps.pkl``
+- ``checkpoints/model_<steps>_steps.zip`` (with ``model_replay_buffer_<steps>_steps.npz``
   for the off-policy algorithms): every ``checkpoint_every`` steps and at the end;
 - ``eval/evaluations.npz``: SB3's evaluation log (``timesteps``, ``results``,
   ``ep_lengths``, ``successes``), every ``eval_every`` steps and at the end;
@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from estimation.validate import check_positive_int
+from policies.model_file import load_model, load_replay_buffer, save_replay_buffer
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -395,15 +396,18 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
     try:
         if checkpoint is None and config.init is not None:
             # This run's rollout sizes replace the saved model's (kwargs of load do).
-            model = algorithm.load(
-                config.init, env=env, tensorboard_log=str(out / "tb"), seed=config.seed,
-                **_on_policy_kwargs(config),
+            model = load_model(
+                config.algo, config.init, env.observation_space, (env.action_space,), env=env,
+                tensorboard_log=str(out / "tb"), seed=config.seed, **_on_policy_kwargs(config),
             )  # fmt: skip
         elif checkpoint is not None:
-            model = algorithm.load(checkpoint[0], env=env, tensorboard_log=str(out / "tb"))
-            buffer = out / "checkpoints" / f"model_replay_buffer_{done_steps}_steps.pkl"
-            if buffer.exists() and hasattr(model, "load_replay_buffer"):
-                model.load_replay_buffer(buffer)
+            model = load_model(
+                config.algo, checkpoint[0], env.observation_space, (env.action_space,), env=env,
+                tensorboard_log=str(out / "tb"),
+            )  # fmt: skip
+            buffer = out / "checkpoints" / f"model_replay_buffer_{done_steps}_steps.npz"
+            if buffer.exists() and getattr(model, "replay_buffer", None) is not None:
+                load_replay_buffer(model.replay_buffer, buffer)
         else:
             model = algorithm(
                 "MultiInputPolicy",
@@ -435,7 +439,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         eval_env.close()
     steps = int(model.num_timesteps)
     final = out / "checkpoints" / f"model_{steps}_steps.zip"
-    buffer = out / "checkpoints" / f"model_replay_buffer_{steps}_steps.pkl"
+    buffer = out / "checkpoints" / f"model_replay_buffer_{steps}_steps.npz"
     best = out / "best_model.zip"
     return TrainResult(
         model=model,
@@ -475,6 +479,17 @@ def _final_checkpoint_callback(config: TrainConfig, out: Path) -> CheckpointCall
     from stable_baselines3.common.callbacks import CheckpointCallback
 
     class FinalCheckpoint(CheckpointCallback):
+        """Also saves as training ends; the replay buffer as plain arrays, not a pickle."""
+
+        def _on_step(self) -> bool:
+            saving = self.n_calls % self.save_freq == 0
+            result = super()._on_step()
+            buffer = getattr(self.model, "replay_buffer", None)
+            if saving and buffer is not None and config.algo not in _ON_POLICY:
+                path = self._checkpoint_path("replay_buffer_", extension="npz")
+                save_replay_buffer(buffer, path)
+            return result
+
         def _on_training_end(self) -> None:
             self.num_timesteps = self.model.num_timesteps
             if not Path(self._checkpoint_path(extension="zip")).exists():
@@ -489,7 +504,7 @@ def _final_checkpoint_callback(config: TrainConfig, out: Path) -> CheckpointCall
         save_freq=config.checkpoint_interval // config.n_envs,
         save_path=str(out / "checkpoints"),
         name_prefix="model",
-        save_replay_buffer=config.algo not in _ON_POLICY,
+        save_replay_buffer=False,  # _on_step saves it without pickling
     )
 
 
