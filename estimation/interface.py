@@ -41,6 +41,10 @@ class Observation:
     vision_points_world: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.in_contact, bool | np.bool_):
+            raise ValueError(
+                f"Observation.in_contact must be True or False, got {self.in_contact!r}"
+            )
         check_rigid_transform("Observation.world_T_gripper", self.world_T_gripper)
         check_rigid_transform("Observation.in_hand_T", self.in_hand_T)
         check_finite("Observation.points_gripper", self.points_gripper, (-1, 3))

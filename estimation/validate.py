@@ -134,3 +134,19 @@ def check_rigid_transform(name: str, a_T_b: Any) -> np.ndarray:
     if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], atol=_RIGID_TOL):
         raise ValueError(f"{name} is not a rigid transform: last row is {pose[3]}, not [0 0 0 1]")
     return pose
+
+
+def check_seed(name: str, seed: Any) -> int | None:
+    """Returns ``seed`` as an int (or None): a non-negative integer, not a bool or float.
+
+    Raises:
+        ValueError: Naming ``name`` and the value, with what a seed must be.
+    """
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(
+            f"{name} must be a non-negative integer or None, got {seed!r} "
+            f"({type(seed).__name__}); pass e.g. seed=0"
+        )
+    return int(seed)

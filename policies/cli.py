@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
+import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -65,9 +67,9 @@ def _bench(args: argparse.Namespace) -> int:
     report = bench_markdown(result)
     print(report)
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        _write_atomically(args.json, json.dumps(result, indent=2) + "\n")
     if args.markdown:
-        Path(args.markdown).write_text(report)
+        _write_atomically(args.markdown, report)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -101,22 +103,29 @@ def _numbers(flag: str, text: str, kind: type) -> list:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from policies.evaluation.journal import Journal, journal_path
     from policies.evaluation.report import evaluation_markdown
     from policies.evaluation.runner import run_evaluation
 
     config = _evaluation_config(args)
     outputs = _prepare_outputs(args.json, args.markdown, args.figure)
-    result = run_evaluation(config, command=args.command_line)
+    if args.resume and not outputs:
+        raise ValueError("--resume completes a run that wrote --json, --markdown or --figure")
+    # Episodes go to a journal beside the first output as they finish (policies.evaluation.journal).
+    journal = Journal(journal_path(outputs[0]), config, args.resume) if outputs else None
+    result = run_evaluation(config, command=args.command_line, journal=journal)
     report = evaluation_markdown(result)
     print(report)
     if args.json:
-        Path(args.json).write_text(json.dumps(result.to_json(), indent=1) + "\n")
+        _write_atomically(args.json, json.dumps(result.to_json(), indent=1) + "\n")
     if args.markdown:
-        Path(args.markdown).write_text(report)
+        _write_atomically(args.markdown, report)
     if args.figure:
         from policies.evaluation.active_touch import active_touch_figure
 
         active_touch_figure(result, args.figure)
+    if journal is not None:
+        journal.close(delete=True)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -298,7 +307,7 @@ def _eval_tactile(args: argparse.Namespace) -> int:
     result = evaluate_tactile(config, progress=not args.quiet)
     print(json.dumps(result, indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+        _write_atomically(args.json, json.dumps(result, indent=1) + "\n")
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -331,11 +340,37 @@ def _joined(items: Iterable[object]) -> str:
 
 
 def _prepare_outputs(*paths: str | None) -> list[Path]:
-    """The output paths given, their folders made: fail before a run, not after it."""
+    """The output paths given, checked before a run rather than after it.
+
+    Each must not be a folder and must differ from the others; its folder is made and a
+    probe file written and removed there, so that a read-only or full location fails now.
+
+    Raises:
+        ValueError: Naming the path and what is wrong with it.
+    """
     outputs = [Path(path) for path in paths if path]
+    if len(set(outputs)) != len(outputs):
+        raise ValueError(f"the output paths must differ, got {', '.join(map(str, outputs))}")
     for path in outputs:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.is_dir():
+            raise ValueError(f"output {path} is a folder; give a file name")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".tacgraph-probe-"):
+                pass
+        except OSError as error:
+            raise ValueError(f"cannot write output {path}: {error}") from error
     return outputs
+
+
+def _write_atomically(path: str | os.PathLike, text: str) -> None:
+    """Writes ``text`` to a temporary file beside ``path``, then moves it into place."""
+    path = Path(path)
+    with tempfile.NamedTemporaryFile(
+        "w", dir=path.parent, prefix=f".{path.name}.", delete=False, encoding="utf-8"
+    ) as partial:
+        partial.write(text)
+    os.replace(partial.name, path)
 
 
 # ----------------------------------------------------------------------------- the parser
@@ -487,6 +522,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--figure",
         default=None,
         help="write a PNG of insertion success and final ADD against budget and clearance",
+    )
+    evaluate.add_argument(
+        "--resume",
+        action="store_true",
+        help="complete an interrupted run with the same flags: the episodes it finished "
+        "(in <first output>.partial.jsonl) are kept, the rest are run",
     )
     evaluate.set_defaults(func=_evaluate)
 
@@ -735,7 +776,7 @@ def main(argv: list[str] | None = None) -> int:
     args.command_line = shlex.join(["tacgraph", *argv])
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as error:
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as error:
         print(f"tacgraph {args.command}: error: {error}", file=sys.stderr)
         return 2
 

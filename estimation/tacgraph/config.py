@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from estimation.config_checks import check_fields
 from estimation.geometry.sdf import SdfConfig
 from estimation.tacgraph.particles import ParticleConfig
 from estimation.validate import check_int, check_number
@@ -27,6 +28,9 @@ class RelinearizeThreshold:
     rest: tuple[float, float] = (0.005, 5e-4)
     contact_m: float = 1e-3
     force_n: float = 0.2
+
+    def __post_init__(self) -> None:
+        check_fields(self, positive=("rest", "contact_m", "force_n"))
 
 
 def _tacgraph_particles() -> ParticleConfig:
@@ -156,6 +160,14 @@ class TacGraphConfig:
     particle: ParticleConfig = field(default_factory=_tacgraph_particles)
 
     def __post_init__(self):
+        check_fields(
+            self,
+            positive=("point_sigma_m", "point_huber_k", "penetration_sigma_m", "contact_sigma_m",
+                      "force_sigma_n", "torque_sigma_nm", "rest_prior_sigma",
+                      "contact_prior_sigma_m", "force_prior_sigma_n", "max_points",
+                      "object_samples", "penetration_margin_m", "isam_iterations",
+                      "environment_broad_phase_voxel_m"),
+        )  # fmt: skip
         check_int("particles", self.particles, 1)
         check_int("oversample", self.oversample, 1)
         check_int("max_oversample", self.max_oversample, self.oversample)

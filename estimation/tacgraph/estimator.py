@@ -94,6 +94,11 @@ class TacGraph(Estimator):
 
     def __init__(self, config: TacGraphConfig = _DEFAULT_CONFIG, name: str = "tacgraph"):
         super().__init__()
+        if not isinstance(config, TacGraphConfig):
+            raise ValueError(
+                f"config must be a TacGraphConfig, got {type(config).__name__}: pass "
+                "estimator_kwargs={'config': TacGraphConfig(...)}"
+            )
         self.config = config
         self.name = name
         self.last_redos: tuple[RedoRecord, ...] = ()

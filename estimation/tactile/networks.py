@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from estimation.config_checks import check_fields
 from estimation.tactile.inputs import MARKER_CHANNELS, MARKER_GLOBALS
 
 __all__ = ["DepthUNet", "DepthUNetConfig", "MarkerNet", "MarkerNetConfig"]
@@ -39,6 +40,9 @@ class DepthUNetConfig:
 
     channels: tuple[int, int, int] = (16, 32, 64)
     in_channels: int = 6
+
+    def __post_init__(self) -> None:
+        check_fields(self, positive=("channels", "in_channels"))
 
 
 def _block(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -107,6 +111,9 @@ class MarkerNetConfig:
     grid: tuple[int, int] = (7, 9)
     conv_channels: int = 32
     hidden: int = 128
+
+    def __post_init__(self) -> None:
+        check_fields(self, positive=("grid", "conv_channels", "hidden"))
 
 
 class MarkerNet(nn.Module):

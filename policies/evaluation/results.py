@@ -100,6 +100,24 @@ class EpisodeResult:
         """A JSON-ready dict (pokes as dicts, tuples as lists)."""
         return _jsonable(dataclasses.asdict(self))
 
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> EpisodeResult:
+        """The episode that :meth:`to_json` wrote (plain data only: nothing is executed).
+
+        Raises:
+            ValueError: For a dict that is not one of :meth:`to_json`'s.
+        """
+        try:
+            fields = dict(data)
+            fields["steps"] = tuple(StepResult(**step) for step in fields["steps"])
+            fields["pokes"] = tuple(
+                Poke(**{**poke, "target_xy_m": tuple(poke["target_xy_m"])})
+                for poke in fields["pokes"]
+            )
+            return cls(**fields)
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"not an episode result: {error}") from error
+
 
 @dataclass(frozen=True)
 class EvaluationResult:

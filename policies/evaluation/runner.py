@@ -31,8 +31,12 @@ run before it.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import json
 import multiprocessing
+import os
+import threading
 import time
 import zlib
 from collections.abc import Callable, Sequence
@@ -47,6 +51,7 @@ from estimation.registry import ESTIMATORS, EstimatorSpec
 from policies.evaluation.best_fixed import play_fixed_sequences, select_best_fixed
 from policies.evaluation.config import BEST_FIXED, HINDSIGHT, EvaluationConfig, object_label
 from policies.evaluation.hindsight import hindsight_best
+from policies.evaluation.journal import Journal
 from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
 from policies.scripted import make_policy
 from policies.stamp import Stamp
@@ -55,7 +60,7 @@ from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import TactileWorld
 from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
 
-__all__ = ["EvaluationConfig", "episode_rngs", "policy_rng", "run_evaluation"]
+__all__ = ["EvaluationConfig", "episode_rngs", "exit_with_parent", "policy_rng", "run_evaluation"]
 
 
 def episode_rngs(
@@ -203,6 +208,11 @@ def _play(
     )
 
 
+def task_key(task: _Task) -> str:
+    """A task's identity in a journal: its fields as sorted JSON."""
+    return json.dumps(dataclasses.asdict(task), sort_keys=True)
+
+
 def _tasks(config: EvaluationConfig) -> list[_Task]:
     """Every task: per object, regime, clearance, budget (but hindsight's), estimator, policy."""
     tasks = []
@@ -268,7 +278,10 @@ def _preflight(config: EvaluationConfig) -> dict[str, EstimatorSpec]:
 
 
 def run_evaluation(
-    config: EvaluationConfig, progress: bool = True, command: str | None = None
+    config: EvaluationConfig,
+    progress: bool = True,
+    command: str | None = None,
+    journal: Journal | None = None,
 ) -> EvaluationResult:
     """Runs every episode of ``config`` and returns the results (see the module docstring).
 
@@ -283,6 +296,8 @@ def run_evaluation(
         config: What to run.
         progress: Show a tqdm progress bar (on stderr).
         command: The command line to stamp the result with (:meth:`Stamp.collect`).
+        journal: Record each finished task there, and skip those it already holds (a
+            resumed run, :mod:`policies.evaluation.journal`).
 
     Raises:
         ValueError, FileNotFoundError: For an object that does not load.
@@ -293,14 +308,27 @@ def run_evaluation(
     specs = _preflight(config)
     tasks = _tasks(config)
     results: list[EpisodeResult] = []
-    workers = min(config.workers, len(tasks))
-    with tqdm(total=len(tasks), desc="evaluate", unit="grasp", disable=not progress) as bar:
+    done = {} if journal is None else journal.done
+    for task in tasks:
+        results += done.get(task_key(task), [])
+    todo = [task for task in tasks if task_key(task) not in done]
+    workers = max(1, min(config.workers, len(todo)))
+
+    def finished(task: _Task, episodes: list[EpisodeResult]) -> None:
+        if journal is not None:
+            journal.record(task_key(task), episodes)
+        results.extend(episodes)
+        bar.update()
+
+    with tqdm(
+        total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="grasp",
+        disable=not progress,
+    ) as bar:  # fmt: skip
         if workers == 1:
-            for task in tasks:
-                results += _run_task(config, specs, task)
-                bar.update()
+            for task in todo:
+                finished(task, _run_task(config, specs, task))
         else:
-            _run_parallel(config, specs, tasks, results, workers, bar)
+            _run_parallel(config, specs, todo, finished, workers)
     fixed = [episode for episode in results if episode.policy == BEST_FIXED]
     if fixed:
         kept = select_best_fixed(fixed)
@@ -309,21 +337,42 @@ def run_evaluation(
     return EvaluationResult(config, episodes, time.perf_counter() - start, stamp)
 
 
+def exit_with_parent(parent_pid: int, poll_s: float = 0.5) -> None:
+    """A worker's initializer: exits the worker once ``parent_pid`` is gone.
+
+    A pool's workers outlive a driver killed with SIGKILL (nothing runs in it to stop them);
+    each then sits idle holding its world and models. A daemon thread checks the parent
+    every ``poll_s`` and ends the worker at once when it has gone.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _run_parallel(
     config: EvaluationConfig,
     specs: dict[str, EstimatorSpec],
     tasks: list[_Task],
-    results: list[EpisodeResult],
+    finished: Callable[[_Task, list[EpisodeResult]], None],
     workers: int,
-    bar: tqdm,
 ) -> None:
-    """Runs the tasks in ``workers`` spawned processes, adding their episodes to ``results``."""
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    """Runs the tasks in ``workers`` spawned processes, handing each task's episodes on."""
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=exit_with_parent,
+        initargs=(os.getpid(),),
+    )
     try:
-        futures: list[Future] = [pool.submit(_run_task, config, specs, task) for task in tasks]
+        futures: dict[Future, _Task] = {
+            pool.submit(_run_task, config, specs, task): task for task in tasks
+        }
         for future in as_completed(futures):
-            results += future.result()
-            bar.update()
+            finished(futures[future], future.result())
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise

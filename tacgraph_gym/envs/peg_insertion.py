@@ -31,7 +31,7 @@ from gymnasium import spaces
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate
 from estimation.registry import ESTIMATORS, make_estimator
-from estimation.validate import check_choice, check_int, check_number, check_positive
+from estimation.validate import check_choice, check_int, check_number, check_positive, check_seed
 from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
 from tacgraph_gym.envs.observation import (
     estimate_observation,
@@ -396,9 +396,16 @@ class PegInsertionEnv(gym.Env):
 
     # ------------------------------------------------------------------------- Gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Grasps the object anew and resets the estimator; returns (observation, info)."""
-        super().reset(seed=seed)
+        """Grasps the object anew and resets the estimator; returns (observation, info).
+
+        Raises:
+            ValueError: For a seed that is not a non-negative integer or None; the env is
+                left as it was, its episode (if any) still under way.
+            RuntimeError: On a closed env.
+        """
         self._check_open()
+        seed = check_seed("reset(seed=...)", seed)
+        super().reset(seed=seed)
         if self._object_set is not None:
             self._hold(self._object_set[int(self.np_random.integers(len(self._object_set)))])
         world_seed = int(self.np_random.integers(2**32))

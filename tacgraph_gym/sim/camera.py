@@ -16,6 +16,7 @@ import numpy as np
 import pybullet as pb
 from scipy.ndimage import binary_erosion
 
+from estimation.config_checks import check_fields
 from tacgraph_gym.sim.bullet import BulletSim
 
 __all__ = ["CameraConfig", "deproject", "view_projection", "vision_point_cloud"]
@@ -47,6 +48,16 @@ class CameraConfig:
     depth_noise_m: float = 0.0008
     dropout: float = 0.05
     max_points: int = 2000
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=("distance_m", "fov_deg", "resolution_px", "near_m", "far_m", "max_points"),
+            non_negative=("depth_noise_m",),
+            fractions=("dropout",),
+        )
+        if self.near_m >= self.far_m:
+            raise ValueError(f"CameraConfig.near_m must be below far_m, got {self.near_m}")
 
 
 def view_projection(

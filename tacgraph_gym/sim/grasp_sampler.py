@@ -17,6 +17,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import make_pose, transform_points
 from tacgraph_gym.sim.objects import ObjectModel
 
@@ -74,6 +75,16 @@ class GripperConfig:
     def palm_z_m(self) -> float:
         """Gripper z of the palm's inner face."""
         return self.fingertip_z_m - self.finger_length_m
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=("max_opening_m", "pad_size_m", "finger_width_m", "finger_thickness_m",
+                      "finger_length_m", "palm_thickness_m", "max_attempts"),
+            non_negative=("fingertip_margin_m", "squeeze_range_m", "lateral_offset_m",
+                          "height_span_m", "min_protrusion_m"),
+            ordered=("squeeze_range_m", "tilt_range_rad"),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)

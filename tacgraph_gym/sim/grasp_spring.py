@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimation.compiled import njit
+from estimation.config_checks import check_fields
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,13 @@ class ElasticGraspConfig:
     def sim_inertia_kg_m2(self) -> float:
         """The simulated inertia, kg·m²: the stiffest rotation at ``natural_frequency_rad_s``."""
         return max(self.stiffness_nm_per_rad) / self.natural_frequency_rad_s**2
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=("stiffness_n_per_m", "stiffness_nm_per_rad", "natural_frequency_rad_s"),
+            non_negative=("damping_ratio",),
+        )
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import invert_pose
 from tacgraph_gym.sim.fixture import FixtureModel
 
@@ -41,7 +42,8 @@ class InsertionConfig:
         depth_tolerance_m: How far short of the release depth the true tip may stop.
         standoff_m: The descent through free space is skipped up to this far short of the
             object's first touch of the fixture (all of it when there is none): what the
-            descent would reach there, without its simulation steps.
+            descent would reach there, without its simulation steps. Infinite: no skip (the
+            full descent).
     """
 
     start_height_m: float = 0.008
@@ -50,6 +52,14 @@ class InsertionConfig:
     release_height_m: float = 0.005
     depth_tolerance_m: float = 0.002
     standoff_m: float = 0.002
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=("start_height_m", "speed_m_s", "force_limit_n", "depth_tolerance_m"),
+            non_negative=("release_height_m", "standoff_m"),
+            unbounded=("standoff_m",),
+        )
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import invert_pose, make_pose, transform_points
-from estimation.validate import check_finite, check_rigid_transform
+from estimation.validate import check_finite, check_rigid_transform, check_seed
 from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection, vision_point_cloud
 from tacgraph_gym.sim.environment import EnvironmentConfig, build_environment, load_environment
@@ -74,6 +75,14 @@ class MotionConfig:
     settle_angular_rad_s: float = 1e-3
     max_settle_steps: int = 1500
 
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=("fast_speed_m_s", "slow_speed_m_s", "slow_zone_m", "settle_speed_m_s",
+                      "settle_angular_rad_s", "max_settle_steps"),
+            non_negative=("home_clearance_m", "poke_standoff_m"),
+        )  # fmt: skip
+
 
 @dataclass(frozen=True)
 class WorldConfig:
@@ -108,6 +117,14 @@ class WorldConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     insertion: InsertionConfig = field(default_factory=InsertionConfig)
+
+    def __post_init__(self) -> None:
+        check_fields(self, positive=("time_step_s",), non_negative=("friction",))
+        if self.time_step_s > 0.01:
+            raise ValueError(
+                f"WorldConfig.time_step_s must be at most 0.01 s (the grasp spring is stiff), "
+                f"got {self.time_step_s}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,8 +250,14 @@ class TactileWorld:
 
     # ------------------------------------------------------------------------- public API
     def reset(self, seed: int | None = None) -> Frame:
-        """Grasps the object anew (random grasp from ``seed``) and returns the t = 0 frame."""
+        """Grasps the object anew (random grasp from ``seed``) and returns the t = 0 frame.
+
+        Raises:
+            ValueError: For a seed that is not a non-negative integer (the world is left as
+                it was).
+        """
         self._check_open()
+        seed = check_seed("seed", seed)
         if seed is None:
             seed = int(self._seeds.spawn(1)[0].generate_state(1)[0])
         rng = np.random.default_rng(seed)
@@ -601,7 +624,16 @@ class TactileWorld:
         fast = speed_m_s or motion.fast_speed_m_s
         speed = fast
         step_index = 0
+        # Every step moves at least the slow speed's distance: a bound, not a guess.
+        slowest = min(fast, motion.slow_speed_m_s)
+        most_steps = int(np.ceil(distance_m / (slowest * dt))) + 10
         while travelled < distance_m:
+            if step_index > most_steps:
+                raise RuntimeError(
+                    f"guarded move of {distance_m * 1e3:.1f} mm did not finish in "
+                    f"{most_steps} simulator steps (moved {travelled * 1e3:.1f} mm); check "
+                    "MotionConfig's speeds and WorldConfig.time_step_s"
+                )
             if obstacle is not None and step_index % 5 == 0:
                 near = self._sim.closest_distance("object", obstacle, motion.slow_zone_m)
                 self._note_penetration(-near)

@@ -177,6 +177,15 @@ def test_step_before_reset_and_after_the_end_is_refused(env_id):
             env.step(commit(env))
 
 
+@pytest.mark.parametrize("seed", [-1, 1.5, "3", True])
+def test_a_bad_seed_is_refused_and_the_episode_goes_on(env, seed):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"seed.*non-negative integer or None"):
+        env.reset(seed=seed)
+    assert env.step(commit(env))[2]  # the episode under way is untouched
+    env.reset(seed=1)  # and the env resets as usual
+
+
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_non_finite_actions_are_refused(env, bad):
     env.reset(seed=0)
