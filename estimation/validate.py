@@ -7,7 +7,9 @@ a message that names the argument, says what was expected and shows what was giv
 from __future__ import annotations
 
 import math
+import tempfile
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -150,3 +152,41 @@ def check_seed(name: str, seed: Any) -> int | None:
             f"({type(seed).__name__}); pass e.g. seed=0"
         )
     return int(seed)
+
+
+def check_output_dir(name: str, folder: Any) -> Path:
+    """Makes ``folder`` (and its parents) and checks that files can be written into it.
+
+    Called before a long job, so that a bad location fails at once rather than when the
+    job's results are ready.
+
+    Raises:
+        ValueError: Naming ``name`` and the path: an existing file, or a folder that cannot
+            be made or written to.
+    """
+    path = Path(folder)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {path} is a file; give a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".tacgraph-probe-"):
+            pass
+    except OSError as error:
+        raise ValueError(f"cannot write into {name} {path}: {error}") from error
+    return path
+
+
+def check_output_file(name: str, file: Any) -> Path:
+    """Checks that ``file`` can be written: not a folder, its folder made and writable.
+
+    Raises:
+        ValueError: Naming ``name`` and the path.
+    """
+    path = Path(file)
+    if path.is_dir():
+        raise ValueError(f"{name} {path} is a folder; give a file name")
+    try:
+        check_output_dir(name, path.parent)
+    except ValueError as error:
+        raise ValueError(f"cannot write {name} {path}: {error}") from error
+    return path

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import tacgraph_gym
+from estimation.validate import check_output_file
 
 if TYPE_CHECKING:
     from estimation.tactile.training import TactileTrainConfig
@@ -352,14 +353,7 @@ def _prepare_outputs(*paths: str | None) -> list[Path]:
     if len(set(outputs)) != len(outputs):
         raise ValueError(f"the output paths must differ, got {', '.join(map(str, outputs))}")
     for path in outputs:
-        if path.is_dir():
-            raise ValueError(f"output {path} is a folder; give a file name")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".tacgraph-probe-"):
-                pass
-        except OSError as error:
-            raise ValueError(f"cannot write output {path}: {error}") from error
+        check_output_file("output", path)
     return outputs
 
 

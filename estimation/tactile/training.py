@@ -43,7 +43,7 @@ from estimation.tactile.inputs import (
 )
 from estimation.tactile.models import CONTACT_THRESHOLD_N, save_model
 from estimation.tactile.networks import DepthUNet, DepthUNetConfig, MarkerNet, MarkerNetConfig
-from estimation.validate import check_number, check_positive_int
+from estimation.validate import check_number, check_output_dir, check_positive_int
 
 __all__ = ["SAMPLE_FIELDS", "TactileTrainConfig", "load_shards", "train_tactile"]
 
@@ -476,7 +476,7 @@ def train_tactile(
         FileNotFoundError: If ``data_dir`` has no shards.
     """
     folders = [Path(data_dir)] if isinstance(data_dir, str | Path) else list(map(Path, data_dir))
-    out = Path(out)
+    out = check_output_dir("--out", out)
     data = load_shards(folders)
     geometry = _geometry_from_manifest(folders[0])
     for folder in folders[1:]:

@@ -16,6 +16,7 @@ import pybullet as pb
 from matplotlib.figure import Figure
 from PIL import Image
 
+from estimation.validate import check_output_dir
 from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection
 from tacgraph_gym.sim.objects import load_object
@@ -40,8 +41,7 @@ def render_episode(
     Returns:
         The paths written, in order.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir("--out", out_dir)
     paths: list[Path] = []
     with TactileWorld(WorldConfig(object=object_spec)) as world:
         frames = [world.reset(seed=seed)]

@@ -41,7 +41,7 @@ from estimation.cache import atomic_write
 from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
 from estimation.tactile.inputs import PadGeometry, pool_depth, pool_rgb
 from estimation.tactile.training import SAMPLE_FIELDS
-from estimation.validate import check_int, check_number, check_positive_int
+from estimation.validate import check_int, check_number, check_output_dir, check_positive_int
 from tacgraph_gym.sim.grasp_spring import ElasticGrasp
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.pokes import Poke
@@ -274,8 +274,7 @@ def make_tactile_data(config: TactileDataConfig, out: Path, progress: bool = Tru
     """
     from tqdm import tqdm
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir("--out", out)
     geometry = pad_geometry()
     manifest = {"config": asdict(config), "geometry": asdict(geometry)}
     manifest = json.loads(json.dumps(manifest))  # tuples as lists, as read back

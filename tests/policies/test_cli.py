@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -117,3 +118,30 @@ def test_every_subcommand_is_covered_and_its_help_shows_the_defaults(capsys):
 def test_version_prints_the_package_version(capsys):
     assert main(["--version"]) == 0
     assert capsys.readouterr().out == f"tacgraph {tacgraph_gym.__version__}\n"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["render", "--object", "wrench", "--out", "{file}"],
+        ["make-tactile-data", "--objects", "wrench", "--samples", "4", "--out", "{file}"],
+        ["train-tactile", "--data", "{data}", "--out", "{file}"],
+        ["train", "--algo", "ppo", "--timesteps", "8", "--out", "{file}"],
+        ["evaluate", "--objects", "wrench", "--episodes", "1", "--json", "{folder}"],
+        ["eval-tactile", "--objects", "wrench", "--json", "{folder}"],
+        ["bench", "--objects", "wrench", "--markdown", "{folder}"],
+        ["render", "--object", "wrench", "--seed", "-1", "--out", "{folder}"],
+    ],
+)
+def test_bad_outputs_and_seeds_fail_before_any_work(tmp_path, capsys, argv):
+    """An existing file as a folder, a folder as a file, a bad seed: exit 2, a clear line."""
+    file, folder = tmp_path / "taken", tmp_path / "folder"
+    file.write_text("keep me")
+    folder.mkdir()
+    args = [a.format(file=file, folder=folder, data=folder) for a in argv]
+    started = time.monotonic()
+    assert main(args) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"tacgraph {argv[0]}: error:") and "Traceback" not in error
+    assert ("is a file" in error or "is a folder" in error or "seed" in error), error
+    assert file.read_text() == "keep me" and time.monotonic() - started < 60
