@@ -143,5 +143,5 @@ def test_bad_outputs_and_seeds_fail_before_any_work(tmp_path, capsys, argv):
     assert main(args) == 2
     error = capsys.readouterr().err
     assert error.startswith(f"tacgraph {argv[0]}: error:") and "Traceback" not in error
-    assert ("is a file" in error or "is a folder" in error or "seed" in error), error
+    assert "is a file" in error or "is a folder" in error or "seed" in error, error
     assert file.read_text() == "keep me" and time.monotonic() - started < 60
