@@ -20,9 +20,12 @@ run.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import signal
 import tempfile
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
@@ -382,15 +385,16 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
     )
     env_id = "tacgraph_gym:" + env_id_of(config)
     kwargs_of_env = env_kwargs(config)
-    env = make_vec_env(
-        env_id,
-        n_envs=config.n_envs,
-        seed=config.seed,
-        vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
-        env_kwargs=kwargs_of_env,
-        monitor_dir=str(out / "monitor"),
-        monitor_kwargs={"override_existing": checkpoint is None},
-    )
+    with _child_ignores_sigint():  # Ctrl-C stops the driver, which checkpoints, not the envs
+        env = make_vec_env(
+            env_id,
+            n_envs=config.n_envs,
+            seed=config.seed,
+            vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
+            env_kwargs=kwargs_of_env,
+            monitor_dir=str(out / "monitor"),
+            monitor_kwargs={"override_existing": checkpoint is None},
+        )
     eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env)
     algorithm = getattr(sb3, config.algo.upper())
     try:
@@ -420,17 +424,25 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         config_path = out / "config.json"
         config_path.write_text(json.dumps(asdict(config), indent=2, default=str) + "\n")
 
-        checkpoints = _final_checkpoint_callback(config, out)
-        evaluation = _final_eval_callback(config, out, eval_env, earlier)
-        callbacks: list[BaseCallback] = [checkpoints, evaluation]
-        if progress:
-            callbacks.append(_progress_callback(config.timesteps, done_steps))
-        model.learn(
-            total_timesteps=max(0, config.timesteps - done_steps),
-            callback=CallbackList(callbacks),
-            reset_num_timesteps=checkpoint is None,
-            tb_log_name=config.algo,
-        )
+        with _StopRequest() as request:
+            checkpoints = _final_checkpoint_callback(config, out)
+            evaluation = _final_eval_callback(config, out, eval_env, earlier, request)
+            callbacks: list[BaseCallback] = [_stop_callback(request), checkpoints, evaluation]
+            if progress:
+                callbacks.append(_progress_callback(config.timesteps, done_steps))
+            model.learn(
+                total_timesteps=max(0, config.timesteps - done_steps),
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=checkpoint is None,
+                tb_log_name=config.algo,
+            )
+        if request.signal is not None:
+            name = signal.Signals(request.signal).name
+            raise TrainingInterrupted(
+                f"stopped by {name} at step {model.num_timesteps}; the checkpoint "
+                f"{out / 'checkpoints' / f'model_{model.num_timesteps}_steps.zip'} is written: "
+                "continue with the same command and --resume"
+            )
         model_path = out / "model.zip"
         model.save(model_path)
         curve = plot_learning_curve(out, config)
@@ -474,6 +486,23 @@ def _on_policy_kwargs(config: TrainConfig) -> dict[str, int]:
     return kwargs
 
 
+@contextlib.contextmanager
+def _child_ignores_sigint():
+    """SIGINT ignored while the vector env starts its processes, which inherit that.
+
+    A Ctrl-C reaches the whole process group: the env workers would die at once and break
+    the rollout, where the driver alone should stop, at its next step, with a checkpoint.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _final_checkpoint_callback(config: TrainConfig, out: Path) -> CheckpointCallback:
     """SB3's CheckpointCallback, which also saves the model as training ends."""
     from stable_baselines3.common.callbacks import CheckpointCallback
@@ -508,8 +537,58 @@ def _final_checkpoint_callback(config: TrainConfig, out: Path) -> CheckpointCall
     )
 
 
+class TrainingInterrupted(RuntimeError):
+    """``train`` stopped on SIGTERM or SIGINT after writing a checkpoint to resume from."""
+
+
+class _StopRequest:
+    """Turns SIGTERM and SIGINT into a request that the training loop honours at its next step.
+
+    The handlers are installed for the ``with`` block (in the main thread only; elsewhere it
+    does nothing) and the previous ones restored after it. A second signal of the same kind
+    while a stop is pending falls back to the previous handler (a hard stop).
+    """
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for number in (signal.SIGTERM, signal.SIGINT):
+                self._previous[number] = signal.signal(number, self._handle)
+        return self
+
+    def _handle(self, number: int, frame: Any) -> None:
+        if self.signal is not None:
+            previous = self._previous.get(number)
+            if callable(previous):
+                previous(number, frame)
+            raise KeyboardInterrupt
+        self.signal = number
+
+    def __exit__(self, *exc: Any) -> None:
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+
+
+def _stop_callback(request: _StopRequest) -> BaseCallback:
+    """Ends ``learn`` at the first step after a stop request (its callbacks then checkpoint)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class StopOnSignal(BaseCallback):
+        def _on_step(self) -> bool:
+            return request.signal is None
+
+    return StopOnSignal()
+
+
 def _final_eval_callback(
-    config: TrainConfig, out: Path, eval_env: Any, earlier: Evaluations | None
+    config: TrainConfig,
+    out: Path,
+    eval_env: Any,
+    earlier: Evaluations | None,
+    request: _StopRequest | None = None,
 ) -> EvalCallback:
     """SB3's EvalCallback, which starts from ``earlier`` and also evaluates as training ends.
 
@@ -522,6 +601,8 @@ def _final_eval_callback(
     class FinalEval(EvalCallback):
         def _on_training_end(self) -> None:
             self.num_timesteps = self.model.num_timesteps
+            if request is not None and request.signal is not None:
+                return  # stopped by a signal: checkpoint and go, the resumed run evaluates
             if self.evaluations_timesteps[-1:] != [self.num_timesteps]:
                 # The parent evaluates when n_calls is a multiple of eval_freq: make it one.
                 every, self.eval_freq = self.eval_freq, max(1, self.n_calls)

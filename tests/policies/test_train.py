@@ -8,6 +8,10 @@ import io
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -181,3 +185,32 @@ def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
     (run / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
     code = main(["train", "--out", str(run), "--n-envs", "2", "--resume", "--timesteps", "16"])
     assert code == 2 and "n_envs was 1, now 2" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_checkpoints_and_the_run_resumes_to_its_end(tmp_path, stop):
+    """SIGTERM or Ctrl-C mid-run: a checkpoint at that step, a clear line, then --resume."""
+    out = tmp_path / "run"
+    argv = [*SHORT, "--out", str(out), "--timesteps", "40", "--checkpoint-every", "1000",
+            "--eval-every", "1000", "--quiet"]  # fmt: skip
+    run = subprocess.Popen(
+        [sys.executable, "-m", "policies.cli", *argv], stderr=subprocess.PIPE, text=True,
+        start_new_session=True,  # a Ctrl-C reaches the whole group: the driver and its envs
+    )  # fmt: skip
+    monitor = out / "monitor" / "0.monitor.csv"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and run.poll() is None:
+        if monitor.exists() and len(monitor.read_text().splitlines()) >= 3:
+            break  # a finished episode
+        time.sleep(0.1)
+    os.killpg(run.pid, stop)
+    _, error = run.communicate(timeout=120)
+    assert run.returncode == 2, error
+    assert f"stopped by {signal.Signals(stop).name} at step" in error and "--resume" in error
+    (path, steps) = latest_checkpoint(out)
+    assert 0 < steps < 40 and not (out / "model.zip").exists()
+    rows = _monitor_rows(out)
+    assert main([*argv, "--resume"]) == 0
+    assert latest_checkpoint(out)[1] >= 40 and (out / "model.zip").exists()  # whole rollouts
+    assert _monitor_rows(out)[: len(rows)] == rows
