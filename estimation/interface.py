@@ -8,6 +8,7 @@ so the same code runs on logged real-robot data.
 from __future__ import annotations
 
 import abc
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -137,12 +138,17 @@ class Estimator(abc.ABC):
             raise TypeError(f"scene must be an estimation.interface.Scene, got {type(scene)}")
         if not isinstance(observation, Observation):
             raise TypeError(f"observation must be an Observation, got {type(observation)}")
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(
+                f"rng must be a numpy.random.Generator, got {type(rng).__name__}: pass "
+                "np.random.default_rng(seed)"
+            )
         if len(observation.points_gripper) == 0 and observation.vision_points_world is None:
             raise ValueError(
                 "the t = 0 observation has no points: give a tactile point cloud (or a vision "
                 "cloud); the rest pose cannot be estimated from nothing"
             )
-        self._estimate = self._reset(scene, observation, rng)
+        self._estimate = _distrust_far(self._reset(scene, observation, rng))
         return self._estimate
 
     def update(self, observation: Observation) -> Estimate:
@@ -151,7 +157,7 @@ class Estimator(abc.ABC):
             raise RuntimeError(f"{self.name}: update() before reset(); call reset() first")
         if not isinstance(observation, Observation):
             raise TypeError(f"observation must be an Observation, got {type(observation)}")
-        self._estimate = self._update(observation)
+        self._estimate = _distrust_far(self._update(observation))
         return self._estimate
 
     @property
@@ -172,3 +178,16 @@ class Estimator(abc.ABC):
 
     @abc.abstractmethod
     def _update(self, observation: Observation) -> Estimate: ...
+
+
+#: An object held between two pads lies within this distance of the gripper origin, m; an
+#: estimate beyond it has diverged (or came from inputs in the wrong units or frame).
+MAX_IN_HAND_M = 0.25
+
+
+def _distrust_far(estimate: Estimate) -> Estimate:
+    """``estimate``, marked untrusted if its rest pose is outside the gripper's reach."""
+    offset_m = float(np.linalg.norm(estimate.gripper_T_object_rest[:3, 3]))
+    if estimate.trusted and not offset_m <= MAX_IN_HAND_M:
+        return dataclasses.replace(estimate, trusted=False)
+    return estimate

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from policies.bench import BenchConfig
     from policies.evaluation.config import EvaluationConfig
     from policies.evaluation.tactile import TactileEvalConfig
+    from policies.soak import SoakConfig
     from policies.train import TrainConfig
     from tacgraph_gym.tactile.data import TactileDataConfig
 
@@ -300,6 +301,22 @@ def _tactile_eval_config(args: argparse.Namespace) -> TactileEvalConfig:
     )
 
 
+def _soak(args: argparse.Namespace) -> int:
+    from policies.soak import run_soak, soak_markdown
+    from policies.stamp import Stamp
+
+    config = _soak_config(args)
+    outputs = _prepare_outputs(args.markdown)
+    stamp = Stamp.collect(args.command_line)
+    report = soak_markdown(run_soak(config), stamp.markdown())
+    print(report)
+    if args.markdown:
+        _write_atomically(args.markdown, report)
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
 def _eval_tactile(args: argparse.Namespace) -> int:
     from policies.evaluation.tactile import evaluate_tactile
 
@@ -315,7 +332,14 @@ def _eval_tactile(args: argparse.Namespace) -> int:
 
 
 #: Each subcommand's config from its parsed flags (what the defaults test compares).
+def _soak_config(args: argparse.Namespace) -> SoakConfig:
+    from policies.soak import SoakConfig
+
+    return SoakConfig(episodes=args.episodes, cycles=args.cycles, seed=args.seed)
+
+
 CONFIG_OF = {
+    "soak": _soak_config,
     "bench": _bench_config,
     "evaluate": _evaluation_config,
     "headline": _evaluation_config,
@@ -754,6 +778,28 @@ def build_parser() -> argparse.ArgumentParser:
     eval_tactile.add_argument("--json", default=None, help="also write the results here")
     eval_tactile.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_tactile.set_defaults(func=_eval_tactile)
+
+    soak = command(
+        "soak",
+        help="many env episodes in one process: memory, file descriptors, NaNs",
+        description="Runs random-action episodes over every built-in object in one process "
+        "(oracle tactile inputs, K = 2), then creates and closes envs in a loop, and reports "
+        "resident memory, open file descriptors and non-finite observations or rewards.",
+    )
+    from policies.soak import SoakConfig
+
+    soak_defaults = SoakConfig()
+    soak.add_argument(
+        "--episodes", type=int, default=soak_defaults.episodes, help="episodes in all"
+    )
+    soak.add_argument(
+        "--cycles", type=int, default=soak_defaults.cycles, help="env create/close cycles"
+    )
+    soak.add_argument(
+        "--seed", type=int, default=soak_defaults.seed, help="seeds the actions and episodes"
+    )
+    soak.add_argument("--markdown", default=None, help="also write the figures here")
+    soak.set_defaults(func=_soak)
     return parser
 
 

@@ -107,6 +107,14 @@ def safe_custom_objects(
         UnsafeModelError, ValueError: As :func:`load_model`.
     """
     data = _read_data(path)
+    saved = data.get("policy_class", {})
+    ours = algorithm.policy_aliases["MultiInputPolicy"]
+    if isinstance(saved, dict) and saved.get("__module__") not in (None, ours.__module__):
+        raise ValueError(
+            f"{path} was saved by another algorithm than {algorithm.__name__} (its policy "
+            f"comes from {saved['__module__']}); name the algorithm that trained it, e.g. "
+            f"ppo:{path}"
+        )
     custom: dict[str, Any] = {}
     for key, entry in data.items():
         if not (isinstance(entry, dict) and ":serialized:" in entry):

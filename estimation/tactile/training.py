@@ -19,10 +19,12 @@ in the loop.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import time
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -409,6 +411,23 @@ SAMPLE_FIELDS = (
 _GROUP_STRIDE = 10**9
 
 
+@contextlib.contextmanager
+def _open_shard(path: Path):
+    """``np.load`` of one shard; a damaged or truncated one is named, with the fix."""
+    try:
+        with np.load(path, allow_pickle=False) as shard:
+            missing = [name for name in (*SAMPLE_FIELDS, "background", "objects")
+                       if name not in shard.files]  # fmt: skip
+            if missing:
+                raise KeyError(", ".join(missing))
+            yield shard
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        raise ValueError(
+            f"tactile data shard {path} is damaged or incomplete ({type(error).__name__}: "
+            f"{error}); rerun tacgraph make-tactile-data with the same --out to remake it"
+        ) from error
+
+
 def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
     """Concatenates every shard in one or more folders (see ``tacgraph_gym.tactile.data``).
 
@@ -431,7 +450,7 @@ def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
                 f"make-tactile-data --out {folder}"
             )
         for path in paths:
-            with np.load(path) as shard:
+            with _open_shard(path) as shard:
                 for name in SAMPLE_FIELDS:
                     values = shard[name]
                     if name == "group":

@@ -42,7 +42,12 @@ from tacgraph_gym.envs.observation import (
 from tacgraph_gym.sim.camera import CameraConfig
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
-from tacgraph_gym.sim.pokes import DEFAULT_POKE_REGION_M, POKE_ACTION_DIM, Poke
+from tacgraph_gym.sim.pokes import (
+    DEFAULT_POKE_REGION_M,
+    MAX_FORCE_THRESHOLD_N,
+    POKE_ACTION_DIM,
+    Poke,
+)
 from tacgraph_gym.sim.procedural import peg_names
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 from tacgraph_gym.tactile.source import (
@@ -178,6 +183,11 @@ class PegInsertionConfig:
             check_number(name, getattr(self, name))
         for name in ("poke_force_threshold_n", "max_information_nats", "clearance_mm"):
             check_positive(name, getattr(self, name))
+        if self.poke_force_threshold_n > MAX_FORCE_THRESHOLD_N:
+            raise ValueError(
+                f"poke_force_threshold_n must be at most {MAX_FORCE_THRESHOLD_N:g} N, got "
+                f"{self.poke_force_threshold_n}"
+            )
         if not -1.0 <= check_number("commit_threshold", self.commit_threshold) < 1.0:
             raise ValueError(f"commit_threshold must be in [-1, 1), got {self.commit_threshold}")
         for name in ("vision", "tactile_images", "score_steps"):
@@ -497,10 +507,13 @@ class PegInsertionEnv(gym.Env):
         Raises:
             ValueError: For an action of the wrong shape, not finite, or outside [-1, 1].
         """
-        try:
-            a = np.asarray(action, dtype=float)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"action must be an array of {POKE_ACTION_DIM + 1} numbers") from error
+        kind = np.asarray(action).dtype.kind
+        if kind not in "fiu":  # strings, bools, complex numbers and objects are not actions
+            raise ValueError(
+                f"action must be an array of {POKE_ACTION_DIM + 1} real numbers, got "
+                f"{np.asarray(action).dtype} {action!r}"
+            )
+        a = np.asarray(action, dtype=float)
         if a.shape != (POKE_ACTION_DIM + 1,):
             raise ValueError(f"action must have shape ({POKE_ACTION_DIM + 1},), got {a.shape}")
         if not np.all(np.isfinite(a)):

@@ -239,6 +239,13 @@ def load_mesh_file(path: str | os.PathLike, *, max_extent_m: float = 1.0) -> tri
         raise ValueError(f"{path} is a {type(loaded).__name__}, not a triangle mesh")
     if len(mesh.faces) == 0:
         raise ValueError(f"{path} contains no faces (empty, a point cloud, or not a mesh file)")
+    _check_finite_vertices(path, mesh)
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) > 1:
+        raise ValueError(
+            f"{path} is {len(pieces)} separate pieces; an object must be one connected solid "
+            "(join them, or keep the one you mean)"
+        )
     extents_m = mesh.extents
     if extents_m.max() > max_extent_m:
         raise ValueError(
@@ -262,6 +269,17 @@ def load_mesh_file(path: str | os.PathLike, *, max_extent_m: float = 1.0) -> tri
             f"{path} is degenerate: its volume {mesh.volume:.3g} m^3 is <= {_MIN_VOLUME_M3:g} m^3"
         )
     return mesh
+
+
+def _check_finite_vertices(path: Path, mesh: trimesh.Trimesh) -> None:
+    """Raises ValueError if the file has NaN or inf vertices (loading drops their faces)."""
+    raw = trimesh.load(path, process=False)
+    vertices = [np.asarray(mesh.vertices)]
+    if isinstance(raw, trimesh.Trimesh):
+        vertices.append(np.asarray(raw.vertices))
+    bad = max(int((~np.isfinite(v)).any(axis=1).sum()) for v in vertices)
+    if bad:
+        raise ValueError(f"{path} has {bad} vertices with NaN or inf coordinates; fix the file")
 
 
 def cross_section_of(mesh: trimesh.Trimesh, insertion_depth_m: float) -> Polygon:

@@ -27,6 +27,7 @@ from tacgraph_gym.sim.environment import EnvironmentConfig
 __all__ = [
     "DEFAULT_POKE_REGION_M",
     "MAX_TILT_RAD",
+    "MAX_FORCE_THRESHOLD_N",
     "POKE_ACTION_DIM",
     "POKE_START_DISTANCE_M",
     "WORLD_R_GRIPPER_HOME",
@@ -43,6 +44,9 @@ MAX_TILT_RAD = np.deg2rad(35.0)
 DEFAULT_POKE_REGION_M = EnvironmentConfig().poke_region_m()
 #: Length of the action vector that :meth:`Poke.from_action` takes.
 POKE_ACTION_DIM = 4
+#: The largest poke force threshold, N: the elastic grasp holds the object a few mm off its
+#: rest pose at 5 N, and lets it go well before 20 N.
+MAX_FORCE_THRESHOLD_N = 20.0
 #: World rotation of the gripper at home: approach axis (gripper +z) down, closing axis +y.
 WORLD_R_GRIPPER_HOME = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 #: Every poke starts this far back from its target along its approach axis, m: well clear of
@@ -86,6 +90,11 @@ class Poke:
                 f"Poke.tilt_rad must be in [0, {MAX_TILT_RAD:.3f}] rad, got {self.tilt_rad}"
             )
         check_positive("Poke.force_threshold_n", self.force_threshold_n)
+        if self.force_threshold_n > MAX_FORCE_THRESHOLD_N:
+            raise ValueError(
+                f"Poke.force_threshold_n must be at most {MAX_FORCE_THRESHOLD_N:g} N (a gel pad's "
+                f"grasp slips far beyond that), got {self.force_threshold_n}"
+            )
         check_positive("Poke.travel_limit_m", self.travel_limit_m)
 
     @classmethod

@@ -26,6 +26,7 @@ import numpy as np
 
 from estimation.config_checks import check_fields
 from estimation.geometry.se3 import invert_pose, make_pose, transform_points
+from estimation.interface import MAX_IN_HAND_M
 from estimation.validate import check_finite, check_rigid_transform, check_seed
 from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection, vision_point_cloud
@@ -120,6 +121,11 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, positive=("time_step_s",), non_negative=("friction",))
+        if isinstance(self.object, str) and not self.object.strip():
+            raise ValueError(
+                "WorldConfig.object is empty: give a built-in name (e.g. 'cylinder'), a "
+                "procedural peg's name or a mesh file"
+            )
         if self.time_step_s > 0.01:
             raise ValueError(
                 f"WorldConfig.time_step_s must be at most 0.01 s (the grasp spring is stiff), "
@@ -393,6 +399,12 @@ class TactileWorld:
         """
         self._check_episode()
         estimate = check_rigid_transform("gripper_T_object_rest", gripper_T_object_rest)
+        offset_m = float(np.linalg.norm(estimate[:3, 3]))
+        if offset_m > MAX_IN_HAND_M:
+            raise ValueError(
+                f"gripper_T_object_rest puts the object {offset_m:.3g} m from the gripper; a "
+                f"held object is within {MAX_IN_HAND_M} m (metres, gripper frame)"
+            )
         cfg = self.config.insertion
         world_T_gripper, rise = start_pose(self.fixture, estimate, cfg)
         self._teleport(world_T_gripper)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -262,8 +263,8 @@ def _shard_complete(path: Path, expected: int) -> bool:
     try:
         with np.load(path) as shard:
             return all(name in shard for name in _FIELDS) and len(shard["kind"]) == expected
-    except (OSError, ValueError, EOFError):
-        return False
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+        return False  # cut short by a kill, or damaged: made again
 
 
 def make_tactile_data(config: TactileDataConfig, out: Path, progress: bool = True) -> list[Path]:

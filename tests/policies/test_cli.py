@@ -15,6 +15,7 @@ from policies.bench import BenchConfig
 from policies.cli import CONFIG_OF, build_parser, main
 from policies.evaluation.config import EvaluationConfig
 from policies.evaluation.tactile import TactileEvalConfig
+from policies.soak import SoakConfig
 from policies.train import TrainConfig
 from tacgraph_gym.tactile.data import TactileDataConfig
 
@@ -92,6 +93,7 @@ DEFAULTS = {
     "make-tactile-data": (["--out", "data"], TactileDataConfig),
     "train-tactile": (["--data", "data", "--out", "weights"], TactileTrainConfig),
     "eval-tactile": ([], TactileEvalConfig),
+    "soak": ([], SoakConfig),
 }
 
 
