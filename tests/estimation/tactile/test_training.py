@@ -47,10 +47,12 @@ def test_tiny_data_train_load_predict_end_to_end(tmp_path, wrench_frames):
     assert not data["in_contact"][rest].any() and np.all(data["wrench"][rest] == 0)
     assert np.all(np.isfinite(data["in_hand"])) and np.all(np.isfinite(data["wrench"]))
 
-    # Resumable: a complete shard is kept as it is; a missing one is made again, identically.
+    # Resumable: a complete shard is kept as it is; a damaged one is named, then made again, identically.
     before = paths[1].read_bytes()
     kept = paths[0].stat().st_mtime_ns
-    paths[1].unlink()
+    paths[1].write_bytes(before[: len(before) // 2])  # cut short, as a kill leaves it
+    with pytest.raises(ValueError, match="shard_00001.npz is damaged.*make-tactile-data"):
+        load_shards(data_dir)
     make_tactile_data(TINY_DATA, data_dir, progress=False)
     assert paths[0].stat().st_mtime_ns == kept
     with np.load(paths[1]) as again, np.load(_save_bytes(tmp_path, before)) as first:
