@@ -33,6 +33,7 @@ import numpy as np
 import trimesh
 
 from estimation.baselines.icp import closest_point_contact
+from estimation.config_checks import check_fields
 from estimation.geometry.metrics import surface_points
 from estimation.geometry.sdf import ExactSignedDistance, SdfConfig, SignedDistanceField
 from estimation.geometry.se3 import invert_pose, transform_points
@@ -78,6 +79,7 @@ class ChselConfig:
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name in (
             "particles",
             "iterations",

@@ -24,6 +24,7 @@ import trimesh
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
+from estimation.config_checks import check_fields
 from estimation.validate import (
     check_finite,
     check_int,
@@ -70,6 +71,7 @@ class ContactParticleFilterConfig:
     surface_samples: int = 2000
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name in ("particles", "surface_samples"):
             check_positive_int(f"ContactParticleFilterConfig.{name}", getattr(self, name))
         check_int("ContactParticleFilterConfig.cone_rays", self.cone_rays, minimum=3)

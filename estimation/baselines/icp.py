@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from estimation.config_checks import check_fields
 from estimation.factors.residuals import geometric_consistency_error, huber_residual
 from estimation.geometry.metrics import surface_points
 from estimation.geometry.sdf import ExactSignedDistance, SdfConfig, SignedDistanceField
@@ -66,6 +67,7 @@ class IcpConfig:
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name in ("particles", "max_points", "object_samples"):
             check_positive_int(f"IcpConfig.{name}", getattr(self, name))
         check_int("IcpConfig.iterations", self.iterations, minimum=0)

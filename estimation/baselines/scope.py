@@ -46,6 +46,7 @@ from estimation.baselines.contact_particle_filter import (
     low_variance_resample,
     object_surface,
 )
+from estimation.config_checks import check_fields
 from estimation.geometry.metrics import surface_points
 from estimation.geometry.sdf import ExactSignedDistance, SdfConfig
 from estimation.geometry.se3 import transform_points
@@ -101,6 +102,7 @@ class ScopeConfig:
     particle: ParticleConfig = field(default_factory=ParticleConfig)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name in (
             "pose_particles",
             "iterations",

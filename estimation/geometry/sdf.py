@@ -43,6 +43,7 @@ import numpy as np
 import trimesh
 
 from estimation.cache import atomic_write, cache_dir
+from estimation.config_checks import check_fields
 from estimation.geometry import sdf_kernels
 from estimation.geometry.sdf_kernels import GridArrays, MeshArrays
 from estimation.validate import check_finite, check_int, check_positive
@@ -77,6 +78,7 @@ class SdfConfig:
     max_voxels: int = 6_000_000
 
     def __post_init__(self):
+        check_fields(self)  # every field's type (estimation.config_checks)
         check_positive("SdfConfig.voxel_m", self.voxel_m)
         if check_finite("SdfConfig.padding_m", self.padding_m, ()) < 0.0:
             raise ValueError(f"SdfConfig.padding_m must be >= 0, got {self.padding_m}")

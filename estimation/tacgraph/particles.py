@@ -21,6 +21,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from estimation.config_checks import check_fields
 from estimation.factors.kernels import geometric_consistency_jacobian
 from estimation.factors.residuals import huber_residual
 from estimation.geometry.sdf import SdfConfig, SignedDistanceField, signed_distance_field
@@ -68,6 +69,7 @@ class ParticleConfig:
     icp_prune_after: int = 4
 
     def __post_init__(self):
+        check_fields(self)  # every field's type (estimation.config_checks)
         check_int("icp_prune_after", self.icp_prune_after, 0)
 
 

@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from estimation.cache import atomic_write
+from estimation.config_checks import check_fields
 from estimation.tactile import WEIGHT_FILES
 from estimation.tactile.inputs import (
     DEG_PER_RAD,
@@ -92,6 +93,7 @@ class TactileTrainConfig:
     marker: MarkerNetConfig = MarkerNetConfig()
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name in ("depth_epochs", "marker_epochs", "patience", "batch_size", "threads"):
             check_positive_int(f"--{name.replace('_', '-')}", getattr(self, name))
         check_number("--marker-weight-decay", self.marker_weight_decay, minimum=0.0)

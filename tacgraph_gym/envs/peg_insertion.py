@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate
 from estimation.registry import ESTIMATORS, make_estimator
@@ -170,6 +171,7 @@ class PegInsertionConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
 
     def __post_init__(self):
+        check_fields(self)  # every field's type (estimation.config_checks)
         check_choice("estimator", self.estimator, ESTIMATORS)
         check_choice("tactile source", self.tactile, TACTILE_SOURCES)
         for name in ("estimator_kwargs", "tactile_kwargs"):

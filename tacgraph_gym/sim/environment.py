@@ -24,6 +24,7 @@ import numpy as np
 import trimesh
 from shapely.geometry import Polygon, box
 
+from estimation.config_checks import check_fields
 from estimation.validate import check_finite
 from tacgraph_gym.sim.objects import freeze_parts, load_mesh_file
 
@@ -61,6 +62,7 @@ class EnvironmentConfig:
     floor_thickness_m: float = 0.005
 
     def __post_init__(self):
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name, shape in (
             ("plate_size_m", (3,)),
             ("step_size_m", (3,)),

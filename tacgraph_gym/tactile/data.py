@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from estimation.cache import atomic_write
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
 from estimation.tactile.inputs import PadGeometry, pool_depth, pool_rgb
 from estimation.tactile.training import SAMPLE_FIELDS
@@ -89,6 +90,7 @@ class TactileDataConfig:
     end_in_pad_probability: float = 0.0
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         if not self.objects:
             raise ValueError("--objects must name at least one object")
         for name in ("samples", "shard_size"):

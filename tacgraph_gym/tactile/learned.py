@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import pose_from_rotvec
 from estimation.interface import Observation
 from estimation.tactile import WEIGHTS_DIR
@@ -58,6 +59,7 @@ class LearnedSourceConfig:
     pad: GelPadConfig = field(default_factory=GelPadConfig)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         check_positive_int("LearnedSourceConfig.max_points_per_pad", self.max_points_per_pad)
 
 

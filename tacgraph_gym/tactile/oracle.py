@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from estimation.config_checks import check_fields
 from estimation.interface import Observation
 from estimation.validate import check_int, check_number
 from tacgraph_gym.sim.world import Frame
@@ -53,6 +54,7 @@ class OracleNoiseConfig:
     contact_threshold_n: float = 0.5
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for item in fields(self):
             name = f"OracleNoiseConfig.{item.name}"
             if item.name == "max_points_per_pad":

@@ -32,6 +32,7 @@ import trimesh
 from scipy import ndimage
 from trimesh.ray import ray_triangle
 
+from estimation.config_checks import check_fields
 from estimation.geometry.se3 import invert_pose, make_pose, rotate_vectors, transform_points
 from estimation.validate import (
     check_choice,
@@ -117,6 +118,7 @@ class GelPadConfig:
     marker_opacity: float = 0.9
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type (estimation.config_checks)
         for name in ("size_m", "resolution_px", "marker_grid"):
             if len(getattr(self, name)) != 2:
                 raise ValueError(f"GelPadConfig.{name} must be a pair, got {getattr(self, name)}")

@@ -129,3 +129,8 @@ def test_the_replay_buffer_round_trips_as_plain_arrays(tmp_path):
     smaller = DictReplayBuffer(8, observation, action, device="cpu")
     with pytest.raises(ValueError, match="same run"):
         load_replay_buffer(smaller, path)
+
+
+def test_a_model_of_another_algorithm_is_named():
+    with pytest.raises(ValueError, match="saved by another algorithm than SAC.*ppo:"):
+        make_policy(f"sac:{SHIPPED}")

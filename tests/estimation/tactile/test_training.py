@@ -47,7 +47,7 @@ def test_tiny_data_train_load_predict_end_to_end(tmp_path, wrench_frames):
     assert not data["in_contact"][rest].any() and np.all(data["wrench"][rest] == 0)
     assert np.all(np.isfinite(data["in_hand"])) and np.all(np.isfinite(data["wrench"]))
 
-    # Resumable: a complete shard is kept as it is; a damaged one is named, then made again, identically.
+    # Resumable: a complete shard is kept; a damaged one is named, then made again, identically.
     before = paths[1].read_bytes()
     kept = paths[0].stat().st_mtime_ns
     paths[1].write_bytes(before[: len(before) // 2])  # cut short, as a kill leaves it
@@ -97,3 +97,39 @@ def test_marker_weight_decay_is_applied_and_checked(tmp_path):
     assert type(plain.optimizer) is torch.optim.Adam
     with pytest.raises(ValueError, match="marker-weight-decay"):
         TactileTrainConfig(marker_weight_decay=-0.1)
+
+
+@pytest.mark.slow
+def test_a_run_killed_after_an_epoch_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    """Killed after the second epoch's checkpoint, the rerun writes the uninterrupted weights."""
+    import dataclasses
+
+    from estimation.tactile import training
+
+    data_dir = tmp_path / "data"
+    make_tactile_data(TINY_DATA, data_dir, progress=False)
+    config = dataclasses.replace(TINY_TRAIN, marker_epochs=4, max_steps=None, patience=10)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    train_tactile(data_dir, whole, config, progress=False)
+
+    original, calls = training._Run.end_epoch, []
+
+    def end_epoch_then_die(self, *args, **kwargs):
+        result = original(self, *args, **kwargs)
+        calls.append(self.checkpoint.name)
+        if len(calls) == 3:  # the depth model's epoch, then two of the displacement model's
+            raise KeyboardInterrupt("killed")
+        return result
+
+    monkeypatch.setattr(training._Run, "end_epoch", end_epoch_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train_tactile(data_dir, cut, config, progress=False)
+    monkeypatch.setattr(training._Run, "end_epoch", original)
+    train_tactile(data_dir, cut, config, progress=False)
+    for name in WEIGHT_FILES.values():
+        ours = torch.load(cut / name, weights_only=True)
+        theirs = torch.load(whole / name, weights_only=True)
+        ours, theirs = (state.get("state_dict", state) for state in (ours, theirs))
+        for key, value in theirs.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(ours[key], value), (name, key)
