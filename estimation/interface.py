@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from estimation.validate import check_finite, check_rigid_transform
+from estimation.validate import check_finite, check_generator, check_rigid_transform
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,11 +138,7 @@ class Estimator(abc.ABC):
             raise TypeError(f"scene must be an estimation.interface.Scene, got {type(scene)}")
         if not isinstance(observation, Observation):
             raise TypeError(f"observation must be an Observation, got {type(observation)}")
-        if not isinstance(rng, np.random.Generator):
-            raise TypeError(
-                f"rng must be a numpy.random.Generator, got {type(rng).__name__}: pass "
-                "np.random.default_rng(seed)"
-            )
+        check_generator("rng", rng)
         if len(observation.points_gripper) == 0 and observation.vision_points_world is None:
             raise ValueError(
                 "the t = 0 observation has no points: give a tactile point cloud (or a vision "

@@ -138,6 +138,20 @@ def check_rigid_transform(name: str, a_T_b: Any) -> np.ndarray:
     return pose
 
 
+def check_generator(name: str, rng: Any) -> np.random.Generator:
+    """Returns ``rng`` if it is a ``numpy.random.Generator``.
+
+    Raises:
+        TypeError: Naming ``name`` and what was given, with the fix.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(
+            f"{name} must be a numpy.random.Generator, got {type(rng).__name__}: pass "
+            "np.random.default_rng(seed)"
+        )
+    return rng
+
+
 def check_seed(name: str, seed: Any) -> int | None:
     """Returns ``seed`` as an int (or None): a non-negative integer, not a bool or float.
 

@@ -155,3 +155,31 @@ def test_the_soak_holds_memory_files_and_values():
     assert result.fds.min() == result.fds.max()
     assert result.cycle_fds[1] == result.cycle_fds[0]
     assert result.cycle_rss_mb[1] < 1.05 * result.cycle_rss_mb[0]
+
+
+def test_an_episode_does_not_insert_from_a_diverged_estimate():
+    import dataclasses
+
+    from tacgraph_gym.envs.episode import EpisodeRunner
+
+    with TactileWorld(WorldConfig(object="wrench")) as world:
+        runner = EpisodeRunner(world, make_tactile_source("oracle"), TacGraph(TacGraphConfig(2)))
+        step = runner.reset(0, np.random.default_rng(0), np.random.default_rng(1))
+        far = step.estimate.gripper_T_object_rest.copy()
+        far[:3, 3] += [0.0, 0.0, 5.0]
+        runner._estimate = dataclasses.replace(step.estimate, gripper_T_object_rest=far)
+        result = runner.insert()
+        assert not result.success and result.depth_m == 0.0
+
+
+@pytest.mark.parametrize("name", ["oracle", "learned"])
+def test_tactile_sources_name_a_bad_frame_or_generator(world, name):
+    source = make_tactile_source(name)
+    frame = world.reset(seed=5)
+    with pytest.raises(TypeError, match="frame must be a tacgraph_gym.sim.world.Frame"):
+        source.observe({"t": 0}, np.random.default_rng(0))
+    with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
+        source.observe(frame, 0)
+    assert source.observe(frame, np.random.default_rng(0)).points_gripper.shape[1] == 3
+    with pytest.raises(ValueError, match="oracle"):
+        make_tactile_source("gelsight")

@@ -24,7 +24,7 @@ from estimation.geometry.metrics import (
     surface_points,
     symmetry_group,
 )
-from estimation.interface import Estimate, Estimator, Observation, Scene
+from estimation.interface import MAX_IN_HAND_M, Estimate, Estimator, Observation, Scene
 from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import Frame, TactileWorld, Truth
@@ -161,12 +161,19 @@ class EpisodeRunner:
     def insert(self) -> InsertionResult:
         """Inserts open loop from the latest rest-pose estimate; the episode ends.
 
+        An estimate that puts the object out of the gripper's reach (beyond
+        :data:`~estimation.interface.MAX_IN_HAND_M`: a diverged estimator) is not tried: the
+        insertion fails at once, with no force and no depth, as a robot would not move to it.
+
         Raises:
             RuntimeError: Before :meth:`reset`.
         """
         if self._estimate is None:
             raise RuntimeError("EpisodeRunner: insert() before reset(); call reset() first")
-        return self.world.insert(self._estimate.gripper_T_object_rest)
+        rest = self._estimate.gripper_T_object_rest
+        if not np.linalg.norm(rest[:3, 3]) <= MAX_IN_HAND_M:
+            return InsertionResult(success=False, max_force_n=0.0, depth_m=0.0)
+        return self.world.insert(rest)
 
     def _step(
         self, frame: Frame, observation: Observation, estimate: Estimate, start_s: float

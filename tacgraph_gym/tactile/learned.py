@@ -33,10 +33,10 @@ from estimation.interface import Observation
 from estimation.tactile import WEIGHTS_DIR
 from estimation.tactile.inputs import deproject
 from estimation.tactile.models import TactileModels, TactilePrediction
-from estimation.validate import check_positive_int
+from estimation.validate import check_generator, check_positive_int
 from tacgraph_gym.sim.world import Frame
 from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
-from tacgraph_gym.tactile.source import frame_observation, subsample_rows
+from tacgraph_gym.tactile.source import check_frame, frame_observation, subsample_rows
 
 __all__ = ["LearnedSourceConfig", "LearnedTactileSource", "no_contact_image"]
 
@@ -138,6 +138,8 @@ class LearnedTactileSource:
             frame: A frame from :class:`~tacgraph_gym.sim.world.TactileWorld`.
             rng: Draws the points' subsample (the only randomness).
         """
+        check_generator("rng", rng)
+        check_frame(frame)
         prediction = self.predict(frame)
         if frame.t == 0:
             in_hand_T, grasp_wrench, in_contact = np.eye(4), np.zeros(6), False

@@ -14,9 +14,9 @@ from scipy.spatial.transform import Rotation
 
 from estimation.config_checks import check_fields
 from estimation.interface import Observation
-from estimation.validate import check_int, check_number
+from estimation.validate import check_generator, check_int, check_number
 from tacgraph_gym.sim.world import Frame
-from tacgraph_gym.tactile.source import frame_observation, subsample_rows
+from tacgraph_gym.tactile.source import check_frame, frame_observation, subsample_rows
 
 __all__ = ["OracleNoiseConfig", "OracleTactileSource"]
 
@@ -113,6 +113,8 @@ class OracleTactileSource:
         Returns:
             The observation; see the class docstring for what is noisy.
         """
+        check_generator("rng", rng)
+        check_frame(frame)
         cfg = self.config
         truth = frame.truth
         if frame.t == 0:

@@ -27,6 +27,7 @@ from tacgraph_gym.sim.world import Frame
 __all__ = [
     "TACTILE_SOURCES",
     "TactileSource",
+    "check_frame",
     "default_tactile_source",
     "frame_observation",
     "make_tactile_source",
@@ -50,6 +51,20 @@ TACTILE_SOURCES: dict[str, str] = {
     "oracle": "tacgraph_gym.tactile.oracle:OracleTactileSource",
     "learned": "tacgraph_gym.tactile.learned:LearnedTactileSource",
 }
+
+
+def check_frame(frame: Any) -> Frame:
+    """Returns ``frame`` if it is a world's :class:`~tacgraph_gym.sim.world.Frame`.
+
+    Raises:
+        TypeError: For anything else, naming what was given.
+    """
+    if not isinstance(frame, Frame):
+        raise TypeError(
+            f"frame must be a tacgraph_gym.sim.world.Frame (from TactileWorld.reset or poke), "
+            f"got {type(frame).__name__}"
+        )
+    return frame
 
 
 def default_tactile_source() -> str:

@@ -1,0 +1,230 @@
+r"""Which single poke inserts, per grasp, and could a policy have known it? A notebook tool.
+
+Not part of the package: the script behind the entry "Which poke matters, and can a policy
+know?" in ``docs/experiments.md``. Three steps, each writing or reading JSON lines:
+
+    python experiments/poke_outcomes.py collect --objects insertion --seeds 600:640 --out o.jsonl
+    python experiments/poke_outcomes.py redraw --objects rectangle --seeds 600:640 --poke 4 \\
+        --draws 7 --out r.jsonl
+    python experiments/poke_outcomes.py redraw --objects rectangle --seeds 600:640 --poke 4 \\
+        --draws 7 --rescue o.jsonl --out rescue.jsonl
+    python experiments/poke_outcomes.py analyse o.jsonl --redraws r.jsonl
+
+``collect`` plays each grasp with no poke and with each of the seven canonical pokes alone
+(the hindsight search's episodes at budget 1, same seeds and generators), recording the
+outcome and the t = 0 particles. ``redraw`` plays one poke with other sensor and estimator
+draws. ``analyse`` prints the per-poke successes, the hindsight and random references, two
+particle-based choice rules scored offline, and how often the truth is near a particle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+INSERTION = ("cylinder", "rectangle", "quarter_cylinder", "wrench")
+
+
+def _play(args: tuple[str, int, int, str]) -> dict:
+    """One episode: grasp ``seed`` of ``obj``, poke ``index`` (-1: none), insert."""
+    obj, seed, index, draw = args
+    from estimation.registry import ESTIMATORS
+    from policies.evaluation.config import EvaluationConfig
+    from policies.evaluation.hindsight import CANDIDATES
+    from policies.evaluation.runner import episode_rngs
+    from tacgraph_gym.envs.episode import EpisodeRunner
+    from tacgraph_gym.sim.world import TactileWorld
+    from tacgraph_gym.tactile.source import make_tactile_source
+
+    config = EvaluationConfig(objects=(obj,), tactile="learned")
+    tactile_rng, estimator_rng = episode_rngs(seed, obj, "tacgraph", "tactile", "learned", draw)
+    estimator = ESTIMATORS["tacgraph"].build("tacgraph")
+    with TactileWorld(config.world_config(obj, "tactile", 3.0)) as world:
+        runner = EpisodeRunner(world, make_tactile_source("learned"), estimator)
+        first = step = runner.reset(seed, tactile_rng, estimator_rng)
+        if index >= 0:
+            step = runner.poke(CANDIDATES[index])
+        inserted = runner.insert().success
+    record = {
+        "object": obj, "seed": seed, "poke": index, "draw": draw, "inserted": bool(inserted),
+        "add_mm": step.errors.add_mm,
+        "truth": step.frame.truth.gripper_T_object_rest.tolist(),
+        "estimate": step.estimate.gripper_T_object_rest.tolist(),
+    }  # fmt: skip
+    if index == -1:
+        record["particles"] = [
+            (p.gripper_T_object_rest.tolist(), p.weight) for p in first.estimate.particles
+        ]
+    return record
+
+
+def _run(tasks: list[tuple[str, int, int, str]], out: str, workers: int) -> None:
+    with ProcessPoolExecutor(workers) as pool, open(out, "w") as file:
+        for record in pool.map(_play, tasks):
+            file.write(json.dumps(record) + "\n")
+            file.flush()
+
+
+def _seeds(text: str) -> range:
+    start, stop = (int(part) for part in text.split(":"))
+    return range(start, stop)
+
+
+def _objects(text: str) -> tuple[str, ...]:
+    return INSERTION if text == "insertion" else tuple(text.split(","))
+
+
+def _tip_errors_mm(tips: np.ndarray, symmetries: list, a: np.ndarray, b: np.ndarray):
+    """(A, B) lateral and vertical tip errors, mm, of poses ``a`` against ``b``, up to symmetry.
+
+    The tip: the object's vertices within 4 mm of its lowest; lateral is in the gripper's x-y
+    plane (the insertion's), the worst vertex; over the symmetries about the insertion axis.
+    """
+    points = np.c_[tips, np.ones(len(tips))]
+    at_b = np.einsum("bij,vj->bvi", b, points)[..., :3]
+    lateral = np.full((len(a), len(b)), np.inf)
+    vertical = np.full_like(lateral, np.inf)
+    for symmetry in symmetries:
+        at_a = np.einsum("aij,vj->avi", a @ symmetry, points)[..., :3]
+        gap = at_a[:, None] - at_b[None]
+        lat = 1e3 * np.linalg.norm(gap[..., :2], axis=-1).max(-1)
+        closer = lat < lateral
+        lateral = np.where(closer, lat, lateral)
+        vertical = np.where(closer, 1e3 * np.abs(gap[..., 2]).max(-1), vertical)
+    return lateral, vertical
+
+
+def _analyse(path: str, redraws: str | None) -> None:
+    from estimation.geometry.metrics import symmetry_group
+    from estimation.interface import Scene
+    from policies.evaluation.config import EvaluationConfig
+    from policies.evaluation.hindsight import CANDIDATES
+    from policies.info_gain import InfoGainConfig, InfoGainPolicy, disagreement_m
+    from tacgraph_gym.sim.world import TactileWorld
+
+    grasps: dict = collections.defaultdict(dict)
+    with open(path) as file:
+        for line in file:
+            record = json.loads(line)
+            grasps[(record["object"], record["seed"])][record["poke"]] = record
+    grasps = {key: value for key, value in grasps.items() if len(value) == len(CANDIDATES) + 1}
+    names = ["random", *(f"poke {i}" for i in range(len(CANDIDATES))), "info-gain", "expected",
+             "hindsight"]  # fmt: skip
+    tally: dict = collections.Counter()
+    count: dict = collections.Counter()
+    covered: dict = collections.Counter()
+    policy = InfoGainPolicy(InfoGainConfig(candidates=CANDIDATES))
+    sigma = np.array([0.5, 2, 2, 2, 2, 2, 2]) * 1e-3  # travel, contact point, lever arm (m)
+    scenes: dict = {}
+    for (obj, _), episodes in sorted(grasps.items()):
+        if obj not in scenes:
+            with TactileWorld(
+                EvaluationConfig(objects=(obj,)).world_config(obj, "tactile", 3.0)
+            ) as w:
+                scene = Scene(object_mesh=w.object.mesh, environment_mesh=w.environment.mesh)
+            vertices = np.asarray(scene.object_mesh.vertices)
+            tips = vertices[vertices[:, 2] < vertices[:, 2].min() + 0.004]
+            symmetries = [s for s in symmetry_group(scene.object_mesh) if s[2, 2] > 0.999]
+            scenes[obj] = (scene, tips, symmetries)
+        scene, tips, symmetries = scenes[obj]
+        inserted = np.array([episodes[i]["inserted"] for i in range(len(CANDIDATES))])
+        particles = [(np.array(pose), weight) for pose, weight in episodes[-1]["particles"]]
+        kept = [(pose, weight) for pose, weight in particles if weight > 1e-3]
+        rest = np.stack([pose for pose, _ in kept])
+        weights = np.array([weight for _, weight in kept])
+        weights /= weights.sum()
+        truth = np.array(episodes[-1]["truth"])[None]
+        lateral, _ = _tip_errors_mm(tips, symmetries, rest, truth)
+        covered[obj] += bool((lateral[:, 0] < 1.5).any())
+        policy.reset(scene)
+        features = policy.predict(rest).features()  # (C, K, 7)
+        lateral, vertical = _tip_errors_mm(tips, symmetries, rest, rest)
+        good = (lateral < 1.5) & (vertical < 2.0)  # good[j, k]: estimate j inserts truth k
+        diff = (features[:, :, None] - features[:, None]) / sigma
+        log_likelihood = -0.5 * np.sum(diff**2, axis=-1)  # (C, j, k)
+        posterior = weights[None, :, None] * np.exp(
+            log_likelihood - log_likelihood.max(axis=1, keepdims=True)
+        )
+        posterior /= posterior.sum(axis=1, keepdims=True)
+        expected = np.einsum("k,cjk,jk->c", weights, posterior, good)
+        choices = {f"poke {i}": i for i in range(len(CANDIDATES))}
+        choices["info-gain"] = int(np.argmax(disagreement_m(features, weights)))
+        choices["expected"] = int(np.argmax(expected))
+        for name, choice in choices.items():
+            tally[(obj, name)] += inserted[choice]
+        tally[(obj, "random")] += inserted.mean()
+        tally[(obj, "hindsight")] += inserted.max()
+        count[obj] += 1
+    print("| object | " + " | ".join(names) + " | truth near a particle |")
+    print("|---" * (len(names) + 2) + "|")
+    for obj in sorted(count):
+        cells = " | ".join(f"{tally[(obj, name)]:.1f}" for name in names)
+        print(f"| {obj} | {cells} | {covered[obj]} / {count[obj]} |")
+    total = " | ".join(f"{sum(tally[(o, name)] for o in count):.1f}" for name in names)
+    print(f"| all ({sum(count.values())} grasps) | {total} | {sum(covered.values())} |")
+    if redraws:
+        outcomes = collections.defaultdict(list)
+        with open(redraws) as file:
+            for line in file:
+                record = json.loads(line)
+                outcomes[(record["object"], record["seed"], record["poke"])].append(
+                    record["inserted"]
+                )
+        for (obj, seed, poke), results in sorted(outcomes.items()):
+            others = [i for i in range(len(CANDIDATES)) if grasps[(obj, seed)][i]["inserted"]]
+            print(f"{obj} {seed}: poke {poke} inserts on {sum(results)} of {len(results)} "
+                  f"draws; alone, pokes {others} inserted")  # fmt: skip
+
+
+def main() -> None:
+    """The command line (the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    collect = commands.add_parser("collect")
+    redraw = commands.add_parser("redraw")
+    for command in (collect, redraw):
+        command.add_argument("--objects", default="insertion")
+        command.add_argument("--seeds", required=True, help="first:stop")
+        command.add_argument("--out", required=True)
+        command.add_argument("--workers", type=int, default=2)
+    redraw.add_argument("--poke", type=int, required=True)
+    redraw.add_argument("--draws", type=int, default=7)
+    redraw.add_argument(
+        "--rescue",
+        default=None,
+        help="a collect file: on the grasps where --poke failed and another poke inserted, "
+        "redraw that one instead",
+    )
+    analyse = commands.add_parser("analyse")
+    analyse.add_argument("outcomes")
+    analyse.add_argument("--redraws", default=None)
+    args = parser.parse_args()
+    if args.command == "analyse":
+        _analyse(args.outcomes, args.redraws)
+        return
+    seeds, objects = _seeds(args.seeds), _objects(args.objects)
+    if args.command == "collect":
+        tasks = [(o, s, i, "hindsight") for s in seeds for o in objects for i in range(-1, 7)]
+    else:
+        grasps = [(o, s, args.poke) for s in seeds for o in objects]
+        if args.rescue:
+            inserted: dict = collections.defaultdict(dict)
+            with open(args.rescue) as file:
+                for line in file:
+                    r = json.loads(line)
+                    inserted[(r["object"], r["seed"])][r["poke"]] = r["inserted"]
+            grasps = [
+                (o, s, next(i for i in range(7) if inserted[(o, s)][i]))
+                for o, s, poke in grasps
+                if not inserted[(o, s)][poke] and any(inserted[(o, s)][i] for i in range(7))
+            ]
+        tasks = [(o, s, p, f"redraw{d}") for o, s, p in grasps for d in range(args.draws)]
+    _run(tasks, args.out, args.workers)
+
+
+if __name__ == "__main__":
+    main()
