@@ -214,3 +214,31 @@ def test_a_signal_checkpoints_and_the_run_resumes_to_its_end(tmp_path, stop):
     assert main([*argv, "--resume"]) == 0
     assert latest_checkpoint(out)[1] >= 40 and (out / "model.zip").exists()  # whole rollouts
     assert _monitor_rows(out)[: len(rows)] == rows
+
+
+@pytest.mark.slow
+def test_a_resumed_run_stays_close_to_an_uninterrupted_one(tmp_path):
+    """The bound docs/envs-and-policies.md states: weights within 0.02 after the resume.
+
+    The resumed run's envs start new episodes and its generators are seeded anew, so its
+    rollouts differ from the uninterrupted run's after the checkpoint; the weights then drift
+    by the few small updates made since.
+    """
+    from stable_baselines3 import PPO
+
+    args = [*SHORT, "--checkpoint-every", "16", "--eval-every", "32", "--quiet"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert main([*args, "--out", str(whole), "--timesteps", "32"]) == 0
+    assert main([*args, "--out", str(cut), "--timesteps", "16"]) == 0
+    assert main([*args, "--out", str(cut), "--timesteps", "32", "--resume"]) == 0
+    ours, theirs = (PPO.load(path / "model.zip").policy.state_dict() for path in (cut, whole))
+    difference = max(float((ours[key] - theirs[key]).abs().max()) for key in theirs)
+    at_checkpoint = PPO.load(whole / "checkpoints" / "model_16_steps.zip").policy.state_dict()
+    resumed_from = PPO.load(cut / "checkpoints" / "model_16_steps.zip").policy.state_dict()
+    assert all(torch_equal(at_checkpoint[k], resumed_from[k]) for k in at_checkpoint)
+    print(f"largest weight difference after the resume: {difference:.2e}")
+    assert 0 < difference < 0.02
+
+
+def torch_equal(a, b) -> bool:
+    return bool((a == b).all())
