@@ -106,6 +106,7 @@ POLICIES: dict[str, str] = {
     "scripted": "policies.scripted:ScriptedPolicy",
     "random": "policies.scripted:RandomPolicy",
     "info-gain": "policies.info_gain:InfoGainPolicy",
+    "expected-success": "policies.expected_success:ExpectedSuccessPolicy",
 }
 
 
