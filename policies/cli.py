@@ -426,7 +426,8 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policies",
         default=_joined(defaults.policies),
-        help="scripted, random, info-gain, hindsight (the ceiling: picks each poke knowing "
+        help="scripted, random, info-gain, expected-success, hindsight (the ceiling: picks each "
+        "poke knowing "
         "the outcome), best-fixed (the best order of the paper's pokes per object), or "
         "ALGO:PATH of a trained model",
     )

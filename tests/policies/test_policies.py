@@ -264,8 +264,42 @@ def test_random_is_deterministic_for_a_seeded_rng_and_in_bounds():
             assert x0 <= poke.target_xy_m[0] <= x1 and y0 <= poke.target_xy_m[1] <= y1
 
 
+def test_expected_success_ignores_what_the_insertion_tolerates(rectangle_scene):
+    """1.5 mm further out along the fingers: info-gain pokes, expected-success inserts."""
+    from policies.expected_success import ExpectedSuccessPolicy
+
+    scene, rest = rectangle_scene
+    rests = np.stack([rest, _sticking_out(rest, 0.0015)])
+    info_gain, expected = InfoGainPolicy(), ExpectedSuccessPolicy()
+    for policy in (info_gain, expected):
+        policy.reset(scene, np.random.default_rng(0))
+    assert info_gain.next_poke(_estimate(rests), pokes_done=0) is not None
+    _, now = expected.scores(_estimate(rests))
+    assert now == pytest.approx(1.0) and expected.next_poke(_estimate(rests), 0) is None
+
+
+def test_expected_success_pokes_to_tell_a_sideways_error_apart(rectangle_scene):
+    from policies.expected_success import ExpectedSuccessPolicy, tip_errors_m
+
+    scene, rest = rectangle_scene
+    sideways = make_pose(translation_m=[0.003, 0.0, 0.0]) @ rest
+    rests = np.stack([rest, sideways])
+    policy = ExpectedSuccessPolicy()
+    policy.reset(scene, np.random.default_rng(0))
+    expected, now = policy.scores(_estimate(rests))
+    assert now == pytest.approx(0.5)  # the estimate is right for one of the two
+    assert expected.shape == (7,) and expected.max() > now  # some poke tells them apart
+    poke = policy.next_poke(_estimate(rests), pokes_done=0)
+    assert poke == policy.config.candidates[int(np.argmax(expected))]
+    assert policy.next_poke(_estimate(rests), pokes_done=1) != poke  # never twice
+    assert policy.next_poke(_estimate(rests), pokes_done=3) is None  # max_pokes
+    tips = np.array([[0.0, 0.0, 0.0]])
+    lateral, vertical = tip_errors_m(tips, [np.eye(4)], rests, rests)
+    assert lateral[0, 1] == pytest.approx(0.003) and vertical[0, 1] == pytest.approx(0.0)
+
+
 def test_every_policy_is_registered_and_scripted_is_the_paper():
-    assert set(POLICIES) == {"scripted", "random", "info-gain"}
+    assert set(POLICIES) == {"scripted", "random", "info-gain", "expected-success"}
     for name in POLICIES:
         assert make_policy(name).name == name  # each spec imports and builds
     with pytest.raises(ValueError, match="unknown policy"):
