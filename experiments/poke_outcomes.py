@@ -78,31 +78,12 @@ def _objects(text: str) -> tuple[str, ...]:
     return INSERTION if text == "insertion" else tuple(text.split(","))
 
 
-def _tip_errors_mm(tips: np.ndarray, symmetries: list, a: np.ndarray, b: np.ndarray):
-    """(A, B) lateral and vertical tip errors, mm, of poses ``a`` against ``b``, up to symmetry.
-
-    The tip: the object's vertices within 4 mm of its lowest; lateral is in the gripper's x-y
-    plane (the insertion's), the worst vertex; over the symmetries about the insertion axis.
-    """
-    points = np.c_[tips, np.ones(len(tips))]
-    at_b = np.einsum("bij,vj->bvi", b, points)[..., :3]
-    lateral = np.full((len(a), len(b)), np.inf)
-    vertical = np.full_like(lateral, np.inf)
-    for symmetry in symmetries:
-        at_a = np.einsum("aij,vj->avi", a @ symmetry, points)[..., :3]
-        gap = at_a[:, None] - at_b[None]
-        lat = 1e3 * np.linalg.norm(gap[..., :2], axis=-1).max(-1)
-        closer = lat < lateral
-        lateral = np.where(closer, lat, lateral)
-        vertical = np.where(closer, 1e3 * np.abs(gap[..., 2]).max(-1), vertical)
-    return lateral, vertical
-
-
 def _analyse(path: str, redraws: str | None) -> None:
     from estimation.geometry.metrics import symmetry_group
     from estimation.interface import Scene
     from policies.evaluation.config import EvaluationConfig
     from policies.evaluation.hindsight import CANDIDATES
+    from policies.expected_success import tip_errors_m
     from policies.info_gain import InfoGainConfig, InfoGainPolicy, disagreement_m
     from tacgraph_gym.sim.world import TactileWorld
 
@@ -138,12 +119,12 @@ def _analyse(path: str, redraws: str | None) -> None:
         weights = np.array([weight for _, weight in kept])
         weights /= weights.sum()
         truth = np.array(episodes[-1]["truth"])[None]
-        lateral, _ = _tip_errors_mm(tips, symmetries, rest, truth)
-        covered[obj] += bool((lateral[:, 0] < 1.5).any())
+        lateral, _ = tip_errors_m(tips, symmetries, rest, truth)
+        covered[obj] += bool((lateral[:, 0] < 1.5e-3).any())
         policy.reset(scene)
         features = policy.predict(rest).features()  # (C, K, 7)
-        lateral, vertical = _tip_errors_mm(tips, symmetries, rest, rest)
-        good = (lateral < 1.5) & (vertical < 2.0)  # good[j, k]: estimate j inserts truth k
+        lateral, vertical = tip_errors_m(tips, symmetries, rest, rest)
+        good = (lateral < 1.5e-3) & (vertical < 2e-3)  # good[j, k]: estimate j inserts truth k
         diff = (features[:, :, None] - features[:, None]) / sigma
         log_likelihood = -0.5 * np.sum(diff**2, axis=-1)  # (C, j, k)
         posterior = weights[None, :, None] * np.exp(

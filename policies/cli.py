@@ -384,10 +384,19 @@ def _prepare_outputs(*paths: str | None) -> list[Path]:
 def _write_atomically(path: str | os.PathLike, text: str) -> None:
     """Writes ``text`` to a temporary file beside ``path``, then moves it into place."""
     path = Path(path)
+    umask = os.umask(0)
+    os.umask(umask)
     with tempfile.NamedTemporaryFile(
         "w", dir=path.parent, prefix=f".{path.name}.", delete=False, encoding="utf-8"
     ) as partial:
-        partial.write(text)
+        try:
+            partial.write(text)
+            partial.flush()
+            os.fsync(partial.fileno())
+            os.chmod(partial.name, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
+        except BaseException:
+            os.unlink(partial.name)
+            raise
     os.replace(partial.name, path)
 
 

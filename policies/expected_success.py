@@ -87,24 +87,28 @@ class ExpectedSuccessConfig:
 def tip_errors_m(
     tip_points: np.ndarray, symmetries: list[np.ndarray], a_T: np.ndarray, b_T: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) lateral and vertical tip errors, m, of rest poses ``a_T`` against ``b_T``.
+    """(A, B) lateral and vertical tip errors, m, of inserting from ``a_T`` if ``b_T`` is true.
 
-    Lateral: the largest distance in the gripper's x-y plane over the tip points; vertical:
-    the largest along z, at the symmetry that gives the smallest lateral error.
+    The insertion lines the *estimated* object frame up with the hole, so the true object ends
+    up at ``inv(a) @ b`` in the hole's frame (the object frame of the estimate, z along the
+    insertion axis). Lateral: the largest x-y distance of the tip points from where the hole
+    wants them; vertical: the largest z distance; both at the symmetry about the insertion
+    axis that gives the smallest lateral error.
 
     Args:
         tip_points: (V, 3) the tip's points, object frame.
         symmetries: (4, 4) object-frame symmetries about the insertion axis, identity first.
-        a_T: (A, 4, 4) gripper_T_object_rest poses.
-        b_T: (B, 4, 4) likewise.
+        a_T: (A, 4, 4) gripper_T_object_rest poses (the estimates).
+        b_T: (B, 4, 4) likewise (the truths).
     """
     points = np.c_[tip_points, np.ones(len(tip_points))]
-    at_b = np.einsum("bij,vj->bvi", b_T, points)[..., :3]
+    relative = np.einsum("aij,bjk->abik", np.linalg.inv(a_T), b_T)  # (A, B, 4, 4)
+    placed = np.einsum("abij,vj->abvi", relative, points)[..., :3]  # true tip, hole frame
     lateral = np.full((len(a_T), len(b_T)), np.inf)
     vertical = np.full_like(lateral, np.inf)
     for symmetry in symmetries:
-        at_a = np.einsum("aij,vj->avi", a_T @ symmetry, points)[..., :3]
-        gap = at_a[:, None] - at_b[None]
+        wanted = (points @ symmetry.T)[:, :3]  # (V, 3)
+        gap = placed - wanted
         lat = np.linalg.norm(gap[..., :2], axis=-1).max(axis=-1)
         closer = lat < lateral
         lateral = np.where(closer, lat, lateral)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import inspect
 import json
 import os
+import pickle
 import re
 import zipfile
 from pathlib import Path
@@ -48,6 +49,15 @@ _REBUILT = (
 )
 #: Optimisers a saved ``policy_kwargs`` may name (A2C saves RMSprop).
 _OPTIMIZERS = ("Adam", "AdamW", "RMSprop", "SGD")
+#: The first stable-baselines3 that reads every .pth with torch.load(weights_only=True) and has
+#: the schedule classes whose text this module parses.
+_LEAST_SB3 = (2, 8)
+
+
+def _version(text: str) -> tuple[int, ...]:
+    return tuple(int(part) for part in re.findall(r"\d+", text)[:2])
+
+
 _BOX = re.compile(r"'(\w+)': (Box\([^()]*\([^()]*\)[^()]*\))")
 
 
@@ -84,11 +94,17 @@ def load_model(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no trained model at {path} (make one with tacgraph train)")
-    algorithm = getattr(import_sb3(), algo.upper())
+    sb3 = import_sb3()
+    if _version(sb3.__version__) < _LEAST_SB3:
+        raise RuntimeError(
+            f"stable-baselines3 {sb3.__version__} reads model weights with pickle; tacgraph needs "
+            f">= {'.'.join(map(str, _LEAST_SB3))} (pip install -U stable-baselines3)"
+        )
+    algorithm = getattr(sb3, algo.upper())
     custom = safe_custom_objects(algorithm, path, observation_space, action_spaces)
     try:
         return algorithm.load(path, custom_objects=custom, **kwargs)
-    except (KeyError, RuntimeError, zipfile.BadZipFile, EOFError) as error:
+    except (KeyError, RuntimeError, zipfile.BadZipFile, EOFError, pickle.UnpicklingError) as error:
         raise UnsafeModelError(
             f"{path} is not a complete {algo.upper()} model ({type(error).__name__}: {error}); "
             "save it again with tacgraph train"
@@ -115,7 +131,8 @@ def safe_custom_objects(
             f"comes from {saved['__module__']}); name the algorithm that trained it, e.g. "
             f"ppo:{path}"
         )
-    custom: dict[str, Any] = {}
+    # A plain "env" string would be handed to gym.make, which imports the module it names.
+    custom: dict[str, Any] = {"env": None}
     for key, entry in data.items():
         if not (isinstance(entry, dict) and ":serialized:" in entry):
             continue

@@ -394,6 +394,9 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
             env_kwargs=kwargs_of_env,
             monitor_dir=str(out / "monitor"),
             monitor_kwargs={"override_existing": checkpoint is None},
+            # spawn: each worker is a fresh interpreter, started while SIGINT is ignored
+            # (a forkserver started earlier would pass its own handler on instead).
+            vec_env_kwargs={"start_method": "spawn"} if config.n_envs > 1 else None,
         )
     eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env)
     algorithm = getattr(sb3, config.algo.upper())
@@ -436,7 +439,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
                 reset_num_timesteps=checkpoint is None,
                 tb_log_name=config.algo,
             )
-        if request.signal is not None:
+        if request.signal is not None and model.num_timesteps < config.timesteps:
             name = signal.Signals(request.signal).name
             raise TrainingInterrupted(
                 f"stopped by {name} at step {model.num_timesteps}; the checkpoint "

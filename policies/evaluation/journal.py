@@ -25,6 +25,13 @@ __all__ = ["Journal", "journal_path"]
 _FORMAT = "tacgraph-evaluation-journal/1"
 
 
+def _holds_tasks(path: Path) -> bool:
+    """Whether the journal has a line past its header (even one cut short)."""
+    with open(path, "rb") as file:
+        file.readline()
+        return bool(file.read(1))
+
+
 def journal_path(output: str | os.PathLike) -> Path:
     """Where the journal of a run writing ``output`` lives: ``<output>.partial.jsonl``."""
     output = Path(output)
@@ -52,16 +59,33 @@ class Journal:
         self._config = _jsonable(dataclasses.asdict(config))
         self._config.pop("workers", None)
         self.done: dict[str, list[EpisodeResult]] = {}
-        if self.path.exists() and not resume:
-            raise FileExistsError(
-                f"{self.path} holds an interrupted run's episodes: add --resume to complete "
-                "that run, or delete the file to start afresh"
-            )
-        valid_bytes = self._read() if self.path.exists() else 0
+        valid_bytes = 0
+        if self.path.exists() and self.path.stat().st_size:
+            self._check_is_journal()
+        if self.path.exists() and _holds_tasks(self.path):
+            if not resume:
+                raise FileExistsError(
+                    f"{self.path} holds an interrupted run's episodes: add --resume to "
+                    "complete that run, or delete the file to start afresh"
+                )
+            valid_bytes = self._read()
+        # No finished task (a run that stopped before its first grasp): nothing to keep.
         self._file: IO[str] = open(self.path, "a+", encoding="utf-8")
         self._file.truncate(valid_bytes)  # drop a line cut short by a kill
         if valid_bytes == 0:
             self._write({"format": _FORMAT, "config": self._config})
+
+    def _check_is_journal(self) -> None:
+        with open(self.path, "rb") as file:
+            first = file.readline()
+        try:
+            record = json.loads(first)
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(
+                f"{self.path} is not an evaluation journal ({error}); move it out of the way"
+            ) from error
+        if not isinstance(record, dict) or record.get("format") != _FORMAT:
+            raise ValueError(f"{self.path} is not an evaluation journal; move it out of the way")
 
     def _read(self) -> int:
         """Loads the finished tasks; returns the length of the journal's whole lines."""

@@ -134,3 +134,26 @@ def test_the_replay_buffer_round_trips_as_plain_arrays(tmp_path):
 def test_a_model_of_another_algorithm_is_named():
     with pytest.raises(ValueError, match="saved by another algorithm than SAC.*ppo:"):
         make_policy(f"sac:{SHIPPED}")
+
+
+def test_an_env_name_in_the_file_is_never_made(tmp_path):
+    """SB3 would gym.make a plain "env" string, importing the module it names."""
+    marker = tmp_path / "imported"
+    (tmp_path / "pwned_module.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    target = tmp_path / "with_env.zip"
+    with zipfile.ZipFile(SHIPPED) as source, zipfile.ZipFile(target, "w") as out:
+        for item in source.infolist():
+            content = source.read(item)
+            if item.filename == "data":
+                data = json.loads(content)
+                data["env"] = "pwned_module:Nothing-v0"
+                content = json.dumps(data).encode()
+            out.writestr(item, content)
+    import sys
+
+    sys.path.insert(0, str(tmp_path))
+    try:
+        make_policy(f"ppo:{target}")
+    finally:
+        sys.path.remove(str(tmp_path))
+    assert not marker.exists()

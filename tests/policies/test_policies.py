@@ -293,9 +293,17 @@ def test_expected_success_pokes_to_tell_a_sideways_error_apart(rectangle_scene):
     assert poke == policy.config.candidates[int(np.argmax(expected))]
     assert policy.next_poke(_estimate(rests), pokes_done=1) != poke  # never twice
     assert policy.next_poke(_estimate(rests), pokes_done=3) is None  # max_pokes
-    tips = np.array([[0.0, 0.0, 0.0]])
-    lateral, vertical = tip_errors_m(tips, [np.eye(4)], rests, rests)
-    assert lateral[0, 1] == pytest.approx(0.003) and vertical[0, 1] == pytest.approx(0.0)
+    # The error is where the true tip lands when the estimate is lined up with the hole: in
+    # the estimate's object frame (z the insertion axis).
+    tips = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    estimate = make_pose(translation_m=[0.0, 0.0, 0.05])
+    truths = np.stack([estimate, estimate @ make_pose(translation_m=[0.002, 0.0, 0.001])])
+    lateral, vertical = tip_errors_m(tips, [np.eye(4)], estimate[None], truths)
+    assert lateral[0] == pytest.approx([0.0, 0.002]) and vertical[0] == pytest.approx([0, 0.001])
+    half_turn = make_pose(rotation=np.diag([-1.0, -1.0, 1.0]))  # a symmetry about z
+    turned = np.stack([estimate @ half_turn])
+    assert tip_errors_m(tips, [np.eye(4)], estimate[None], turned)[0][0, 0] > 0.019
+    assert tip_errors_m(tips, [np.eye(4), half_turn], estimate[None], turned)[0][0, 0] < 1e-12
 
 
 def test_every_policy_is_registered_and_scripted_is_the_paper():

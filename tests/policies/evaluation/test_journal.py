@@ -54,6 +54,11 @@ def test_a_journal_keeps_finished_tasks_and_drops_a_cut_line(tmp_path):
 def test_a_journal_is_not_overwritten_or_mixed_with_another_run(tmp_path):
     path = tmp_path / "run.partial.jsonl"
     Journal(path, CONFIG, resume=False).close()
+    # Stopped before its first grasp (a preflight error): nothing to keep, a new run starts.
+    Journal(path, dataclasses.replace(CONFIG, episodes=5), resume=False).close()
+    journal = Journal(path, CONFIG, resume=False)
+    journal.record("a", [EPISODE])
+    journal.close()
     with pytest.raises(FileExistsError, match="--resume"):
         Journal(path, CONFIG, resume=False)
     with pytest.raises(ValueError, match="episodes: journal 2, now 3"):
