@@ -66,15 +66,22 @@ def active_touch_markdown(result: EvaluationResult, level: int = 3) -> list[str]
     config = result.config
     labels = list(dict.fromkeys(episode.object for episode in result.episodes))
     lines = ["", f"{'#' * level} Active touch: insertion against poke budget and clearance", ""]
+    references = {
+        RANDOM: "uniformly random pokes (the floor)",
+        HINDSIGHT: "the candidate poke that turns out best, chosen with the truth (exhaustive "
+        "at budget 1, greedy beyond; the ceiling)",
+        BEST_FIXED: "the order of the paper's pokes that inserts most often on these grasps, "
+        "per object",
+    }
+    described = "; ".join(
+        f"`{name}`: {text}" for name, text in references.items() if name in config.policies
+    )
     lines.append(
         "Each cell: insertions that succeeded / episodes, then the mean final ADD (mm), over "
         f"{', '.join(labels)} on the same grasps (seeds {config.seed}–"
-        f"{config.seed + config.episodes - 1}). `random`: uniformly random pokes (the floor); "
-        "`hindsight`: the candidate poke that turns out best, chosen with the truth "
-        "(exhaustive at budget 1, greedy beyond; the ceiling); `best-fixed`: the order of the "
-        "paper's pokes that inserts most often on these grasps, per object. A budget is the "
-        "most pokes a "
-        "policy may make; the pokes column is the mean it made."
+        f"{config.seed + config.episodes - 1}). "
+        + (f"{described}. " if described else "")
+        + "A budget is the most pokes a policy may make; the pokes column is the mean it made."
     )
     header = ["Policy"] + [f"{b} poke{'s' * (b != 1)}" for b in config.budgets] + ["pokes"]
     for clearance in config.clearances_mm:
