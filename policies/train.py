@@ -548,8 +548,9 @@ class _StopRequest:
     """Turns SIGTERM and SIGINT into a request that the training loop honours at its next step.
 
     The handlers are installed for the ``with`` block (in the main thread only; elsewhere it
-    does nothing) and the previous ones restored after it. A second signal of the same kind
-    while a stop is pending falls back to the previous handler (a hard stop).
+    does nothing) and the previous ones restored after it. A second SIGTERM or SIGINT while
+    a stop is pending stops at once: the previous handler runs if it is a function, then a
+    KeyboardInterrupt is raised.
     """
 
     def __init__(self) -> None:
