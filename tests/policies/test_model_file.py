@@ -32,25 +32,34 @@ class _Payload:
         return (os.system, (f"touch {self.marker}",))
 
 
-def crafted_copy(tmp_path, keys=None, extra_key=None):
-    """The shipped model with its pickled entries (or ``keys``) replaced by the payload."""
-    marker = tmp_path / "pwned"
-    payload = base64.b64encode(pickle.dumps(_Payload(marker))).decode()
-    target = tmp_path / "crafted.zip"
+def rewritten_copy(tmp_path, edit, name="crafted.zip"):
+    """The shipped model with its ``data`` entry passed through ``edit`` (a dict in place)."""
+    target = tmp_path / name
     with zipfile.ZipFile(SHIPPED) as source, zipfile.ZipFile(target, "w") as out:
         for item in source.infolist():
             content = source.read(item)
             if item.filename == "data":
                 data = json.loads(content)
-                for key, entry in data.items():
-                    if isinstance(entry, dict) and ":serialized:" in entry:
-                        if keys is None or key in keys:
-                            entry[":serialized:"] = payload
-                if extra_key is not None:
-                    data[extra_key] = {":type:": "<class 'object'>", ":serialized:": payload}
+                edit(data)
                 content = json.dumps(data).encode()
             out.writestr(item, content)
-    return target, marker
+    return target
+
+
+def crafted_copy(tmp_path, keys=None, extra_key=None):
+    """The shipped model with its pickled entries (or ``keys``) replaced by the payload."""
+    marker = tmp_path / "pwned"
+    payload = base64.b64encode(pickle.dumps(_Payload(marker))).decode()
+
+    def plant(data):
+        for key, entry in data.items():
+            if isinstance(entry, dict) and ":serialized:" in entry:
+                if keys is None or key in keys:
+                    entry[":serialized:"] = payload
+        if extra_key is not None:
+            data[extra_key] = {":type:": "<class 'object'>", ":serialized:": payload}
+
+    return rewritten_copy(tmp_path, plant), marker
 
 
 def test_the_payload_would_run_if_unpickled(tmp_path):
@@ -140,15 +149,9 @@ def test_an_env_name_in_the_file_is_never_made(tmp_path):
     """SB3 would gym.make a plain "env" string, importing the module it names."""
     marker = tmp_path / "imported"
     (tmp_path / "pwned_module.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
-    target = tmp_path / "with_env.zip"
-    with zipfile.ZipFile(SHIPPED) as source, zipfile.ZipFile(target, "w") as out:
-        for item in source.infolist():
-            content = source.read(item)
-            if item.filename == "data":
-                data = json.loads(content)
-                data["env"] = "pwned_module:Nothing-v0"
-                content = json.dumps(data).encode()
-            out.writestr(item, content)
+    target = rewritten_copy(
+        tmp_path, lambda data: data.update(env="pwned_module:Nothing-v0"), "with_env.zip"
+    )
     import sys
 
     sys.path.insert(0, str(tmp_path))
