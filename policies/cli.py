@@ -115,7 +115,12 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise ValueError("--resume completes a run that wrote --json, --markdown or --figure")
     # Episodes go to a journal beside the first output as they finish (policies.evaluation.journal).
     journal = Journal(journal_path(outputs[0]), config, args.resume) if outputs else None
-    result = run_evaluation(config, command=args.command_line, journal=journal)
+    try:
+        result = run_evaluation(config, command=args.command_line, journal=journal)
+    except BaseException:
+        if journal is not None:
+            journal.close()  # what finished stays, for --resume
+        raise
     report = evaluation_markdown(result)
     print(report)
     if args.json:
