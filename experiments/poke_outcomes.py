@@ -79,12 +79,11 @@ def _objects(text: str) -> tuple[str, ...]:
 
 
 def _analyse(path: str, redraws: str | None) -> None:
-    from estimation.geometry.metrics import symmetry_group
-    from estimation.interface import Scene
+    from estimation.interface import Estimate, Particle, Scene
     from policies.evaluation.config import EvaluationConfig
     from policies.evaluation.hindsight import CANDIDATES
-    from policies.expected_success import tip_errors_m
-    from policies.info_gain import InfoGainConfig, InfoGainPolicy, disagreement_m
+    from policies.expected_success import ExpectedSuccessPolicy, tip_errors_m
+    from policies.info_gain import InfoGainConfig, InfoGainPolicy
     from tacgraph_gym.sim.world import TactileWorld
 
     grasps: dict = collections.defaultdict(dict)
@@ -98,42 +97,31 @@ def _analyse(path: str, redraws: str | None) -> None:
     tally: dict = collections.Counter()
     count: dict = collections.Counter()
     covered: dict = collections.Counter()
-    policy = InfoGainPolicy(InfoGainConfig(candidates=CANDIDATES))
-    sigma = np.array([0.5, 2, 2, 2, 2, 2, 2]) * 1e-3  # travel, contact point, lever arm (m)
+    info_gain = InfoGainPolicy(InfoGainConfig(candidates=CANDIDATES))
+    expected_success = ExpectedSuccessPolicy()
     scenes: dict = {}
     for (obj, _), episodes in sorted(grasps.items()):
         if obj not in scenes:
             with TactileWorld(
                 EvaluationConfig(objects=(obj,)).world_config(obj, "tactile", 3.0)
             ) as w:
-                scene = Scene(object_mesh=w.object.mesh, environment_mesh=w.environment.mesh)
-            vertices = np.asarray(scene.object_mesh.vertices)
-            tips = vertices[vertices[:, 2] < vertices[:, 2].min() + 0.004]
-            symmetries = [s for s in symmetry_group(scene.object_mesh) if s[2, 2] > 0.999]
-            scenes[obj] = (scene, tips, symmetries)
-        scene, tips, symmetries = scenes[obj]
+                scenes[obj] = Scene(object_mesh=w.object.mesh, environment_mesh=w.environment.mesh)
+        info_gain.reset(scenes[obj])
+        expected_success.reset(scenes[obj])
         inserted = np.array([episodes[i]["inserted"] for i in range(len(CANDIDATES))])
-        particles = [(np.array(pose), weight) for pose, weight in episodes[-1]["particles"]]
-        kept = [(pose, weight) for pose, weight in particles if weight > 1e-3]
-        rest = np.stack([pose for pose, _ in kept])
-        weights = np.array([weight for _, weight in kept])
-        weights /= weights.sum()
-        truth = np.array(episodes[-1]["truth"])[None]
-        lateral, _ = tip_errors_m(tips, symmetries, rest, truth)
-        covered[obj] += bool((lateral[:, 0] < 1.5e-3).any())
-        policy.reset(scene)
-        features = policy.predict(rest).features()  # (C, K, 7)
-        lateral, vertical = tip_errors_m(tips, symmetries, rest, rest)
-        good = (lateral < 1.5e-3) & (vertical < 2e-3)  # good[j, k]: estimate j inserts truth k
-        diff = (features[:, :, None] - features[:, None]) / sigma
-        log_likelihood = -0.5 * np.sum(diff**2, axis=-1)  # (C, j, k)
-        posterior = weights[None, :, None] * np.exp(
-            log_likelihood - log_likelihood.max(axis=1, keepdims=True)
+        particles = tuple(
+            Particle(gripper_T_object_rest=np.array(pose), cost=0.0, weight=weight)
+            for pose, weight in episodes[-1]["particles"]
         )
-        posterior /= posterior.sum(axis=1, keepdims=True)
-        expected = np.einsum("k,cjk,jk->c", weights, posterior, good)
+        estimate = Estimate(particles[0].gripper_T_object_rest, np.eye(4), None, None, None,
+                            particles=particles)  # fmt: skip
+        rest, _ = info_gain.scored_particles(estimate)
+        truth = np.array(episodes[-1]["truth"])[None]
+        lateral, _ = tip_errors_m(expected_success._tips, expected_success._symmetries, rest, truth)
+        covered[obj] += bool((lateral[:, 0] < expected_success.config.lateral_tolerance_m).any())
+        expected, _ = expected_success.scores(estimate)
         choices = {f"poke {i}": i for i in range(len(CANDIDATES))}
-        choices["info-gain"] = int(np.argmax(disagreement_m(features, weights)))
+        choices["info-gain"] = int(np.argmax(info_gain.disagreements(estimate)))
         choices["expected"] = int(np.argmax(expected))
         for name, choice in choices.items():
             tally[(obj, name)] += inserted[choice]

@@ -24,7 +24,6 @@ import contextlib
 import json
 import re
 import signal
-import tempfile
 import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,7 +32,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from estimation.validate import check_positive_int
+from estimation.validate import check_output_dir, check_positive_int
 from policies.model_file import load_model, load_replay_buffer, save_replay_buffer
 
 if TYPE_CHECKING:
@@ -311,19 +310,12 @@ def _check_out(out: Path, resume: bool) -> tuple[Path, int] | None:
         ValueError: If ``out`` is a file, or a folder that cannot be written to.
         RuntimeError: For ``resume`` without a checkpoint in ``out``.
     """
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; give a folder for the run")
+    check_output_dir("--out", out)
     checkpoint = latest_checkpoint(out) if resume else None
     if resume and checkpoint is None:
         raise RuntimeError(
             f"--resume: no checkpoint in {out / 'checkpoints'}; train without --resume"
         )
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
-            pass
-    except OSError as error:
-        raise ValueError(f"--out {out}: cannot write there ({error.strerror or error})") from error
     return checkpoint
 
 

@@ -171,7 +171,8 @@ class PegInsertionConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
 
     def __post_init__(self):
-        check_fields(self)  # every field's type (estimation.config_checks)
+        # Every field's type (flags, the render size, the nested configs), and the size > 0.
+        check_fields(self, positive=("render_size_px",))
         check_choice("estimator", self.estimator, ESTIMATORS)
         check_choice("tactile source", self.tactile, TACTILE_SOURCES)
         for name in ("estimator_kwargs", "tactile_kwargs"):
@@ -192,16 +193,6 @@ class PegInsertionConfig:
             )
         if not -1.0 <= check_number("commit_threshold", self.commit_threshold) < 1.0:
             raise ValueError(f"commit_threshold must be in [-1, 1), got {self.commit_threshold}")
-        for name in ("vision", "tactile_images", "score_steps"):
-            if not isinstance(getattr(self, name), bool | np.bool_):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        size = self.render_size_px
-        if len(size) != 2 or not all(isinstance(n, int | np.integer) and n > 0 for n in size):
-            raise ValueError(f"render_size_px must be two positive integers, got {size!r}")
-        if not isinstance(self.render_camera, CameraConfig):
-            raise ValueError("render_camera must be a CameraConfig")
-        if not isinstance(self.world, WorldConfig):
-            raise ValueError("world must be a WorldConfig")
 
     def world_config(self, object_spec: str | os.PathLike | None = None) -> WorldConfig:
         """The world of this env, holding ``object_spec`` (default: ``object``)."""
