@@ -7,13 +7,17 @@ workers share one.
 
 from __future__ import annotations
 
+import io
 import os
 import tempfile
-from collections.abc import Callable
+import zipfile
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "cache_dir"]
+import numpy as np
+
+__all__ = ["atomic_write", "cache_dir", "npz_bytes"]
 
 
 def cache_dir(kind: str) -> Path:
@@ -44,3 +48,27 @@ def atomic_write(path: Path, write: Callable[[IO[Any]], object], binary: bool = 
     except OSError:
         os.unlink(temp_name)
         raise
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """A compressed ``.npz`` of ``arrays`` whose bytes depend on the arrays alone.
+
+    ``numpy.savez_compressed`` stamps each member with the time it was written, so the same
+    data saved twice differs; here every member carries the zip epoch (1980-01-01) instead,
+    so a file made again, on any machine, is byte-identical. ``numpy.load`` reads it as any
+    ``.npz`` (``allow_pickle=False`` suffices: object arrays are refused here).
+
+    Raises:
+        ValueError: For an object array (it would need pickle).
+    """
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, value in arrays.items():
+            array = np.asanyarray(value)
+            if array.dtype.hasobject:
+                raise ValueError(f"{name}: object arrays cannot be stored without pickle")
+            member = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            member.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(member, "w", force_zip64=True) as handle:
+                np.lib.format.write_array(handle, array, allow_pickle=False)
+    return buffer.getvalue()

@@ -27,6 +27,7 @@ from estimation.validate import check_output_file
 if TYPE_CHECKING:
     from estimation.tactile.training import TactileTrainConfig
     from policies.bench import BenchConfig
+    from policies.distributed.tasks import Backend
     from policies.evaluation.config import EvaluationConfig
     from policies.evaluation.tactile import TactileEvalConfig
     from policies.soak import SoakConfig
@@ -104,23 +105,46 @@ def _numbers(flag: str, text: str, kind: type) -> list:
         ) from None
 
 
+def _backend(args: argparse.Namespace, workers: int) -> Backend:
+    """The backend the flags ask for, checked (and Ray's presence) before any work."""
+    from policies.distributed.ray_runtime import import_ray
+    from policies.distributed.tasks import Backend
+
+    backend = Backend(args.backend, workers=workers, address=args.address)
+    if backend.name == "ray":
+        import_ray()
+    return backend
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from policies.evaluation.journal import Journal, journal_path
-    from policies.evaluation.report import evaluation_markdown
     from policies.evaluation.runner import run_evaluation
 
     config = _evaluation_config(args)
+    backend = _backend(args, config.workers)
     outputs = _prepare_outputs(args.json, args.markdown, args.figure)
     if args.resume and not outputs:
         raise ValueError("--resume completes a run that wrote --json, --markdown or --figure")
     # Episodes go to a journal beside the first output as they finish (policies.evaluation.journal).
     journal = Journal(journal_path(outputs[0]), config, args.resume) if outputs else None
     try:
-        result = run_evaluation(config, command=args.command_line, journal=journal)
+        result = run_evaluation(config, command=args.command_line, journal=journal, backend=backend)
     except BaseException:
         if journal is not None:
             journal.close()  # what finished stays, for --resume
         raise
+    _write_evaluation_outputs(result, args)
+    if journal is not None:
+        journal.close(delete=True)
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
+def _write_evaluation_outputs(result: Any, args: argparse.Namespace) -> None:
+    """Prints the tables and writes --json, --markdown and --figure (evaluate and report)."""
+    from policies.evaluation.report import evaluation_markdown
+
     report = evaluation_markdown(result)
     print(report)
     if args.json:
@@ -131,8 +155,20 @@ def _evaluate(args: argparse.Namespace) -> int:
         from policies.evaluation.active_touch import active_touch_figure
 
         active_touch_figure(result, args.figure)
-    if journal is not None:
-        journal.close(delete=True)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from policies.evaluation.merge import load_result, merge_results
+    from policies.stamp import Stamp
+
+    outputs = _prepare_outputs(args.json, args.markdown, args.figure)
+    inputs = [Path(path) for path in args.results]
+    clash = sorted({path.resolve() for path in inputs} & {path.resolve() for path in outputs})
+    if clash:
+        raise ValueError(f"an output would overwrite an input: {', '.join(map(str, clash))}")
+    runs = [(str(path), load_result(path)) for path in inputs]
+    result = merge_results(runs, Stamp.collect(args.command_line))
+    _write_evaluation_outputs(result, args)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -146,7 +182,9 @@ def _headline(args: argparse.Namespace) -> int:
     path = Path(args.check or args.write)
     text = path.read_text()
     read_block(text)  # fail before the run on a README without the markers
-    result = run_evaluation(_evaluation_config(args), command=args.command_line)
+    config = _evaluation_config(args)
+    backend = _backend(args, config.workers)
+    result = run_evaluation(config, command=args.command_line, backend=backend)
     block = headline_markdown(result)
     if args.write:
         path.write_text(replace_block(text, block))
@@ -186,14 +224,14 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
-def _imitate(config: TrainConfig, quiet: bool) -> int:
+def _imitate(config: TrainConfig, quiet: bool, backend: Backend) -> int:
     from policies.imitation import TRAINING_OBJECTS, ImitationConfig, train_imitation
 
     objects = TRAINING_OBJECTS if config.object == "training" else (config.object,)
     imitation = ImitationConfig(
         objects=objects, grasps=config.grasps, seed=config.seed, particles=config.particles
     )
-    summary = train_imitation(imitation, config.out, progress=not quiet)
+    summary = train_imitation(imitation, config.out, progress=not quiet, backend=backend)
     print(
         f"behaviour cloning on {summary['examples']} decisions of {summary['grasps']} grasps "
         f"(the teacher inserted {summary['teacher_inserted']}): accuracy "
@@ -209,9 +247,10 @@ def _train(args: argparse.Namespace) -> int:
     from policies.train import run_title, train
 
     config = _train_config(args)
+    backend = _backend(args, config.n_envs)
     if config.algo == "bc":
-        return _imitate(config, quiet=args.quiet)
-    run = train(config, resume=args.resume, progress=not args.quiet)
+        return _imitate(config, quiet=args.quiet, backend=backend)
+    run = train(config, resume=args.resume, progress=not args.quiet, backend=backend)
     rows = [
         (run.model_path, "the final model"),
         (
@@ -262,7 +301,8 @@ def _make_tactile_data(args: argparse.Namespace) -> int:
     from tacgraph_gym.tactile.data import make_tactile_data
 
     config = _tactile_data_config(args)
-    paths = make_tactile_data(config, Path(args.out), progress=not args.quiet)
+    backend = _backend(args, args.workers)
+    paths = make_tactile_data(config, Path(args.out), progress=not args.quiet, backend=backend)
     print(f"wrote {len(paths)} shards ({config.samples} samples) to {args.out}")
     return 0
 
@@ -466,7 +506,27 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=defaults.workers,
-        help="parallel processes (the results do not depend on it)",
+        help="grasps run at once: processes, or Ray tasks in flight (the results do not "
+        "depend on it)",
+    )
+    _add_backend_arguments(parser)
+
+
+def _add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--backend`` and ``--address``: where a job's tasks run (policies.distributed)."""
+    from policies.distributed.ray_runtime import BACKENDS
+
+    parser.add_argument(
+        "--backend",
+        default="process",
+        choices=BACKENDS,
+        help='process: this machine\'s cores; ray: Ray tasks (pip install -e ".[ray]")',
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="with --backend ray: the cluster to join (ray start --head prints it; auto: "
+        "the one on this machine); default: a local Ray instance",
     )
 
 
@@ -564,6 +624,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.set_defaults(func=_evaluate)
 
+    report = command(
+        "report",
+        help="merge results files (of evaluate --json, from any backend or machine) into "
+        "evaluate's tables, figure and JSON",
+        description="Reads one or more results files of tacgraph evaluate --json and prints "
+        "the tables of the run they make together. The runs must share the package version, "
+        "the tactile source and its noise, and together fill the grid of their objects, "
+        "regimes, clearances, budgets, estimators, policies and seeds (one seed range); an "
+        "episode found in two runs must agree. Otherwise it says how they differ.",
+    )
+    report.add_argument("results", nargs="+", metavar="RESULTS", help="results JSON files")
+    report.add_argument("--json", default=None, help="write the merged results here")
+    report.add_argument("--markdown", default=None, help="write the tables here")
+    report.add_argument(
+        "--figure",
+        default=None,
+        help="write a PNG of insertion success and final ADD against budget and clearance",
+    )
+    report.set_defaults(func=_report)
+
     headline = command(
         "headline",
         help="run the main job and write or check the README's headline tables",
@@ -659,6 +739,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=train_defaults.grasps,
         help="bc: demonstration grasps (the hindsight search on each)",
     )
+    _add_backend_arguments(train)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
@@ -698,6 +779,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=data_defaults.end_in_pad_probability,
         help="share of delta motions with the grasp slid so an object end lies in the pads",
     )
+    data.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="shards made at once: processes, or Ray tasks in flight (the files do not "
+        "depend on it)",
+    )
+    _add_backend_arguments(data)
     data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(func=_make_tactile_data)
 

@@ -17,11 +17,12 @@ zip, so ``--policies ppo:PATH`` evaluates it.
 
 from __future__ import annotations
 
+import functools
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -33,12 +34,15 @@ from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
 
+    from policies.distributed.tasks import Backend
+
 __all__ = [
     "COMMIT_ACTION",
     "Demonstrations",
     "ImitationConfig",
     "behaviour_cloning",
     "collect_demonstrations",
+    "demonstrate",
     "train_imitation",
 ]
 
@@ -130,6 +134,15 @@ class Demonstrations:
                        data["inserted"])  # fmt: skip
 
 
+class _Decision(NamedTuple):
+    """One labelled decision: the observation, the teacher's action, its grasp and budget."""
+
+    observation: dict[str, np.ndarray]
+    action: int
+    grasp: int
+    budget: int
+
+
 def _make_env(object_spec: str, config: ImitationConfig):
     """The discrete env as training makes it (:func:`policies.train.env_kwargs`)."""
     import gymnasium as gym
@@ -152,46 +165,74 @@ def _play(env, seed: int, actions: Sequence[int]) -> tuple[list[dict], dict]:
     raise RuntimeError("the env did not end the episode at the insert action")
 
 
-def collect_demonstrations(config: ImitationConfig, progress: bool = True) -> Demonstrations:
-    """Runs the hindsight search on ``config.grasps`` grasps and labels their decisions."""
-    envs = {spec: _make_env(spec, config) for spec in config.objects}
-    rows: list[tuple[dict, int, int, int]] = []
-    inserted = []
+def demonstrate(config: ImitationConfig, grasp: int) -> tuple[list[_Decision], bool]:
+    """The hindsight search on grasp ``grasp``, in an env of its own.
+
+    Returns:
+        The labelled decisions along every budget's best sequence, and whether the best
+        sequence at the largest budget inserted.
+    """
+    env = _make_env(config.objects[grasp % len(config.objects)], config)
+    seed = config.seed + grasp
     try:
-        for grasp in tqdm(range(config.grasps), desc="demonstrations", disable=not progress):
-            env = envs[config.objects[grasp % len(config.objects)]]
-            seed = config.seed + grasp
 
-            def outcome(actions: tuple[int, ...], env=env, seed=seed) -> tuple[bool, float]:
-                _, info = _play(env, seed, actions)
-                return bool(info["is_success"]), -float(info["add_mm"])
+        def outcome(actions: tuple[int, ...]) -> tuple[bool, float]:
+            _, info = _play(env, seed, actions)
+            return bool(info["is_success"]), -float(info["add_mm"])
 
-            found = greedy_search(
-                outcome, config.budgets, range(COMMIT_ACTION), key=lambda result: result
-            )
-            inserted.append(found[config.max_budget][1][0])
-            # Every budget's best sequence is a prefix of the greedy chain: one replay of the
-            # longest gives the observations of them all.
-            longest = max((sequence for sequence, _ in found.values()), key=len)
-            seen, _ = _play(env, seed, longest)
-            for budget, (sequence, _) in found.items():
-                assert sequence == longest[: len(sequence)]
-                for k in range(min(len(sequence) + 1, budget)):
-                    action = sequence[k] if k < len(sequence) else COMMIT_ACTION
-                    rows.append((seen[k], action, grasp, budget))
+        found = greedy_search(
+            outcome, config.budgets, range(COMMIT_ACTION), key=lambda result: result
+        )
+        # Every budget's best sequence is a prefix of the greedy chain: one replay of the
+        # longest gives the observations of them all.
+        longest = max((sequence for sequence, _ in found.values()), key=len)
+        seen, _ = _play(env, seed, longest)
     finally:
-        for env in envs.values():
-            env.close()
-    keys = list(rows[0][0])
-    observations = {key: np.stack([row[0][key] for row in rows]) for key in keys}
+        env.close()
+    rows = []
+    for budget, (sequence, _) in found.items():
+        assert sequence == longest[: len(sequence)]
+        for k in range(min(len(sequence) + 1, budget)):
+            action = sequence[k] if k < len(sequence) else COMMIT_ACTION
+            rows.append(_Decision(seen[k], action, grasp, budget))
+    return rows, bool(found[config.max_budget][1][0])
+
+
+def collect_demonstrations(
+    config: ImitationConfig, progress: bool = True, backend: Backend | None = None
+) -> Demonstrations:
+    """Runs the hindsight search on ``config.grasps`` grasps and labels their decisions.
+
+    Args:
+        config: The demonstrations to collect.
+        progress: Show a tqdm bar over grasps.
+        backend: Where the grasps run, one task each (:class:`Backend`, e.g. Ray); None: one
+            after another here. The demonstrations do not depend on it.
+    """
+    grasps = list(range(config.grasps))
+    search = functools.partial(demonstrate, config)
+    finished: dict[int, tuple[list[_Decision], bool]] = {}
+    with tqdm(total=len(grasps), desc="demonstrations", disable=not progress) as bar:
+        results: Iterator[tuple[int, tuple[list[_Decision], bool]]]
+        if backend is None:
+            results = ((grasp, search(grasp)) for grasp in grasps)
+        else:
+            results = backend.map(search, grasps)
+        for grasp, result in results:
+            finished[grasp] = result
+            bar.update()
+    rows = [row for grasp in grasps for row in finished[grasp][0]]
+    inserted = [finished[grasp][1] for grasp in grasps]
+    keys = list(rows[0].observation)
+    observations = {key: np.stack([row.observation[key] for row in rows]) for key in keys}
     # The decision's own budget, not the env's (the env's max_pokes is the largest budget).
     used = observations["pokes_used"][:, 0]
-    budgets = np.array([row[3] for row in rows])
+    budgets = np.array([row.budget for row in rows])
     observations["pokes_left"] = (budgets - used)[:, None].astype(np.float32)
     return Demonstrations(
         observations,
-        np.array([row[1] for row in rows]),
-        np.array([row[2] for row in rows]),
+        np.array([row.action for row in rows]),
+        np.array([row.grasp for row in rows]),
         budgets,
         np.array(inserted),
     )
@@ -257,9 +298,14 @@ def behaviour_cloning(
 
 
 def train_imitation(
-    config: ImitationConfig, out: str | Path, progress: bool = True
+    config: ImitationConfig,
+    out: str | Path,
+    progress: bool = True,
+    backend: Backend | None = None,
 ) -> dict[str, Any]:
     """Collects demonstrations (or reuses ``out/demonstrations.npz``), clones, and saves.
+
+    The demonstrations' grasps run on ``backend`` (:func:`collect_demonstrations`).
 
     Writes ``demonstrations.npz``, ``model.zip`` (a PPO zip), ``config.json`` and
     ``learning_curve.png`` (accuracy and loss against epochs) into ``out``.
@@ -281,7 +327,7 @@ def train_imitation(
     if data_path.exists() and saved == _jsonable(config):
         demonstrations = Demonstrations.load(data_path)  # the same run's data: resume
     else:
-        demonstrations = collect_demonstrations(config, progress)
+        demonstrations = collect_demonstrations(config, progress, backend)
         demonstrations.save(data_path)
         config_path.write_text(json.dumps(_jsonable(config), indent=2) + "\n")
     env = _make_env(config.objects[0], config)

@@ -1,6 +1,8 @@
 """``tacgraph train``: a Stable-Baselines3 policy on the PegInsertion env, resumable.
 
-Vectorised envs (``SubprocVecEnv`` for more than one), TensorBoard logs, an evaluation
+Vectorised envs (``SubprocVecEnv`` for more than one, or
+:class:`~policies.distributed.vec_env.RayVecEnv`'s Ray actors with a Ray backend: the same
+rollouts), TensorBoard logs, an evaluation
 callback, periodic checkpoints, ``--resume`` from the newest checkpoint, a progress bar. A run
 writes, in ``--out``:
 
@@ -39,6 +41,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+
+    from policies.distributed.tasks import Backend
 
 #: Algorithms by name, and the env id whose action space each fits.
 ALGORITHMS = {
@@ -338,7 +342,12 @@ def _check_resumable(config: TrainConfig, out: Path) -> None:
         )
 
 
-def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> TrainResult:
+def train(
+    config: TrainConfig,
+    resume: bool = False,
+    progress: bool = True,
+    backend: Backend | None = None,
+) -> TrainResult:
     """Trains (or resumes) a model and writes the run's files (see the module docstring).
 
     Args:
@@ -346,6 +355,10 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
         resume: Continue from the newest checkpoint in ``config.out``: its Monitor logs are
             appended to and its evaluations up to that checkpoint kept.
         progress: Show a tqdm progress bar over environment steps.
+        backend: ``Backend("ray", address=...)`` runs the training envs in Ray actors (one
+            CPU each; a local instance gets ``n_envs`` CPUs); None or ``process``: spawned
+            processes. The evaluation env runs in this process either way. On a cluster the
+            Monitor CSVs are written on the nodes the actors run on.
 
     Returns:
         The model and where each file of the run is.
@@ -361,7 +374,6 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
             "(tacgraph train --algo bc does)"
         )
     sb3 = import_sb3()
-    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -377,20 +389,50 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> T
     )
     env_id = "tacgraph_gym:" + env_id_of(config)
     kwargs_of_env = env_kwargs(config)
-    with _child_ignores_sigint():  # Ctrl-C stops the driver, which checkpoints, not the envs
-        env = make_vec_env(
-            env_id,
-            n_envs=config.n_envs,
-            seed=config.seed,
-            vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
-            env_kwargs=kwargs_of_env,
-            monitor_dir=str(out / "monitor"),
-            monitor_kwargs={"override_existing": checkpoint is None},
-            # spawn: each worker is a fresh interpreter, started while SIGINT is ignored
-            # (a forkserver started earlier would pass its own handler on instead).
-            vec_env_kwargs={"start_method": "spawn"} if config.n_envs > 1 else None,
+    vec_env_cls: type = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
+    # spawn: each worker is a fresh interpreter, started while SIGINT is ignored (a
+    # forkserver started earlier would pass its own handler on instead).
+    vec_env_kwargs = {"start_method": "spawn"} if config.n_envs > 1 else None
+    with contextlib.ExitStack() as cluster:
+        # Ctrl-C stops the driver, which checkpoints: the envs' processes (and a local Ray
+        # instance's) start with SIGINT ignored.
+        with _child_ignores_sigint():
+            if backend is not None and backend.name == "ray":
+                from policies.distributed.ray_runtime import ray_session
+                from policies.distributed.vec_env import RayVecEnv
+
+                cluster.enter_context(ray_session(backend.address, num_cpus=config.n_envs))
+                vec_env_cls, vec_env_kwargs = RayVecEnv, None
+            env = make_vec_env(
+                env_id,
+                n_envs=config.n_envs,
+                seed=config.seed,
+                vec_env_cls=vec_env_cls,
+                env_kwargs=kwargs_of_env,
+                monitor_dir=str(out / "monitor"),
+                monitor_kwargs={"override_existing": checkpoint is None},
+                vec_env_kwargs=vec_env_kwargs,
+            )
+        eval_env = make_vec_env(
+            env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env
         )
-    eval_env = make_vec_env(env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env)
+        return _learn(config, sb3, env, eval_env, out, checkpoint, earlier, progress)
+
+
+def _learn(
+    config: TrainConfig,
+    sb3: ModuleType,
+    env: Any,
+    eval_env: Any,
+    out: Path,
+    checkpoint: tuple[Path, int] | None,
+    earlier: Evaluations | None,
+    progress: bool,
+) -> TrainResult:
+    """Builds or loads the model, learns, saves; closes both envs whatever happens."""
+    from stable_baselines3.common.callbacks import CallbackList
+
+    done_steps = 0 if checkpoint is None else checkpoint[1]
     algorithm = getattr(sb3, config.algo.upper())
     try:
         if checkpoint is None and config.init is not None:

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int, check_positive
@@ -73,6 +74,8 @@ class EvaluationConfig:
         workers: Processes that run episodes in parallel (1: in this process). The results
             do not depend on it.
         oracle_noise: The ``oracle`` source's noise (unused by other sources).
+        check_files: Check that mesh files and trained models exist and load (False: a
+            config read back from a results file that another machine made).
 
     Raises:
         ValueError: For an unknown name (the message lists the valid ones), an empty or
@@ -91,19 +94,20 @@ class EvaluationConfig:
     seed: int = 0
     workers: int = 2
     oracle_noise: OracleNoiseConfig = field(default_factory=OracleNoiseConfig)
+    check_files: InitVar[bool] = True
 
-    def __post_init__(self):
+    def __post_init__(self, check_files: bool):
         # Normalising in a frozen dataclass: the checked, expanded tuples replace the input.
-        objects = []
+        objects: list[str] = []
         for item in _as_tuple("objects", self.objects):
             objects.extend(OBJECT_GROUPS.get(item, (item,)))
-        for item in objects:
+        for item in objects if check_files else ():
             _check_object(item)
         _set(self, "objects", _unique("objects", objects, key=object_label))
         _set(self, "estimators", _choices("estimator", self.estimators, ESTIMATORS))
         _set(self, "regimes", _choices("regime", self.regimes, REGIMES))
         policies = _as_tuple("policy", self.policies)
-        for name in policies:
+        for name in policies if check_files else ():
             if name not in POLICIES and name not in (HINDSIGHT, BEST_FIXED):
                 make_policy(name)  # a trained model: check now that it loads
         _set(self, "policies", _unique("policy", policies))
@@ -121,6 +125,27 @@ class EvaluationConfig:
         check_int("seed", self.seed, 0)
         if not isinstance(self.oracle_noise, OracleNoiseConfig):
             raise ValueError("oracle_noise must be an OracleNoiseConfig")
+
+    @classmethod
+    def from_json(cls, data: Any) -> EvaluationConfig:
+        """The config that a results file's ``"config"`` holds (plain data; files unchecked).
+
+        Raises:
+            ValueError: For a dict that is not such a config, naming what is wrong.
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"an evaluation config is a JSON object, got {type(data).__name__}")
+        names = {item.name for item in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown evaluation config fields: {', '.join(unknown)}")
+        fields = dict(data)
+        try:
+            if "oracle_noise" in fields:
+                fields["oracle_noise"] = OracleNoiseConfig(**fields["oracle_noise"])
+            return cls(**fields, check_files=False)
+        except TypeError as error:
+            raise ValueError(f"not an evaluation config: {error}") from error
 
     def world_config(self, object_spec: str, regime: str, clearance_mm: float = 3.0) -> WorldConfig:
         """The world for one object, regime and fixture clearance (mm)."""

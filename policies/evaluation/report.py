@@ -61,6 +61,7 @@ def evaluation_markdown(result: EvaluationResult) -> str:
         result.stamp.markdown() + ".",
         "",
         f"{_run_summary(result)}; {len(result.episodes)} episodes in {result.wall_s:.1f} s.",
+        *_sources(result),
         "",
         _REFERENCE_NOTE,
     ]
@@ -93,6 +94,19 @@ def headline_markdown(result: EvaluationResult) -> str:
         *tables.insertion(),
     ]
     return "\n".join(parts) + "\n"
+
+
+def _sources(result: EvaluationResult) -> list[str]:
+    """For a merged result, one bullet per run merged: its command, commit, date, machine."""
+    if not result.sources:
+        return []
+    runs = f"{len(result.sources)} runs" if len(result.sources) > 1 else "one run"
+    lines = ["", f"Read from {runs} (the time above is the runs', summed):"]
+    for stamp in result.sources:
+        lines.append(
+            f"- `{stamp.command}` · commit {stamp.commit} · {stamp.date} · {stamp.machine}"
+        )
+    return lines
 
 
 def _run_summary(result: EvaluationResult) -> str:

@@ -14,7 +14,10 @@ from policies.stamp import Stamp
 from tacgraph_gym.envs.episode import EpisodeStep
 from tacgraph_gym.sim.pokes import Poke
 
-__all__ = ["EpisodeResult", "EvaluationResult", "StepResult"]
+__all__ = ["RESULTS_FORMAT", "EpisodeResult", "EvaluationResult", "StepResult"]
+
+#: The ``"format"`` of a results file (``tacgraph evaluate --json``, ``tacgraph report --json``).
+RESULTS_FORMAT = "tacgraph-evaluation/1"
 
 
 @dataclass(frozen=True)
@@ -131,21 +134,53 @@ class EvaluationResult:
         episodes: The episodes.
         wall_s: Wall time of the whole run, s.
         stamp: What ran it, where and when.
+        sources: For a merged result (``tacgraph report``), the stamps of the runs merged.
     """
 
     config: EvaluationConfig
     episodes: tuple[EpisodeResult, ...]
     wall_s: float
     stamp: Stamp
+    sources: tuple[Stamp, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
-        """``{"stamp", "config", "summary", "episodes"}``, ready for ``json.dump``."""
-        return {
+        """The result as JSON-ready data, for ``json.dump``.
+
+        ``{"format", "stamp", "config", "wall_s", "summary", "episodes"}``, and ``"sources"``
+        for a merged result.
+        """
+        data = {
+            "format": RESULTS_FORMAT,
             "stamp": self.stamp.to_json(),
             "config": _jsonable(dataclasses.asdict(self.config)),
+            "wall_s": self.wall_s,
             "summary": self.summary(),
             "episodes": [episode.to_json() for episode in self.episodes],
         }
+        if self.sources:
+            data["sources"] = [source.to_json() for source in self.sources]
+        return data
+
+    @classmethod
+    def from_json(cls, data: Any) -> EvaluationResult:
+        """The result that :meth:`to_json` wrote (plain data only: nothing is executed).
+
+        Files written before ``"format"`` and ``"wall_s"`` were recorded are read too.
+
+        Raises:
+            ValueError: For data that is not such a result, naming what is wrong.
+        """
+        if not isinstance(data, dict) or data.get("format", RESULTS_FORMAT) != RESULTS_FORMAT:
+            raise ValueError(f"not a {RESULTS_FORMAT} results file")
+        try:
+            config = EvaluationConfig.from_json(data["config"])
+            stamp = Stamp(**data["stamp"])
+            sources = tuple(Stamp(**source) for source in data.get("sources", ()))
+            episodes = tuple(EpisodeResult.from_json(episode) for episode in data["episodes"])
+            wall_s = float(data.get("wall_s", sum(episode.wall_s for episode in episodes)))
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"not a results file: {error}") from error
+        return cls(config, episodes, wall_s, stamp, sources)
 
     def summary(self) -> list[dict[str, Any]]:
         """Per object, regime, clearance, budget, estimator and policy: the aggregates.

@@ -32,15 +32,12 @@ run before it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
-import multiprocessing
-import os
-import threading
 import time
 import zlib
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -48,6 +45,7 @@ from tqdm import tqdm
 
 from estimation.interface import Estimator
 from estimation.registry import ESTIMATORS, EstimatorSpec
+from policies.distributed.tasks import Backend
 from policies.evaluation.best_fixed import play_fixed_sequences, select_best_fixed
 from policies.evaluation.config import BEST_FIXED, HINDSIGHT, EvaluationConfig, object_label
 from policies.evaluation.hindsight import hindsight_best
@@ -60,7 +58,7 @@ from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import TactileWorld
 from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
 
-__all__ = ["EvaluationConfig", "episode_rngs", "exit_with_parent", "policy_rng", "run_evaluation"]
+__all__ = ["EvaluationConfig", "episode_rngs", "policy_rng", "run_evaluation"]
 
 
 def episode_rngs(
@@ -282,15 +280,18 @@ def run_evaluation(
     progress: bool = True,
     command: str | None = None,
     journal: Journal | None = None,
+    backend: Backend | None = None,
 ) -> EvaluationResult:
     """Runs every episode of ``config`` and returns the results (see the module docstring).
 
     ``best-fixed`` keeps, of the sequences it played, the best per object, clearance and
     budget (:func:`~policies.evaluation.best_fixed.select_best_fixed`).
 
-    With ``config.workers > 1`` the episodes run in spawned processes, which import the
-    estimators by their ``"module:Class"`` spec; a script that calls this must do so under
-    ``if __name__ == "__main__":`` (spawn re-imports the main module).
+    The grasps run on ``backend`` (:class:`~policies.distributed.tasks.Backend`): by default
+    ``config.workers`` spawned processes, or this process for one; ``Backend("ray", ...)``
+    runs each as a Ray task. Workers import the estimators by their ``"module:Class"`` spec; a
+    script that runs this with workers must do so under ``if __name__ == "__main__":`` (spawn
+    re-imports the main module). The results do not depend on the backend.
 
     Args:
         config: What to run.
@@ -298,11 +299,15 @@ def run_evaluation(
         command: The command line to stamp the result with (:meth:`Stamp.collect`).
         journal: Record each finished task there, and skip those it already holds (a
             resumed run, :mod:`policies.evaluation.journal`).
+        backend: Where the grasps run; None: ``Backend("process", config.workers)``.
 
     Raises:
         ValueError, FileNotFoundError: For an object that does not load.
-        RuntimeError: For an estimator that cannot be imported.
+        RuntimeError: For an estimator that cannot be imported, or a Ray backend without
+            Ray.
     """
+    if backend is None:
+        backend = Backend("process", workers=config.workers)
     stamp = Stamp.collect(command)
     start = time.perf_counter()
     specs = _preflight(config)
@@ -312,68 +317,19 @@ def run_evaluation(
     for task in tasks:
         results += done.get(task_key(task), [])
     todo = [task for task in tasks if task_key(task) not in done]
-    workers = max(1, min(config.workers, len(todo)))
-
-    def finished(task: _Task, episodes: list[EpisodeResult]) -> None:
-        if journal is not None:
-            journal.record(task_key(task), episodes)
-        results.extend(episodes)
-        bar.update()
 
     with tqdm(
         total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="grasp",
         disable=not progress,
     ) as bar:  # fmt: skip
-        if workers == 1:
-            for task in todo:
-                finished(task, _run_task(config, specs, task))
-        else:
-            _run_parallel(config, specs, todo, finished, workers)
+        for index, played in backend.map(functools.partial(_run_task, config, specs), todo):
+            if journal is not None:
+                journal.record(task_key(todo[index]), played)
+            results.extend(played)
+            bar.update()
     fixed = [episode for episode in results if episode.policy == BEST_FIXED]
     if fixed:
         kept = select_best_fixed(fixed)
         results = [episode for episode in results if episode.policy != BEST_FIXED] + kept
     episodes = tuple(sorted(results, key=_order(config)))
     return EvaluationResult(config, episodes, time.perf_counter() - start, stamp)
-
-
-def exit_with_parent(parent_pid: int, poll_s: float = 0.5) -> None:
-    """A worker's initializer: exits the worker once ``parent_pid`` is gone.
-
-    A pool's workers outlive a driver killed with SIGKILL (nothing runs in it to stop them);
-    each then sits idle holding its world and models. A daemon thread checks the parent
-    every ``poll_s`` and ends the worker at once when it has gone.
-    """
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(poll_s)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
-def _run_parallel(
-    config: EvaluationConfig,
-    specs: dict[str, EstimatorSpec],
-    tasks: list[_Task],
-    finished: Callable[[_Task, list[EpisodeResult]], None],
-    workers: int,
-) -> None:
-    """Runs the tasks in ``workers`` spawned processes, handing each task's episodes on."""
-    pool = ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=exit_with_parent,
-        initargs=(os.getpid(),),
-    )
-    try:
-        futures: dict[Future, _Task] = {
-            pool.submit(_run_task, config, specs, task): task for task in tasks
-        }
-        for future in as_completed(futures):
-            finished(futures[future], future.result())
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()

@@ -21,9 +21,12 @@ uint8, ``depth_mm`` (2, h, w) float16, ``marker_shift_px`` (2, M, 2) float32 nat
 45 kB a sample before compression.
 
 Shards of ``shard_size`` samples are written atomically as ``shard_NNNNN.npz``; a rerun skips
-the complete ones (resumable after a kill), and shard ``i`` draws everything from
-``numpy.random.default_rng([seed, i])``, so the data set is the same whichever shards a run
-happened to write.
+the complete ones (resumable after a kill). Shard ``i`` draws everything from
+``numpy.random.default_rng([seed, i])`` in worlds opened for it alone, and its file's bytes
+depend on its arrays alone (:func:`estimation.cache.npz_bytes`), so the data set is the same,
+byte for byte, whichever shards a run happened to write, in whatever order, on whichever
+machine: shards run as independent tasks on any ``backend`` with a ``map`` (such as
+:class:`policies.distributed.tasks.Backend`, on a process pool or Ray).
 """
 
 from __future__ import annotations
@@ -32,13 +35,14 @@ import functools
 import json
 import math
 import zipfile
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from estimation.cache import atomic_write
+from estimation.cache import atomic_write, npz_bytes
 from estimation.config_checks import check_fields
 from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
 from estimation.tactile.inputs import PadGeometry, pool_depth, pool_rgb
@@ -50,7 +54,7 @@ from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig
 from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
 
-__all__ = ["KINDS", "TactileDataConfig", "make_tactile_data", "pad_geometry"]
+__all__ = ["KINDS", "TactileDataConfig", "make_shard", "make_tactile_data", "pad_geometry"]
 
 #: Sample kinds, by their code in ``kind``.
 KINDS = ("rest", "poke", "delta")
@@ -269,8 +273,60 @@ def _shard_complete(path: Path, expected: int) -> bool:
         return False  # cut short by a kill, or damaged: made again
 
 
-def make_tactile_data(config: TactileDataConfig, out: Path, progress: bool = True) -> list[Path]:
+def _write(data: bytes, handle: Any) -> None:
+    handle.write(data)
+
+
+class TaskRunner(Protocol):
+    """Runs a function over items, yielding ``(index, result)`` as each ends."""
+
+    def map(
+        self, function: Callable[[int], bytes], items: Sequence[int]
+    ) -> Iterator[tuple[int, bytes]]:
+        """See :meth:`policies.distributed.tasks.Backend.map`."""
+        ...
+
+
+def make_shard(config: TactileDataConfig, index: int) -> bytes:
+    """Shard ``index`` of the data set, as the bytes of its ``.npz`` file.
+
+    Its worlds are opened for it and closed after it, so it depends on nothing but
+    ``config`` and ``index``.
+    """
+    geometry = pad_geometry()
+    collector = _Collector(config, geometry)
+    try:
+        rng = np.random.default_rng([config.seed, index])
+        group = index * 10_000
+        expected = config.shard_samples(index)
+        while len(collector.rows) < expected:
+            collector.grasp_group(rng, group)
+            group += 1
+        rows = collector.rows[:expected]
+        renderer = next(iter(collector.renderers.values()))
+        arrays: dict[str, Any] = {name: np.stack([row[name] for row in rows]) for name in _FIELDS}
+        arrays["background"] = pool_rgb(renderer.background_rgb("left"), geometry.pool)
+        arrays["objects"] = np.array([str(name) for name in config.objects])
+    finally:
+        collector.close()
+    return npz_bytes(arrays)
+
+
+def make_tactile_data(
+    config: TactileDataConfig,
+    out: Path,
+    progress: bool = True,
+    backend: TaskRunner | None = None,
+) -> list[Path]:
     """Writes (or completes) the data set in ``out``; returns the shard paths.
+
+    Args:
+        config: The data set.
+        out: Its folder: a new one, or one holding a part of this data set (resumed).
+        progress: Show a tqdm bar over samples (it moves a shard at a time).
+        backend: Where the shards are made (anything with
+            :meth:`~policies.distributed.tasks.Backend.map`); None: one after another here.
+            The driver writes every file, so the workers need no shared disk.
 
     Raises:
         ValueError: If ``out`` holds a data set made with another config.
@@ -298,31 +354,15 @@ def make_tactile_data(config: TactileDataConfig, out: Path, progress: bool = Tru
     paths = [_shard_path(out, i) for i in range(config.shards)]
     todo = [i for i, path in enumerate(paths) if not _shard_complete(path, config.shard_samples(i))]
     done = config.samples - sum(config.shard_samples(i) for i in todo)
-    collector = _Collector(config, geometry)
-    bar = tqdm(total=config.samples, initial=done, unit="sample", disable=not progress)
-    try:
-        background = None
-        for index in todo:
-            rng = np.random.default_rng([config.seed, index])
-            collector.rows = []
-            group = index * 10_000
-            expected = config.shard_samples(index)
-            while len(collector.rows) < expected:
-                before = len(collector.rows)
-                collector.grasp_group(rng, group)
-                group += 1
-                bar.update(min(len(collector.rows), expected) - before)
-            rows = collector.rows[:expected]
-            if background is None:
-                renderer = next(iter(collector.renderers.values()))
-                background = pool_rgb(renderer.background_rgb("left"), geometry.pool)
-            arrays: dict[str, Any] = {
-                name: np.stack([row[name] for row in rows]) for name in _FIELDS
-            }
-            arrays["background"] = background
-            arrays["objects"] = np.array([str(name) for name in config.objects])
-            atomic_write(paths[index], functools.partial(np.savez_compressed, **arrays))
-    finally:
-        bar.close()
-        collector.close()
+    make = functools.partial(make_shard, config)
+    with tqdm(total=config.samples, initial=done, unit="sample", disable=not progress) as bar:
+        finished: Iterator[tuple[int, bytes]]
+        if backend is None:
+            finished = ((position, make(index)) for position, index in enumerate(todo))
+        else:
+            finished = backend.map(make, todo)
+        for position, data in finished:
+            index = todo[position]
+            atomic_write(paths[index], functools.partial(_write, data))
+            bar.update(config.shard_samples(index))
     return paths

@@ -11,7 +11,7 @@ from policies.cli import main
 from policies.evaluation.config import EvaluationConfig
 from policies.evaluation.headline import END, START, figures, read_block, replace_block
 from policies.evaluation.report import evaluation_markdown, headline_markdown, paper_results
-from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
+from policies.evaluation.results import RESULTS_FORMAT, EpisodeResult, EvaluationResult, StepResult
 from policies.evaluation.runner import episode_rngs, run_evaluation
 from policies.stamp import Stamp
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
@@ -45,7 +45,8 @@ def _without_timing(value):
 
 def test_json_has_every_field_with_the_right_types(cli_run):
     result, _ = cli_run
-    assert set(result) == {"stamp", "config", "summary", "episodes"}
+    assert set(result) == {"format", "stamp", "config", "wall_s", "summary", "episodes"}
+    assert result["format"] == RESULTS_FORMAT and result["wall_s"] > 0
     assert set(result["stamp"]) == {"command", "version", "commit", "date", "machine"}
     assert result["stamp"]["command"].startswith("tacgraph evaluate --objects wrench ")
     assert result["config"]["objects"] == ["wrench"] and result["config"]["episodes"] == 2

@@ -13,7 +13,7 @@ DRIVER = textwrap.dedent(
     """
     import multiprocessing, os, sys, time
     from concurrent.futures import ProcessPoolExecutor
-    from policies.evaluation.runner import exit_with_parent
+    from policies.distributed.tasks import exit_with_parent
 
     if __name__ == "__main__":
         pool = ProcessPoolExecutor(
