@@ -27,6 +27,7 @@ from estimation.validate import check_output_file
 if TYPE_CHECKING:
     from estimation.tactile.training import TactileTrainConfig
     from policies.bench import BenchConfig
+    from policies.distributed.scaling import ScalingConfig
     from policies.distributed.tasks import Backend
     from policies.evaluation.config import EvaluationConfig
     from policies.evaluation.tactile import TactileEvalConfig
@@ -107,12 +108,14 @@ def _numbers(flag: str, text: str, kind: type) -> list:
 
 def _backend(args: argparse.Namespace, workers: int) -> Backend:
     """The backend the flags ask for, checked (and Ray's presence) before any work."""
-    from policies.distributed.ray_runtime import import_ray
+    from policies.distributed.ray_runtime import check_reachable, import_ray
     from policies.distributed.tasks import Backend
 
     backend = Backend(args.backend, workers=workers, address=args.address)
     if backend.name == "ray":
         import_ray()
+        if backend.address is not None:
+            check_reachable(backend.address)
     return backend
 
 
@@ -362,6 +365,38 @@ def _soak(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scaling_config(args: argparse.Namespace) -> ScalingConfig:
+    from policies.distributed.scaling import ScalingConfig
+
+    return ScalingConfig(
+        objects=tuple(_split(args.objects)),
+        episodes=args.episodes,
+        estimators=tuple(_split(args.estimators)),
+        sweep_episodes=args.sweep_episodes,
+    )
+
+
+def _scaling(args: argparse.Namespace) -> int:
+    from policies.distributed.ray_runtime import import_ray
+    from policies.distributed.scaling import run_scaling, scaling_markdown
+    from policies.stamp import Stamp
+
+    config = _scaling_config(args)
+    import_ray()
+    outputs = _prepare_outputs(args.json, args.markdown)
+    stamp = Stamp.collect(args.command_line)
+    result = run_scaling(config, progress=not args.quiet)
+    report = scaling_markdown(result, stamp.markdown())
+    print(report)
+    if args.json:
+        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
+    if args.markdown:
+        _write_atomically(args.markdown, report)
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
 def _eval_tactile(args: argparse.Namespace) -> int:
     from policies.evaluation.tactile import evaluate_tactile
 
@@ -392,6 +427,7 @@ CONFIG_OF = {
     "make-tactile-data": _tactile_data_config,
     "train-tactile": _tactile_train_config,
     "eval-tactile": _tactile_eval_config,
+    "scaling": _scaling_config,
 }
 
 
@@ -904,6 +940,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     soak.add_argument("--markdown", default=None, help="also write the figures here")
     soak.set_defaults(func=_soak)
+
+    from policies.distributed.scaling import ScalingConfig
+
+    scaling_defaults = ScalingConfig()
+    scaling = command(
+        "scaling",
+        help="the process pool against Ray here (start-up, per-task cost, episodes per "
+        "minute), and the size of a big sweep on a cluster",
+        description="Measures Ray's start-up and per-task overhead, a small sweep's episodes "
+        "per minute with the process pool and with Ray at one and two workers, and one "
+        "episode per estimator, then works out the core-hours and cluster hours of a sweep "
+        "of --sweep-episodes episodes per estimator. Needs the ray extra.",
+    )
+    scaling.add_argument(
+        "--objects", default=_joined(scaling_defaults.objects), help="the sweep's objects"
+    )
+    scaling.add_argument(
+        "--episodes", type=int, default=scaling_defaults.episodes, help="grasps per object"
+    )
+    scaling.add_argument(
+        "--estimators",
+        default=_joined(scaling_defaults.estimators),
+        help="estimators timed one episode each, for the sizing",
+    )
+    scaling.add_argument(
+        "--sweep-episodes",
+        type=int,
+        default=scaling_defaults.sweep_episodes,
+        help="episodes per estimator of the sweep to size",
+    )
+    scaling.add_argument("--json", default=None, help="also write the figures here")
+    scaling.add_argument("--markdown", default=None, help="also write the page here")
+    scaling.add_argument("--quiet", action="store_true", help="no progress bars")
+    scaling.set_defaults(func=_scaling)
     return parser
 
 

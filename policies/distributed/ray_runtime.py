@@ -12,11 +12,12 @@ it by name.
 from __future__ import annotations
 
 import logging
+import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import ModuleType
 
-__all__ = ["BACKENDS", "check_backend", "import_ray", "ray_session"]
+__all__ = ["BACKENDS", "check_backend", "check_reachable", "import_ray", "ray_session"]
 
 #: Where a job's tasks can run: this machine's process pool, or Ray.
 BACKENDS = ("process", "ray")
@@ -32,6 +33,24 @@ def check_backend(backend: str, address: str | None) -> None:
         raise ValueError("--address names a Ray cluster: add --backend ray")
     if address is not None and (not isinstance(address, str) or not address.strip()):
         raise ValueError(f"--address must be a Ray address such as 10.0.0.1:6379, got {address!r}")
+
+
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """RuntimeError, at once, for a ``host:port`` that nothing listens on.
+
+    ``ray.init`` waits a minute or more for an address it cannot reach; a TCP connection to the
+    cluster's port tells sooner. ``auto``, and addresses without a port, are left to Ray.
+    """
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as error:
+        raise RuntimeError(
+            f"cannot reach the Ray cluster at {address}: {error} (start one with `ray start "
+            "--head`, which prints the address to pass)"
+        ) from None
 
 
 def import_ray() -> ModuleType:

@@ -13,6 +13,7 @@ import tacgraph_gym
 from estimation.tactile.training import TactileTrainConfig
 from policies.bench import BenchConfig
 from policies.cli import CONFIG_OF, build_parser, main
+from policies.distributed.scaling import ScalingConfig
 from policies.evaluation.config import EvaluationConfig
 from policies.evaluation.tactile import TactileEvalConfig
 from policies.soak import SoakConfig
@@ -94,6 +95,7 @@ DEFAULTS = {
     "train-tactile": (["--data", "data", "--out", "weights"], TactileTrainConfig),
     "eval-tactile": ([], TactileEvalConfig),
     "soak": ([], SoakConfig),
+    "scaling": ([], ScalingConfig),
 }
 
 

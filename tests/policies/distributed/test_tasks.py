@@ -67,3 +67,10 @@ def test_without_ray_the_backend_says_how_to_install_it(monkeypatch, capsys, tmp
     assert main(argv) == 2
     assert 'pip install -e ".[ray]"' in capsys.readouterr().err
     assert not (tmp_path / "a.partial.jsonl").exists()  # refused before any work
+
+
+def test_an_unreachable_cluster_is_named_before_any_work(capsys, tmp_path):
+    argv = ["evaluate", "--objects", "cylinder", "--backend", "ray", "--address", "127.0.0.1:9"]
+    assert main([*argv, "--json", str(tmp_path / "a.json")]) == 2
+    assert "cannot reach the Ray cluster at 127.0.0.1:9" in capsys.readouterr().err
+    assert not (tmp_path / "a.json.partial.jsonl").exists()
