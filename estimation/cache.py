@@ -55,7 +55,8 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
 
     ``numpy.savez_compressed`` stamps each member with the time it was written, so the same
     data saved twice differs; here every member carries the zip epoch (1980-01-01) instead,
-    so a file made again, on any machine, is byte-identical. ``numpy.load`` reads it as any
+    so a file made again is byte-identical (on another machine too, given the same numpy and
+    zlib). ``numpy.load`` reads it as any
     ``.npz`` (``allow_pickle=False`` suffices: object arrays are refused here).
 
     Raises:

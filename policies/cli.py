@@ -132,11 +132,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     journal = Journal(journal_path(outputs[0]), config, args.resume) if outputs else None
     try:
         result = run_evaluation(config, command=args.command_line, journal=journal, backend=backend)
+        _write_evaluation_outputs(result, args)
     except BaseException:
         if journal is not None:
             journal.close()  # what finished stays, for --resume
         raise
-    _write_evaluation_outputs(result, args)
     if journal is not None:
         journal.close(delete=True)
     for path in outputs:
@@ -709,7 +709,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--timesteps", type=int, default=train_defaults.timesteps, help="total env steps"
     )
     train.add_argument(
-        "--n-envs", type=int, default=train_defaults.n_envs, help="parallel envs (processes)"
+        "--n-envs",
+        type=int,
+        default=train_defaults.n_envs,
+        help="parallel envs (processes, or Ray actors); bc: demonstration grasps run at once",
     )
     train.add_argument(
         "--out",

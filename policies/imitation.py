@@ -17,9 +17,10 @@ zip, so ``--policies ppo:PATH`` evaluates it.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -213,14 +214,15 @@ def collect_demonstrations(
     search = functools.partial(demonstrate, config)
     finished: dict[int, tuple[list[_Decision], bool]] = {}
     with tqdm(total=len(grasps), desc="demonstrations", disable=not progress) as bar:
-        results: Iterator[tuple[int, tuple[list[_Decision], bool]]]
+        results: Generator[tuple[int, tuple[list[_Decision], bool]], None, None]
         if backend is None:
             results = ((grasp, search(grasp)) for grasp in grasps)
         else:
             results = backend.map(search, grasps)
-        for grasp, result in results:
-            finished[grasp] = result
-            bar.update()
+        with contextlib.closing(results):  # an error here cancels the grasps under way
+            for grasp, result in results:
+                finished[grasp] = result
+                bar.update()
     rows = [row for grasp in grasps for row in finished[grasp][0]]
     inserted = [finished[grasp][1] for grasp in grasps]
     keys = list(rows[0].observation)

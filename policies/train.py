@@ -403,6 +403,7 @@ def train(
 
                 cluster.enter_context(ray_session(backend.address, num_cpus=config.n_envs))
                 vec_env_cls, vec_env_kwargs = RayVecEnv, None
+            monitor_kwargs = {"override_existing": checkpoint is None}
             env = make_vec_env(
                 env_id,
                 n_envs=config.n_envs,
@@ -410,12 +411,19 @@ def train(
                 vec_env_cls=vec_env_cls,
                 env_kwargs=kwargs_of_env,
                 monitor_dir=str(out / "monitor"),
-                monitor_kwargs={"override_existing": checkpoint is None},
+                monitor_kwargs=monitor_kwargs,
                 vec_env_kwargs=vec_env_kwargs,
             )
-        eval_env = make_vec_env(
-            env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env
-        )
+        # The env functions read this dict when they run: an env built again later (a Ray
+        # actor restarted) appends to its Monitor log instead of starting it afresh.
+        monitor_kwargs["override_existing"] = False
+        try:
+            eval_env = make_vec_env(
+                env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env
+            )
+        except BaseException:
+            env.close()
+            raise
         return _learn(config, sb3, env, eval_env, out, checkpoint, earlier, progress)
 
 

@@ -2,9 +2,10 @@
 
 Ray is the optional ``ray`` extra (``pip install -e ".[ray]"``); nothing imports it unless a
 command runs with ``--backend ray``. :func:`ray_session` joins the instance this process is
-already connected to (a test's ``ray.init(num_cpus=2)``), the cluster at ``address``
-(``ray start --head`` prints it; ``"auto"`` finds one started on this machine), or starts a
-local instance with as many CPUs as the run has workers, and shuts down only what it started.
+already connected to (a test's ``ray.init(num_cpus=2)``), the cluster at ``address`` (or
+``$RAY_ADDRESS``; ``ray start --head`` prints it, ``"auto"`` finds one started on this
+machine), or starts a local instance with as many CPUs as the run has workers, and shuts down
+only what it started.
 On a cluster every node needs this package installed (the same version), as the workers import
 it by name.
 """
@@ -12,6 +13,7 @@ it by name.
 from __future__ import annotations
 
 import logging
+import os
 import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -88,14 +90,17 @@ def ray_session(address: str | None = None, num_cpus: int = 2) -> Iterator[Modul
             "logging_level": logging.WARNING,
             "log_to_driver": False,
         }
+        address = address or os.environ.get("RAY_ADDRESS") or None
         try:
             if address is None:
                 ray.init(num_cpus=num_cpus, **options)
             else:
                 ray.init(address=address, **options)
         except (ConnectionError, ValueError, RuntimeError) as error:
+            if address is None:
+                raise RuntimeError(f"cannot start a local Ray instance: {error}") from error
             raise RuntimeError(
-                f"cannot reach the Ray cluster at {address!r}: {error} (start one with "
+                f"cannot reach the Ray cluster at {address}: {error} (start one with "
                 "`ray start --head`, which prints the address to pass)"
             ) from error
         started = True

@@ -69,6 +69,7 @@ class ScalingConfig:
             check_choice("estimator", name, ESTIMATORS)
         if not self.objects or not self.estimators:
             raise ValueError("give at least one object and one estimator")
+        self.sweep()  # the objects load (the message names the valid ones)
 
     def sweep(self, estimator: str = "tacgraph", episodes: int | None = None) -> EvaluationConfig:
         """The evaluation that the throughput and per-estimator rows run."""

@@ -26,7 +26,7 @@ import multiprocessing
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -73,7 +73,9 @@ class Backend:
         if self.order_seed is not None:
             check_int("order_seed", self.order_seed, 0)
 
-    def map(self, function: Callable[[T], R], items: Sequence[T]) -> Iterator[tuple[int, R]]:
+    def map(
+        self, function: Callable[[T], R], items: Sequence[T]
+    ) -> Generator[tuple[int, R], None, None]:
         """Runs ``function`` on every item; yields ``(index into items, result)`` as each ends.
 
         Raises:
@@ -96,7 +98,7 @@ class Backend:
 
     def _map_pool(
         self, function: Callable[[T], R], items: Sequence[T], order: list[int]
-    ) -> Iterator[tuple[int, R]]:
+    ) -> Generator[tuple[int, R], None, None]:
         pool = ProcessPoolExecutor(
             max_workers=min(self.workers, len(order)),
             mp_context=multiprocessing.get_context("spawn"),
@@ -108,7 +110,8 @@ class Backend:
                 pool.submit(function, items[index]): index for index in order
             }
             for future in as_completed(futures):
-                yield futures[future], future.result()
+                index = futures.pop(future)  # drops the finished result once handed on
+                yield index, future.result()
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -116,7 +119,7 @@ class Backend:
 
     def _map_ray(
         self, function: Callable[[T], R], items: Sequence[T], order: list[int]
-    ) -> Iterator[tuple[int, R]]:
+    ) -> Generator[tuple[int, R], None, None]:
         with ray_session(self.address, num_cpus=self.workers) as ray:
             remote = ray.remote(_call).options(num_cpus=1, max_retries=self.retries)
             shared = ray.put(function)  # sent once, not with every task
@@ -141,15 +144,19 @@ def _call(function: Callable[[T], R], item: T) -> R:
 
 
 def _ray_result(ray: Any, ref: Any) -> Any:
-    """The task's result; its own exception as itself, a lost worker as RuntimeError."""
-    from ray.exceptions import RayTaskError, WorkerCrashedError
+    """The task's result; its own exception as itself, Ray's failures as RuntimeError."""
+    from ray.exceptions import RayError, RayTaskError, WorkerCrashedError
 
     try:
         return ray.get(ref)
     except RayTaskError as error:
         raise error.as_instanceof_cause() from None
     except WorkerCrashedError as error:
-        raise RuntimeError(f"a Ray worker died more often than --retries allows: {error}") from None
+        raise RuntimeError(
+            f"a Ray task's worker died on every try (Backend.retries times again): {error}"
+        ) from None
+    except RayError as error:  # out of memory, objects or nodes lost, the cluster gone
+        raise RuntimeError(f"Ray could not run a task: {type(error).__name__}: {error}") from None
 
 
 def exit_with_parent(parent_pid: int, poll_s: float = 0.5) -> None:

@@ -6,9 +6,11 @@ local vector env, step for step, wherever the actors run (one CPU each, on a loc
 cluster, :func:`~policies.distributed.ray_runtime.ray_session`). ``make_vec_env(...,
 vec_env_cls=RayVecEnv)`` builds one.
 
-An actor that dies (its worker killed, its node lost) is started again from the same
-environment function and reset with a seed drawn from its first seed and the restart count, so
-a run that loses an actor stays repeatable. The episode it was in ends there: that step returns
+Each actor takes one CPU; a cluster with fewer CPUs than envs is refused at once. An actor that
+dies (its worker killed, its node lost) is started again from the same environment function.
+Dead before a ``reset``, it is reset as asked; dead during an episode, it is reset with a seed
+drawn from its first seed and the restart count, so a run that loses an actor stays
+repeatable. The episode it was in ends there: that step returns
 ``done`` with ``TimeLimit.truncated`` (the episode was cut short, not ended by the task), the last
 observation as ``terminal_observation``, zero reward and ``"env_restarted": True`` in its info.
 After ``max_restarts`` restarts of one env, RuntimeError.
@@ -102,6 +104,13 @@ class RayVecEnv(VecEnv):
         self._ray = import_ray()
         if not self._ray.is_initialized():
             raise RuntimeError("RayVecEnv needs Ray initialised (policies.distributed.ray_runtime)")
+        cpus = self._ray.cluster_resources().get("CPU", 0)
+        if cpus < len(env_fns):
+            # Each actor takes a CPU: the ones that find none would wait for ever.
+            raise RuntimeError(
+                f"{len(env_fns)} envs need {len(env_fns)} CPUs of the Ray cluster, which has "
+                f"{cpus:g}: use fewer envs (--n-envs) or a larger cluster"
+            )
         self._actor_class = self._ray.remote(num_cpus=1)(_EnvActor)
         self._env_fns = list(env_fns)
         self._actors = [self._actor_class.remote(fn) for fn in self._env_fns]
@@ -151,11 +160,23 @@ class RayVecEnv(VecEnv):
         for index, seed in enumerate(seeds):
             if seed is not None and self._first_seeds[index] is None:
                 self._first_seeds[index] = int(seed)
+        from ray.exceptions import RayActorError
+
         refs = [
             actor.reset.remote(seed, options)
             for actor, seed, options in zip(self._actors, seeds, self._options, strict=True)
         ]
-        observations, reset_infos = zip(*self._ray.get(refs), strict=True)
+        results = []
+        for index, ref in enumerate(refs):
+            try:
+                results.append(self._ray.get(ref))
+            except RayActorError as error:  # died before its episode began: start it again
+                self._replace_actor(index, error)
+                actor = self._actors[index]
+                results.append(
+                    self._ray.get(actor.reset.remote(seeds[index], self._options[index]))
+                )
+        observations, reset_infos = zip(*results, strict=True)
         self.reset_infos = list(reset_infos)
         self._last_obs = list(observations)
         self._reset_seeds()
@@ -164,14 +185,7 @@ class RayVecEnv(VecEnv):
 
     def _restart(self, index: int, error: Exception) -> tuple[Any, float, bool, dict, dict]:
         """A new actor for env ``index``, reset; the step that failed, as a cut-short episode."""
-        if self.restarts[index] >= self.max_restarts:
-            raise RuntimeError(
-                f"env {index}'s Ray actor died {self.restarts[index] + 1} times (max_restarts "
-                f"{self.max_restarts}): {error}"
-            ) from error
-        self.restarts[index] += 1
-        self._ray.kill(self._actors[index], no_restart=True)
-        self._actors[index] = self._actor_class.remote(self._env_fns[index])
+        self._replace_actor(index, error)
         first = self._first_seeds[index]
         seed = None
         if first is not None:
@@ -183,6 +197,17 @@ class RayVecEnv(VecEnv):
             "env_restarted": True,
         }
         return observation, 0.0, True, info, reset_info
+
+    def _replace_actor(self, index: int, error: Exception) -> None:
+        """A new actor for env ``index``, built by its env function; counts the restart."""
+        if self.restarts[index] >= self.max_restarts:
+            raise RuntimeError(
+                f"env {index}'s Ray actor died {self.restarts[index] + 1} times (max_restarts "
+                f"{self.max_restarts}): {error}"
+            ) from error
+        self.restarts[index] += 1
+        self._ray.kill(self._actors[index], no_restart=True)
+        self._actors[index] = self._actor_class.remote(self._env_fns[index])
 
     # ------------------------------------------------------------------------ the rest
     def close(self) -> None:

@@ -52,8 +52,11 @@ def load_result(path: str | os.PathLike) -> EvaluationResult:
     if not path.is_file():
         raise FileNotFoundError(f"no results file {path}")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        return EvaluationResult.from_json(data)
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise ValueError(f"cannot read {path}: {error}") from error
+    try:
+        return EvaluationResult.from_json(json.loads(text))
     except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as error:
         hint = " (a .partial.jsonl journal completes with evaluate --resume)" * path.name.endswith(
             ".jsonl"

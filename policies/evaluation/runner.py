@@ -31,6 +31,7 @@ run before it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import itertools
@@ -318,11 +319,13 @@ def run_evaluation(
         results += done.get(task_key(task), [])
     todo = [task for task in tasks if task_key(task) not in done]
 
+    finished = backend.map(functools.partial(_run_task, config, specs), todo)
+    # closing: an error here (the journal's disk full, Ctrl-C) cancels the tasks at once.
     with tqdm(
         total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="grasp",
         disable=not progress,
-    ) as bar:  # fmt: skip
-        for index, played in backend.map(functools.partial(_run_task, config, specs), todo):
+    ) as bar, contextlib.closing(finished):  # fmt: skip
+        for index, played in finished:
             if journal is not None:
                 journal.record(task_key(todo[index]), played)
             results.extend(played)

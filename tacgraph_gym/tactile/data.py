@@ -25,17 +25,19 @@ the complete ones (resumable after a kill). Shard ``i`` draws everything from
 ``numpy.random.default_rng([seed, i])`` in worlds opened for it alone, and its file's bytes
 depend on its arrays alone (:func:`estimation.cache.npz_bytes`), so the data set is the same,
 byte for byte, whichever shards a run happened to write, in whatever order, on whichever
-machine: shards run as independent tasks on any ``backend`` with a ``map`` (such as
-:class:`policies.distributed.tasks.Backend`, on a process pool or Ray).
+machine (given the same numpy and zlib): shards run as independent tasks on any ``backend``
+with a ``map`` (such as :class:`policies.distributed.tasks.Backend`, on a process pool or
+Ray).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import zipfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -282,7 +284,7 @@ class TaskRunner(Protocol):
 
     def map(
         self, function: Callable[[int], bytes], items: Sequence[int]
-    ) -> Iterator[tuple[int, bytes]]:
+    ) -> Generator[tuple[int, bytes], None, None]:
         """See :meth:`policies.distributed.tasks.Backend.map`."""
         ...
 
@@ -356,13 +358,14 @@ def make_tactile_data(
     done = config.samples - sum(config.shard_samples(i) for i in todo)
     make = functools.partial(make_shard, config)
     with tqdm(total=config.samples, initial=done, unit="sample", disable=not progress) as bar:
-        finished: Iterator[tuple[int, bytes]]
+        finished: Generator[tuple[int, bytes], None, None]
         if backend is None:
             finished = ((position, make(index)) for position, index in enumerate(todo))
         else:
             finished = backend.map(make, todo)
-        for position, data in finished:
-            index = todo[position]
-            atomic_write(paths[index], functools.partial(_write, data))
-            bar.update(config.shard_samples(index))
+        with contextlib.closing(finished):  # an error here cancels the shards under way
+            for position, data in finished:
+                index = todo[position]
+                atomic_write(paths[index], functools.partial(_write, data))
+                bar.update(config.shard_samples(index))
     return paths

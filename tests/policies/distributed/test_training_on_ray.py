@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
@@ -70,8 +71,16 @@ def test_a_dead_actor_is_restarted_and_its_episode_cut_short(ray_instance):
         assert before["pokes_used"][1, 0] == 0.0 and observation["pokes_used"][0, 0] == 1.0
         assert env.restarts == [0, 1]
         env.step(np.array([7, 7]))  # the restarted actor steps on
+        ray_instance.kill(env._actors[0], no_restart=True)  # dead before a reset
+        assert env.reset()["pokes_used"].tolist() == [[0.0], [0.0]]
+        assert env.restarts == [1, 1]
     finally:
         env.close()
+
+
+def test_more_envs_than_the_clusters_cpus_are_refused_at_once(ray_instance):
+    with pytest.raises(RuntimeError, match="3 envs need 3 CPUs of the Ray cluster, which has 2"):
+        make_vec_env(ENV_ID, n_envs=3, seed=0, vec_env_cls=RayVecEnv, env_kwargs=KWARGS)
 
 
 def test_train_with_the_ray_backend_writes_a_run(ray_instance, tmp_path, capsys):
