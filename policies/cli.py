@@ -125,13 +125,18 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     config = _evaluation_config(args)
     backend = _backend(args, config.workers)
-    outputs = _prepare_outputs(args.json, args.markdown, args.figure)
+    outputs = _prepare_outputs(args.json, args.markdown, args.html, args.figure)
     if args.resume and not outputs:
-        raise ValueError("--resume completes a run that wrote --json, --markdown or --figure")
+        raise ValueError(
+            "--resume completes a run that wrote --json, --markdown, --html or --figure"
+        )
     # Episodes go to a journal beside the first output as they finish (policies.evaluation.journal).
     journal = Journal(journal_path(outputs[0]), config, args.resume) if outputs else None
     try:
-        result = run_evaluation(config, command=args.command_line, journal=journal, backend=backend)
+        result = run_evaluation(
+            config, command=args.command_line, journal=journal, backend=backend,
+            thumbnails=bool(args.html),
+        )  # fmt: skip
         _write_evaluation_outputs(result, args)
     except BaseException:
         if journal is not None:
@@ -145,7 +150,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _write_evaluation_outputs(result: Any, args: argparse.Namespace) -> None:
-    """Prints the tables and writes --json, --markdown and --figure (evaluate and report)."""
+    """Prints the tables; writes --json, --markdown, --html and --figure (evaluate, report)."""
     from policies.evaluation.report import evaluation_markdown
 
     report = evaluation_markdown(result)
@@ -154,6 +159,10 @@ def _write_evaluation_outputs(result: Any, args: argparse.Namespace) -> None:
         _write_atomically(args.json, json.dumps(result.to_json(), indent=1) + "\n")
     if args.markdown:
         _write_atomically(args.markdown, report)
+    if args.html:
+        from policies.evaluation.html_report import evaluation_html
+
+        _write_atomically(args.html, evaluation_html(result))
     if args.figure:
         from policies.evaluation.active_touch import active_touch_figure
 
@@ -164,7 +173,7 @@ def _report(args: argparse.Namespace) -> int:
     from policies.evaluation.merge import load_result, merge_results
     from policies.stamp import Stamp
 
-    outputs = _prepare_outputs(args.json, args.markdown, args.figure)
+    outputs = _prepare_outputs(args.json, args.markdown, args.html, args.figure)
     inputs = [Path(path) for path in args.results]
     clash = sorted({path.resolve() for path in inputs} & {path.resolve() for path in outputs})
     if clash:
@@ -648,6 +657,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("--markdown", default=None, help="write the tables here")
     evaluate.add_argument(
+        "--html",
+        default=None,
+        help="write a self-contained HTML report here: tables, figures, and the first grasp "
+        "of each cell pictured",
+    )
+    evaluate.add_argument(
         "--figure",
         default=None,
         help="write a PNG of insertion success and final ADD against budget and clearance",
@@ -673,6 +688,11 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("results", nargs="+", metavar="RESULTS", help="results JSON files")
     report.add_argument("--json", default=None, help="write the merged results here")
     report.add_argument("--markdown", default=None, help="write the tables here")
+    report.add_argument(
+        "--html",
+        default=None,
+        help="write a self-contained HTML report here (with the pictures the runs made)",
+    )
     report.add_argument(
         "--figure",
         default=None,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,7 +23,17 @@ from policies.evaluation.config import BEST_FIXED, HINDSIGHT
 from policies.evaluation.results import EpisodeResult, EvaluationResult
 from policies.markdown import section
 
-__all__ = ["RANDOM", "active_touch_figure", "active_touch_markdown", "gap_closed", "wanted"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = [
+    "RANDOM",
+    "active_touch_figure",
+    "active_touch_markdown",
+    "draw_active_touch",
+    "gap_closed",
+    "wanted",
+]
 
 #: The floor's policy name.
 RANDOM = "random"
@@ -148,27 +159,30 @@ def _object_table(result: EvaluationResult, level: int) -> list[str]:
 
 
 def active_touch_figure(result: EvaluationResult, path: str | Path) -> Path:
-    """A PNG: success rate and final ADD against the poke budget.
-
-    Success rate on top, mean final ADD below, a panel per clearance, a line per policy (the
-    references dashed).
+    """A PNG of :func:`draw_active_touch`.
 
     Returns:
         The path written.
     """
-    import matplotlib
+    target = Path(path)
+    draw_active_touch(result).savefig(target, dpi=110)
+    return target
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def draw_active_touch(result: EvaluationResult) -> Figure:
+    """Success rate and final ADD against the poke budget.
+
+    Success rate on top, mean final ADD below, a panel per clearance, a line per policy (the
+    references dashed).
+    """
+    from matplotlib.figure import Figure
     from matplotlib.ticker import ScalarFormatter
 
     config = result.config
     budgets = list(config.budgets)
     columns = len(config.clearances_mm)
-    figure, axes = plt.subplots(
-        2, columns, figsize=(3.6 * columns + 1.2, 5.6), sharex=True, squeeze=False,
-        constrained_layout=True,
-    )  # fmt: skip
+    figure = Figure(figsize=(3.6 * columns + 1.2, 5.6), constrained_layout=True)
+    axes = figure.subplots(2, columns, sharex=True, squeeze=False)
     styles = {
         RANDOM: ("0.45", "--", "s"),
         HINDSIGHT: ("black", "--", "^"),
@@ -207,7 +221,4 @@ def active_touch_figure(result: EvaluationResult, path: str | Path) -> Path:
         f"{config.tactile} tactile inputs",
         fontsize=9,
     )
-    target = Path(path)
-    figure.savefig(target, dpi=110)
-    plt.close(figure)
-    return target
+    return figure

@@ -11,8 +11,8 @@ run of the whole sweep would have given, and refuses, saying exactly why, where 
   together the runs must fill it: every object × regime × clearance × budget × estimator ×
   policy × seed exactly once. Missing episodes are named.
 - **Overlaps**: an episode in two runs must be the same episode (every field but its
-  timings); it is kept once. Different figures for the same episode mean different code or
-  machines, and are refused.
+  timings and its thumbnail); it is kept once. Different figures for the same episode mean
+  different code or machines, and are refused.
 - **Seeds**: the union of the runs' seed ranges must be one range without gaps.
 - **best-fixed** chooses its sequence over all the grasps of its run, so its runs may be split
   by anything but the seed range.
@@ -37,8 +37,8 @@ __all__ = ["load_result", "merge_results"]
 _AXES = ("objects", "regimes", "clearances_mm", "budgets", "estimators", "policies")
 #: Fields every run must share.
 _SHARED = ("tactile", "oracle_noise")
-#: Fields of an episode that may differ between two runs of it.
-_TIMINGS = ("wall_s",)
+#: Fields of an episode that may differ between two runs of it: its timing and its picture.
+_TIMINGS = ("wall_s", "thumbnail_png")
 
 
 def load_result(path: str | os.PathLike) -> EvaluationResult:

@@ -35,6 +35,9 @@ class StepResult:
         trusted: The estimator's own ``Estimate.trusted``.
         in_contact: The simulator had a contact at this step.
         detected_contact: The tactile source reported contact (b_t).
+        particle_weights: The estimate's particles' normalised weights, in its order (empty
+            for an estimator without particles, and in files written before they were kept).
+        particle_costs: Their costs H (lower is better), likewise.
     """
 
     t: int
@@ -45,6 +48,8 @@ class StepResult:
     trusted: bool
     in_contact: bool
     detected_contact: bool
+    particle_weights: tuple[float, ...] = ()
+    particle_costs: tuple[float, ...] = ()
 
     @classmethod
     def of(cls, step: EpisodeStep) -> StepResult:
@@ -58,6 +63,8 @@ class StepResult:
             trusted=bool(step.estimate.trusted),
             in_contact=step.frame.in_contact,
             detected_contact=bool(step.observation.in_contact),
+            particle_weights=tuple(float(p.weight) for p in step.estimate.particles),
+            particle_costs=tuple(float(p.cost) for p in step.estimate.particles),
         )
 
 
@@ -81,6 +88,8 @@ class EpisodeResult:
         insertion_max_force_n: Largest force the fixture felt, N.
         insertion_depth_m: How deep the true tip went below the fixture's top, m.
         wall_s: Wall time of the whole episode, s.
+        thumbnail_png: The last step before the insertion pictured, base64 PNG
+            (:func:`policies.evaluation.runner.episode_thumbnail`), where one was asked for.
     """
 
     object: str
@@ -98,6 +107,7 @@ class EpisodeResult:
     insertion_max_force_n: float
     insertion_depth_m: float
     wall_s: float
+    thumbnail_png: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict (pokes as dicts, tuples as lists)."""
@@ -112,7 +122,16 @@ class EpisodeResult:
         """
         try:
             fields = dict(data)
-            fields["steps"] = tuple(StepResult(**step) for step in fields["steps"])
+            fields["steps"] = tuple(
+                StepResult(
+                    **{
+                        **step,
+                        "particle_weights": tuple(step.get("particle_weights", ())),
+                        "particle_costs": tuple(step.get("particle_costs", ())),
+                    }
+                )
+                for step in fields["steps"]
+            )
             fields["pokes"] = tuple(
                 Poke(**{**poke, "target_xy_m": tuple(poke["target_xy_m"])})
                 for poke in fields["pokes"]

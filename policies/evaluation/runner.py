@@ -31,9 +31,11 @@ run before it.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import dataclasses
 import functools
+import io
 import itertools
 import json
 import time
@@ -42,8 +44,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from PIL import Image
 from tqdm import tqdm
 
+from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimator
 from estimation.registry import ESTIMATORS, EstimatorSpec
 from policies.distributed.tasks import Backend
@@ -54,7 +58,7 @@ from policies.evaluation.journal import Journal
 from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
 from policies.scripted import make_policy
 from policies.stamp import Stamp
-from tacgraph_gym.envs.episode import EpisodeRunner
+from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import TactileWorld
 from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
@@ -106,7 +110,10 @@ class _Task:
 
 
 def _run_task(
-    config: EvaluationConfig, estimator_specs: dict[str, EstimatorSpec], task: _Task
+    config: EvaluationConfig,
+    estimator_specs: dict[str, EstimatorSpec],
+    thumbnails: bool,
+    task: _Task,
 ) -> list[EpisodeResult]:
     """The task's episodes: the policy's at its budget, or a reference's at each.
 
@@ -117,6 +124,8 @@ def _run_task(
         estimator_specs: name -> its :class:`~estimation.registry.EstimatorSpec`, resolved in
             the parent process so that estimators registered at run time reach the workers
             too.
+        thumbnails: Picture the policy's episode on the first grasp of each cell
+            (:attr:`EpisodeResult.thumbnail_png`); the references' are not pictured.
         task: Which grasp, policy and budget(s).
     """
     if task.policy == HINDSIGHT:
@@ -130,7 +139,8 @@ def _run_task(
             lambda pokes, budget: _play(config, estimator_specs, task, budget, pokes),
             task.budgets,
         )
-    return [_play(config, estimator_specs, task, task.budgets[0], None)]
+    picture = thumbnails and task.seed == config.seed
+    return [_play(config, estimator_specs, task, task.budgets[0], None, picture)]
 
 
 def _play(
@@ -139,6 +149,7 @@ def _play(
     task: _Task,
     budget: int,
     pokes_given: Sequence[Poke] | None,
+    thumbnail: bool = False,
 ) -> EpisodeResult:
     """Runs one episode: grasp, reset, pokes with updates, insertion.
 
@@ -154,6 +165,7 @@ def _play(
         budget: The most pokes the policy may make.
         pokes_given: Make exactly these pokes instead of asking the task's policy (the
             hindsight search's replays).
+        thumbnail: Picture the last step before the insertion (:func:`episode_thumbnail`).
     """
     start = time.perf_counter()
     label = object_label(task.object_spec)
@@ -187,6 +199,7 @@ def _play(
             step = episode.poke(poke)
             pokes.append(poke)
             steps.append(StepResult.of(step))
+        picture = episode_thumbnail(world, step) if thumbnail else None
         insertion = episode.insert()
     return EpisodeResult(
         object=label,
@@ -204,7 +217,36 @@ def _play(
         insertion_max_force_n=insertion.max_force_n,
         insertion_depth_m=insertion.depth_m,
         wall_s=time.perf_counter() - start,
+        thumbnail_png=picture,
     )
+
+
+def episode_thumbnail(world: TactileWorld, step: EpisodeStep) -> str:
+    """The scene with the estimate over the truth, beside both pads, as base64 PNG.
+
+    The scene (320 × 240 px) in the paper's colours (:meth:`TactileWorld.render_scene`), the
+    left pad's RGB image above the right's, at the step given.
+    """
+    frame, estimate = step.frame, step.estimate
+    center = transform_points(frame.truth.world_T_object, world.object.mesh.centroid)
+    scene = world.render_scene(
+        frame,
+        width_px=320,
+        height_px=240,
+        target_world_m=(float(center[0]), float(center[1]), float(center[2])),
+        estimate_world_T_object=estimate.world_T_object,
+        estimate_contact_world=estimate.contact_point_world,
+    )
+    pads = [Image.fromarray(getattr(frame, side).rgb) for side in ("left", "right")]
+    pad_h = 240 // 2
+    pads = [pad.resize((round(pad.width * pad_h / pad.height), pad_h)) for pad in pads]
+    sheet = Image.new("RGB", (320 + 4 + pads[0].width, 240), "white")
+    sheet.paste(Image.fromarray(scene), (0, 0))
+    sheet.paste(pads[0], (324, 0))
+    sheet.paste(pads[1], (324, pad_h))
+    buffer = io.BytesIO()
+    sheet.save(buffer, format="PNG", optimize=True)
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
 def task_key(task: _Task) -> str:
@@ -282,6 +324,7 @@ def run_evaluation(
     command: str | None = None,
     journal: Journal | None = None,
     backend: Backend | None = None,
+    thumbnails: bool = False,
 ) -> EvaluationResult:
     """Runs every episode of ``config`` and returns the results (see the module docstring).
 
@@ -301,6 +344,8 @@ def run_evaluation(
         journal: Record each finished task there, and skip those it already holds (a
             resumed run, :mod:`policies.evaluation.journal`).
         backend: Where the grasps run; None: ``Backend("process", config.workers)``.
+        thumbnails: Picture each policy's episode on the first grasp of every cell
+            (object, regime, clearance, budget, estimator, policy), for the HTML report.
 
     Raises:
         ValueError, FileNotFoundError: For an object that does not load.
@@ -319,7 +364,7 @@ def run_evaluation(
         results += done.get(task_key(task), [])
     todo = [task for task in tasks if task_key(task) not in done]
 
-    finished = backend.map(functools.partial(_run_task, config, specs), todo)
+    finished = backend.map(functools.partial(_run_task, config, specs, thumbnails), todo)
     # closing: an error here (the journal's disk full, Ctrl-C) cancels the tasks at once.
     with tqdm(
         total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="grasp",
