@@ -50,6 +50,7 @@ from tacgraph_gym.sim.pokes import (
     Poke,
 )
 from tacgraph_gym.sim.procedural import peg_names
+from tacgraph_gym.sim.scene_figure import annotate_scene
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 from tacgraph_gym.tactile.source import (
     TACTILE_SOURCES,
@@ -210,6 +211,7 @@ class _Episode:
     pokes_used: int = 0
     done: bool = False
     final_render: np.ndarray | None = None
+    last_poke: Poke | None = None
 
 
 class PegInsertionEnv(gym.Env):
@@ -348,8 +350,9 @@ class PegInsertionEnv(gym.Env):
 
     ``render_mode="rgb_array"``: ``render()`` returns an (H, W, 3) uint8
     image of the scene at the latest step, the estimated object (yellow-olive) and contact
-    (purple) drawn beside the true ones (green, red) as in the paper's figures; after the
-    end, the image of the last step before the insertion.
+    (purple) drawn beside the true ones (green, red) as in the paper's figures, with a legend,
+    a 20 mm scale bar at the object, the estimate's ADD and contact error, and the last poke's
+    direction; after the end, the image of the last step before the insertion.
 
     Fewer particles make each update faster, e.g.
     ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` (``tacgraph bench`` times
@@ -438,6 +441,7 @@ class PegInsertionEnv(gym.Env):
             episode.step = step
             episode.log_det = log_det if log_det is not None else episode.log_det
             episode.pokes_used += 1
+            episode.last_poke = poke
         insertion = None
         if poke is None or episode.pokes_used >= cfg.max_pokes:
             if self.render_mode == "rgb_array":
@@ -567,18 +571,36 @@ class PegInsertionEnv(gym.Env):
 
     # ------------------------------------------------------------------------- helpers
     def _render_latest(self) -> np.ndarray:
-        step = self._latest().step
+        """The latest step's scene, annotated (:mod:`tacgraph_gym.sim.scene_figure`)."""
+        episode = self._latest()
+        step = episode.step
         frame, estimate = step.frame, step.estimate
         center = transform_points(frame.truth.world_T_object, self._world.object.mesh.centroid)
         height, width = self.config.render_size_px
-        return self._world.render_scene(
+        target = (float(center[0]), float(center[1]), float(center[2]))
+        rgb = self._world.render_scene(
             frame,
             width_px=int(width),
             height_px=int(height),
             camera=self.config.render_camera,
-            target_world_m=(float(center[0]), float(center[1]), float(center[2])),
+            target_world_m=target,
             estimate_world_T_object=estimate.world_T_object,
             estimate_contact_world=estimate.contact_point_world,
+        )
+        errors = step.errors
+        lines = [f"ADD {errors.add_mm:.2f} mm"]
+        if errors.contact_error_mm is not None:
+            lines.append(f"contact {errors.contact_error_mm:.2f} mm")
+        poke = episode.last_poke if frame.t > 0 else None
+        return annotate_scene(
+            rgb,
+            self._world.scene_camera(int(width), int(height), self.config.render_camera, target),
+            f"{self.object_name}, t = {frame.t}, pokes {episode.pokes_used} of "
+            f"{self.config.max_pokes}",
+            lines,
+            scale_at_world_m=center,
+            poke_direction_world=None if poke is None else poke.direction_world,
+            poke_end_world_m=None if poke is None else frame.world_T_gripper[:3, 3],
         )
 
     def _latest(self) -> _Episode:

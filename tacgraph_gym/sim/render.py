@@ -1,8 +1,10 @@
 """Pictures for a person to look at: an episode (``tacgraph render``) and object galleries.
 
-For the rest grasp and each of the paper's pokes: the scene, both pads' raw RGB images, and
-one panel per step with each pad's RGB, depth and marker field. A gallery draws objects side
-by side at one scale, tip down (``docs/images/procedural_pegs.png``).
+For the rest grasp and each of the paper's pokes: the scene with TacGraph's estimate (on the
+default tactile source) over the truth, a legend, a scale bar, the estimate's error and the
+poke's direction (:mod:`tacgraph_gym.sim.scene_figure`); both pads' raw RGB images; and one
+panel per step with each pad's RGB, depth and marker field, a mm scale and the pad's axes. A
+gallery draws objects side by side at one scale, tip down (``docs/images/procedural_pegs.png``).
 """
 
 from __future__ import annotations
@@ -10,24 +12,31 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pybullet as pb
 from matplotlib.figure import Figure
 from PIL import Image
 
+from estimation.geometry.se3 import transform_points
 from estimation.validate import check_output_dir
 from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection
 from tacgraph_gym.sim.objects import load_object
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
+from tacgraph_gym.sim.pokes import Poke
+from tacgraph_gym.sim.scene_figure import annotate_scene
 from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig
+from tacgraph_gym.tactile.pad import GelPadConfig
 
-__all__ = ["MAX_ARROW_SCALE", "render_episode", "render_gallery"]
+if TYPE_CHECKING:
+    from tacgraph_gym.envs.episode import EpisodeStep
 
-#: Marker arrows are drawn at most this many times longer than the shift, so 1 px reads;
-#: large fields are drawn shorter so the longest arrow spans about one marker pitch.
-MAX_ARROW_SCALE = 5.0
+__all__ = ["ARROW_SCALE", "render_episode", "render_gallery"]
+
+#: Marker arrows are drawn this many times longer than the shift, in every frame.
+ARROW_SCALE = 1.5
 # A gallery tile (H, W) in px, and the objects' colour.
 _GALLERY_TILE_PX = (280, 200)
 _GALLERY_RGBA = (0.35, 0.55, 0.8, 1.0)
@@ -41,20 +50,30 @@ def render_episode(
     Returns:
         The paths written, in order.
     """
+    from estimation.registry import make_estimator
+    from tacgraph_gym.envs.episode import EpisodeRunner
+    from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
+
     out = check_output_dir("--out", out_dir)
     paths: list[Path] = []
     with TactileWorld(WorldConfig(object=object_spec)) as world:
-        frames = [world.reset(seed=seed)]
-        paths.append(_save(world.render_scene(frames[0]), out / "scene_rest.png"))
+        tactile = default_tactile_source()
+        runner = EpisodeRunner(world, make_tactile_source(tactile), make_estimator("tacgraph"))
+        rng = np.random.default_rng(seed)
+        steps = [runner.reset(seed, rng, np.random.default_rng([seed, 1]))]
+        paths.append(_save(_scene(world, steps[0], None, tactile), out / "scene_rest.png"))
         for index, poke in enumerate(PAPER_POKES, start=1):
-            frames.append(world.poke(poke))
-            paths.append(_save(world.render_scene(frames[-1]), out / f"scene_poke{index}.png"))
+            steps.append(runner.poke(poke))
+            scene = _scene(world, steps[-1], (index, poke), tactile)
+            paths.append(_save(scene, out / f"scene_poke{index}.png"))
+        frames = [step.frame for step in steps]
         for frame in frames:
             label = "rest" if frame.t == 0 else f"poke{frame.t}"
             for side in ("left", "right"):
                 reading = getattr(frame, side)
                 paths.append(_save(reading.rgb, out / f"{side}_rgb_{label}.png"))
-            paths.append(_pad_panel(frame, world.object.name, out / f"pads_{label}.png"))
+            panel = out / f"pads_{label}.png"
+            paths.append(_pad_panel(frame, world.object.name, world.config.pad, panel))
     return paths
 
 
@@ -111,21 +130,64 @@ def render_gallery(
     return path
 
 
+def _scene(
+    world: TactileWorld, step: EpisodeStep, poke: tuple[int, Poke] | None, tactile: str
+) -> np.ndarray:
+    """The step's scene, the estimate over the truth, annotated (see the module docstring)."""
+    frame, estimate = step.frame, step.estimate
+    center = transform_points(frame.truth.world_T_object, world.object.mesh.centroid)
+    # Aimed a little above the object, so the gripper's top stays in view; from the side the
+    # fingers are edge-on, so they hide little of the object between them.
+    target = (float(center[0]), float(center[1]), float(center[2]) + 0.02)
+    camera = CameraConfig(distance_m=0.3, yaw_deg=10.0, pitch_deg=-20.0)
+    rgb = world.render_scene(
+        frame, camera=camera, target_world_m=target,
+        estimate_world_T_object=estimate.world_T_object,
+        estimate_contact_world=estimate.contact_point_world,
+    )  # fmt: skip
+    errors = step.errors
+    lines = [f"ADD      {errors.add_mm:6.2f} mm"]
+    if errors.contact_error_mm is not None:
+        lines.append(f"contact  {errors.contact_error_mm:6.2f} mm")
+    if errors.force_error_n is not None:
+        lines.append(f"force    {errors.force_error_n:6.2f} N")
+    what = "rest grasp" if poke is None else f"paper poke {poke[0]}"
+    title = f"{world.object.name}, t = {frame.t}: {what} (TacGraph on {tactile} inputs)"
+    return annotate_scene(
+        rgb,
+        world.scene_camera(rgb.shape[1], rgb.shape[0], camera, target),
+        title,
+        lines,
+        scale_at_world_m=center,
+        poke_direction_world=None if poke is None else poke[1].direction_world,
+        poke_end_world_m=None if poke is None else frame.world_T_gripper[:3, 3],
+    )
+
+
 def _save(rgb: np.ndarray, path: Path) -> Path:
     Image.fromarray(rgb).save(path)
     return path
 
 
-def _pad_panel(frame: Frame, name: str, path: Path) -> Path:
-    """Each pad's RGB image, depth map and marker field, one row per pad."""
+def _pad_panel(frame: Frame, name: str, pad: GelPadConfig, path: Path) -> Path:
+    """Each pad's RGB image, depth map and marker field, one row per pad.
+
+    Every panel carries a 5 mm scale bar and the pad's axes as the gripper frame names them;
+    the marker arrows are drawn at :data:`ARROW_SCALE` times their length in every frame, with
+    a key, so frames compare.
+    """
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
     # A bare Figure draws with Agg and touches no pyplot state (no GUI backend, no globals).
-    figure = Figure(figsize=(12, 6.4), constrained_layout=True)
+    figure = Figure(figsize=(12, 6.6), constrained_layout=True)
     axes = figure.subplots(2, 3)
     max_depth_mm = max(frame.left.depth_m.max(), frame.right.depth_m.max(), 1e-4) * 1e3
+    px_per_mm = pad.resolution_px[1] / (pad.size_m[1] * 1e3)  # columns span size_m[1]
     for row, side in enumerate(("left", "right")):
         reading = getattr(frame, side)
         axes[row, 0].imshow(reading.rgb)
         axes[row, 0].set_title(f"{side} pad: RGB")
+        _pad_axes(axes[row, 0], reading.gripper_T_pad)
         image = axes[row, 1].imshow(
             reading.depth_m * 1e3, cmap="viridis", vmin=0, vmax=max_depth_mm
         )
@@ -134,30 +196,58 @@ def _pad_panel(frame: Frame, name: str, path: Path) -> Path:
         axes[row, 2].imshow(reading.rgb, alpha=0.35)
         rest, shift = reading.marker_rest_px, reading.marker_shift_px
         peak = np.linalg.norm(shift, axis=1).max()
-        pitch_px = np.diff(np.unique(rest[:, 0]))[0]  # marker spacing along the columns
-        scale = min(MAX_ARROW_SCALE, pitch_px / peak) if peak > 0 else MAX_ARROW_SCALE
-        axes[row, 2].quiver(
+        arrows = axes[row, 2].quiver(
             rest[:, 0],
             rest[:, 1],
-            shift[:, 0] * scale,
-            shift[:, 1] * scale,
+            shift[:, 0] * ARROW_SCALE,
+            shift[:, 1] * ARROW_SCALE,
             color="crimson",
             angles="xy",
             scale_units="xy",
             scale=1.0,
             width=0.006,
         )
-        axes[row, 2].set_title(f"{side} pad: marker shift x{scale:.1f} (max {peak:.2f} px)")
-        for axis in axes[row]:
+        key_px = 5.0
+        axes[row, 2].quiverkey(
+            arrows, 0.50, 0.06, key_px * ARROW_SCALE,
+            f"{key_px:g} px ({key_px / px_per_mm:.2f} mm)", labelpos="E", coordinates="axes",
+            fontproperties={"size": 8},
+        )  # fmt: skip
+        axes[row, 2].set_title(f"{side} pad: marker shift ×{ARROW_SCALE:g} (max {peak:.2f} px)")
+        for axis, color in zip(axes[row], ("white", "white", "black"), strict=True):
             axis.set_xticks([])
             axis.set_yticks([])
+            bar = AnchoredSizeBar(
+                axis.transData, 5 * px_per_mm, "5 mm", "lower left", pad=0.3, color=color,
+                frameon=False, size_vertical=1.5, fontproperties={"size": 8},
+            )  # fmt: skip
+            axis.add_artist(bar)
     truth = frame.truth
     if truth.contact_force_world is not None:
         force = np.linalg.norm(truth.contact_force_world)
-        status = f"contact, |f| = {force:.2f} N"
+        status = f"external contact, |f| = {force:.2f} N"
     else:
-        status = "no contact"
+        status = "no external contact"
     delta_mm = np.linalg.norm(truth.in_hand_T[:3, 3]) * 1e3
-    figure.suptitle(f"{name}, t = {frame.t}: {status}; in-hand displacement {delta_mm:.2f} mm")
+    figure.suptitle(
+        f"{name}, t = {frame.t}: {status}; in-hand displacement {delta_mm:.2f} mm "
+        "(depth: the grasp's own contact with the pads)"
+    )
     figure.savefig(path, dpi=90)
     return path
+
+
+def _pad_axes(axis, gripper_T_pad: np.ndarray) -> None:
+    """Arrows along the image's columns and rows, named by the gripper axis each follows."""
+    names = []
+    for column in (0, 1):  # pad x along the image columns, pad y along its rows
+        direction = gripper_T_pad[:3, column]
+        index = int(np.argmax(np.abs(direction)))
+        names.append(f"{'+' if direction[index] > 0 else '−'}{'xyz'[index]}")
+    origin = (0.80, 0.93)
+    style = {"arrowstyle": "->", "color": "white", "lw": 1.4}
+    axis.annotate("", xy=(0.97, 0.93), xytext=origin, xycoords="axes fraction", arrowprops=style)
+    axis.annotate("", xy=(0.80, 0.73), xytext=origin, xycoords="axes fraction", arrowprops=style)
+    text = {"color": "white", "fontsize": 8, "xycoords": "axes fraction"}
+    axis.annotate(f"gripper {names[0]}", xy=(0.60, 0.955), **text)
+    axis.annotate(f"gripper {names[1]}", xy=(0.62, 0.66), **text)

@@ -482,8 +482,7 @@ class TactileWorld:
             estimate_contact_world = check_finite(
                 "estimate_contact_world", estimate_contact_world, (3,)
             )
-        camera = camera or CameraConfig(distance_m=0.3, yaw_deg=70.0, pitch_deg=-20.0)
-        camera = replace(camera, resolution_px=(height_px, width_px), fov_deg=40.0)
+        view_of = self.scene_camera(width_px, height_px, camera, target_world_m)
         if overlay:
             self._add_estimate_visuals()  # before the state is saved: restoring needs the bodies
         # PyBullet's own snapshot, restored bit for bit: putting the object back through a 4x4
@@ -495,11 +494,11 @@ class TactileWorld:
             self._sim.set_pose("object", frame.truth.world_T_object)
         try:
             self._place_gripper_visuals()
-            view, projection = view_projection(camera, target_world_m)
+            view, projection = view_of.view, view_of.projection
             if overlay:
                 truth_contact = None if frame is None else frame.truth.contact_point_world
                 rgb = self._render_with_estimate(
-                    CameraView(view, projection, (width_px, height_px)),
+                    view_of,
                     estimate_world_T_object,
                     estimate_contact_world,
                     truth_contact,
@@ -510,6 +509,19 @@ class TactileWorld:
             self._world_T_gripper = saved_gripper
             self._sim.restore_state(saved_state)
         return rgb
+
+    def scene_camera(
+        self,
+        width_px: int = 640,
+        height_px: int = 480,
+        camera: CameraConfig | None = None,
+        target_world_m: tuple[float, float, float] = (-0.04, 0.0, 0.04),
+    ) -> CameraView:
+        """The camera :meth:`render_scene` renders with, for the same arguments."""
+        camera = camera or CameraConfig(distance_m=0.3, yaw_deg=70.0, pitch_deg=-20.0)
+        camera = replace(camera, resolution_px=(height_px, width_px), fov_deg=40.0)
+        view, projection = view_projection(camera, target_world_m)
+        return CameraView(view, projection, (width_px, height_px))
 
     def _render_with_estimate(
         self,
