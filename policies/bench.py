@@ -16,7 +16,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -28,7 +28,9 @@ from policies.markdown import section
 from policies.stamp import Stamp, machine_description
 from tacgraph_gym.sim.objects import OBJECT_NAMES
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
-from tacgraph_gym.sim.world import TactileWorld, WorldConfig
+
+if TYPE_CHECKING:
+    from tacgraph_gym.sim.world import TactileWorld
 
 __all__ = [
     "TARGETS_MS",
@@ -42,6 +44,14 @@ __all__ = [
     "machine_description",
     "run_benchmark",
 ]
+
+
+def _world(name: str) -> TactileWorld:
+    """A world holding ``name`` (PyBullet loads here, not when the command line is built)."""
+    from tacgraph_gym.sim.world import TactileWorld, WorldConfig
+
+    return TactileWorld(WorldConfig(object=name))
+
 
 #: Target wall times on one core, ms: what each operation may take.
 TARGETS_MS = {
@@ -113,7 +123,7 @@ def _pin_to_one_core() -> None:
 def bench_object(name: str, repeats: int) -> dict[str, Any]:
     """Median timings for one object over ``repeats`` grasps and their paper pokes."""
     reset_s, poke_s, pads_s = [], [], []
-    with TactileWorld(WorldConfig(object=name)) as world:
+    with _world(name) as world:
         world.reset(seed=10_000)  # warm caches (embree BVH, PyBullet shapes)
         for seed in range(repeats):
             start = time.perf_counter()
@@ -147,7 +157,7 @@ def _observations(name: str, steps: int, seed: int) -> tuple[Scene, list[Observa
 
     source = OracleTactileSource()
     rng = np.random.default_rng(seed)
-    with TactileWorld(WorldConfig(object=name)) as world:
+    with _world(name) as world:
         scene = Scene(world.object.mesh, world.environment.mesh)
         observations = [source.observe(world.reset(seed=seed), rng)]
         for step in range(steps):
@@ -230,7 +240,7 @@ def _episode_inputs(name: str, seed: int):
     from estimation.tacgraph.config import TacGraphConfig
     from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
-    world = TactileWorld(WorldConfig(object=name))
+    world = _world(name)
     scene = Scene(world.object.mesh, world.environment.mesh)
     estimator = make_estimator("tacgraph", config=TacGraphConfig(particles=POLICY_PARTICLES))
     source = make_tactile_source(default_tactile_source())
@@ -251,7 +261,7 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
     source = make_tactile_source("learned")
     assert isinstance(source, LearnedTactileSource)  # it has predict()
     frames = []
-    with TactileWorld(WorldConfig(object=name)) as world:
+    with _world(name) as world:
         for seed in range(repeats):
             frames.append(world.reset(seed=seed))
             frames += [world.poke(poke) for poke in PAPER_POKES]

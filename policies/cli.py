@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import tacgraph_gym
-from estimation.validate import check_output_file
+from estimation.validate import check_output_dir, check_output_file
 
 if TYPE_CHECKING:
     from estimation.tactile.training import TactileTrainConfig
@@ -126,6 +126,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     config = _evaluation_config(args)
     backend = _backend(args, config.workers)
     outputs = _prepare_outputs(args.json, args.markdown, args.html, args.figure)
+    record_dir = None if args.record is None else check_output_dir("--record", args.record)
     if args.resume and not outputs:
         raise ValueError(
             "--resume completes a run that wrote --json, --markdown, --html or --figure"
@@ -135,7 +136,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         result = run_evaluation(
             config, command=args.command_line, journal=journal, backend=backend,
-            thumbnails=bool(args.html),
+            thumbnails=bool(args.html), record_dir=record_dir,
         )  # fmt: skip
         _write_evaluation_outputs(result, args)
     except BaseException:
@@ -180,6 +181,22 @@ def _report(args: argparse.Namespace) -> int:
         raise ValueError(f"an output would overwrite an input: {', '.join(map(str, clash))}")
     runs = [(str(path), load_result(path)) for path in inputs]
     result = merge_results(runs, Stamp.collect(args.command_line))
+    _write_evaluation_outputs(result, args)
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from policies.replay import replay
+
+    outputs = _prepare_outputs(args.json, args.markdown, args.html, args.figure)
+    result = replay(
+        [Path(path) for path in args.recordings],
+        tuple(_split(args.estimators)),
+        tactile=args.tactile,
+        command=args.command_line,
+    )
     _write_evaluation_outputs(result, args)
     for path in outputs:
         print(f"wrote {path}")
@@ -668,6 +685,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a PNG of insertion success and final ADD against budget and clearance",
     )
     evaluate.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="write each policy episode to DIR as an HDF5 recording (docs/recordings.md), "
+        "for tacgraph replay",
+    )
+    evaluate.add_argument(
         "--resume",
         action="store_true",
         help="complete an interrupted run with the same flags: the episodes it finished "
@@ -699,6 +723,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a PNG of insertion success and final ADD against budget and clearance",
     )
     report.set_defaults(func=_report)
+
+    replay = command(
+        "replay",
+        help="run estimators on recorded episodes (evaluate --record, or a robot's logs), "
+        "without the simulator",
+        description="Replays HDF5 recordings (docs/recordings.md) with each estimator, on the "
+        "recorded tactile inputs or the learned models run on the recorded pad images, scores "
+        "them against the recorded truth and prints evaluate's tables. Imports no PyBullet. "
+        "Insertions are known only where the final estimate is the recorded one.",
+    )
+    replay.add_argument("recordings", nargs="+", metavar="FILE", help="recordings (.h5)")
+    replay.add_argument("--estimators", default="tacgraph", help="estimator names")
+    replay.add_argument(
+        "--tactile",
+        default="recorded",
+        choices=("recorded", "learned"),
+        help="recorded: the loop's tactile inputs; learned: the learned models on the "
+        "recorded pad images",
+    )
+    replay.add_argument("--json", default=None, help="write the results here")
+    replay.add_argument("--markdown", default=None, help="write the tables here")
+    replay.add_argument("--html", default=None, help="write a self-contained HTML report here")
+    replay.add_argument("--figure", default=None, help="write the active-touch PNG here")
+    replay.set_defaults(func=_replay)
 
     headline = command(
         "headline",

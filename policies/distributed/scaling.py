@@ -28,7 +28,7 @@ from estimation.validate import check_choice, check_positive_int
 from policies.distributed.ray_runtime import import_ray, ray_session
 from policies.distributed.tasks import Backend
 from policies.evaluation.config import EvaluationConfig
-from policies.evaluation.runner import run_evaluation
+from policies.evaluation.results import EvaluationResult
 from policies.markdown import section
 
 __all__ = ["CLUSTER_CORES", "ScalingConfig", "run_scaling", "scaling_markdown"]
@@ -100,6 +100,12 @@ def run_scaling(config: ScalingConfig, progress: bool = True) -> dict[str, Any]:
     return result
 
 
+def _run(sweep: EvaluationConfig, progress: bool, backend: Backend) -> EvaluationResult:
+    from policies.evaluation.runner import run_evaluation  # PyBullet loads with the runner
+
+    return run_evaluation(sweep, progress=progress, backend=backend)
+
+
 def _startup() -> dict[str, float]:
     start = time.perf_counter()
     with ray_session(None, num_cpus=2):
@@ -140,7 +146,7 @@ def _throughput(config: ScalingConfig, progress: bool) -> list[dict[str, Any]]:
     sweep = config.sweep()
     for name, workers in (("process", 1), ("process", 2), ("ray", 1), ("ray", 2)):
         start = time.perf_counter()
-        result = run_evaluation(sweep, progress=progress, backend=Backend(name, workers=workers))
+        result = _run(sweep, progress, Backend(name, workers=workers))
         wall_s = time.perf_counter() - start
         episodes = len(result.episodes)
         rows.append(
@@ -161,7 +167,7 @@ def _estimators(config: ScalingConfig, progress: bool) -> list[dict[str, Any]]:
     for name in config.estimators:
         sweep = config.sweep(name, episodes=1)
         try:
-            result = run_evaluation(sweep, progress=progress, backend=Backend("process"))
+            result = _run(sweep, progress, Backend("process"))
         except RuntimeError as error:  # an optional baseline's extra is missing
             rows.append({"estimator": name, "missing": str(error)})
             continue

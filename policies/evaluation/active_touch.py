@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from policies.evaluation.config import BEST_FIXED, HINDSIGHT
-from policies.evaluation.results import EpisodeResult, EvaluationResult
+from policies.evaluation.results import EpisodeResult, EvaluationResult, insertions
 from policies.markdown import section
 
 if TYPE_CHECKING:
@@ -101,9 +101,9 @@ def active_touch_markdown(result: EvaluationResult, level: int = 3) -> list[str]
             cells, pokes = [], []
             for budget in config.budgets:
                 episodes = _cell(result, policy, budget, clearance)
-                inserted = sum(episode.inserted for episode in episodes)
+                inserted, attempts = insertions(episodes)
                 add = np.mean([episode.final_add_mm for episode in episodes])
-                cells.append(f"{inserted} / {len(episodes)} · {add:.2f}")
+                cells.append(f"{inserted} / {attempts} · {add:.2f}")
                 pokes.append(np.mean([len(episode.pokes) for episode in episodes]))
             rows.append([policy, *cells, " / ".join(f"{p:.2f}" for p in pokes)])
         lines += section(f"Clearance {clearance:g} mm", header, rows, level=level + 1)
@@ -129,7 +129,7 @@ def _gap_table(result: EvaluationResult, level: int) -> list[str]:
         cells = []
         for clearance, budget in columns:
             counts = [
-                sum(e.inserted for e in _cell(result, name, budget, clearance))
+                insertions(_cell(result, name, budget, clearance))[0]
                 for name in (policy, RANDOM, HINDSIGHT)
             ]
             share = gap_closed(*counts)
@@ -153,7 +153,7 @@ def _object_table(result: EvaluationResult, level: int) -> list[str]:
                 cells = []
                 for policy in config.policies:
                     episodes = _cell(result, policy, budget, clearance, [label])
-                    cells.append(f"{sum(e.inserted for e in episodes)} / {len(episodes)}")
+                    cells.append("{} / {}".format(*insertions(episodes)))
                 rows.append([label, f"{clearance:g} mm", str(budget), *cells])
     return section("Insertions per object", header, rows, level=level + 1)
 
@@ -199,7 +199,8 @@ def draw_active_touch(result: EvaluationResult) -> Figure:
             for budget in budgets:
                 episodes = _cell(result, policy, budget, clearance)
                 episodes_per_point = max(episodes_per_point, len(episodes))
-                rates.append(np.mean([e.inserted for e in episodes]))
+                done, attempts = insertions(episodes)
+                rates.append(done / attempts if attempts else np.nan)
                 adds.append(np.mean([e.final_add_mm for e in episodes]))
             top.plot(budgets, rates, line, color=color, marker=marker, label=policy)
             bottom.plot(budgets, adds, line, color=color, marker=marker, label=policy)

@@ -72,7 +72,7 @@ def select_best_fixed(episodes: Iterable[EpisodeResult]) -> list[EpisodeResult]:
         best = max(
             sequences.values(),
             key=lambda runs: (
-                sum(run.inserted for run in runs),
+                sum(bool(run.inserted) for run in runs),
                 -float(np.mean([run.final_add_mm for run in runs])),
             ),
         )  # max keeps the first of equals: the paper's order

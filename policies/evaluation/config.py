@@ -6,7 +6,7 @@ import dataclasses
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import InitVar, dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int, check_positive
@@ -14,7 +14,6 @@ from policies.scripted import POLICIES, make_policy
 from tacgraph_gym.sim.environment import EnvironmentConfig
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
 from tacgraph_gym.sim.procedural import is_peg_name, peg_names
-from tacgraph_gym.sim.world import WorldConfig
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
 
@@ -26,6 +25,9 @@ __all__ = [
     "EvaluationConfig",
     "object_label",
 ]
+
+if TYPE_CHECKING:
+    from tacgraph_gym.sim.world import WorldConfig
 
 T = TypeVar("T")
 
@@ -149,6 +151,8 @@ class EvaluationConfig:
 
     def world_config(self, object_spec: str, regime: str, clearance_mm: float = 3.0) -> WorldConfig:
         """The world for one object, regime and fixture clearance (mm)."""
+        from tacgraph_gym.sim.world import WorldConfig  # loads PyBullet: only when a world is
+
         return WorldConfig(
             object=object_spec,
             vision=regime == "vision+tactile",

@@ -30,7 +30,7 @@ CANDIDATES: tuple[Poke, ...] = tuple(named.poke for named in CANONICAL_POKES)
 
 def outcome_key(episode: EpisodeResult) -> tuple[bool, float]:
     """Orders episodes by outcome, the best largest: inserted, then a lower final ADD."""
-    return episode.inserted, -episode.final_add_mm
+    return bool(episode.inserted), -episode.final_add_mm
 
 
 def greedy_search(

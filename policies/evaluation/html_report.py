@@ -247,11 +247,12 @@ def _cards(episodes: Sequence[EpisodeResult]) -> list[str]:
     cards = []
     for e in pictured:
         pokes = ", ".join(_e(_poke_name(poke)) for poke in e.pokes) or "none"
-        outcome = (
-            '<span class="ok">inserted</span>'
-            if e.inserted
-            else ('<span class="fail">missed</span>')
-        )
+        if e.inserted is None:
+            outcome = "insertion not known (replayed)"
+        elif e.inserted:
+            outcome = '<span class="ok">inserted</span>'
+        else:
+            outcome = '<span class="fail">missed</span>'
         cards.append(
             '<div class="card">'
             f'<img alt="episode" src="data:image/png;base64,{e.thumbnail_png}">'

@@ -18,7 +18,7 @@ from typing import Any
 
 from policies.evaluation.active_touch import active_touch_markdown, wanted
 from policies.evaluation.config import object_label
-from policies.evaluation.results import EpisodeResult, EvaluationResult
+from policies.evaluation.results import EpisodeResult, EvaluationResult, insertions
 from policies.markdown import mean_std, section
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
@@ -286,13 +286,13 @@ class _Tables:
                     for episode in self._select(row)
                     if (episode.object in labels if label is None else episode.object == label)
                 ]
-                k = sum(episode.inserted for episode in episodes)
+                k, attempts = insertions(episodes)
                 paper = None
                 if row.regime == "tactile":  # the paper inserted in the tactile regime only
                     key = "overall" if label is None else label
                     paper = self._paper(row, "insertion_success_tactile", row.paper_name, key)
                 fraction = f"{paper[0]} / {paper[1]}" if paper else "—"
-                cells.append(f"{k} / {len(episodes)} [{fraction}]")
+                cells.append(f"{k} / {attempts} [{fraction}]")
             lines.append(["Overall" if label is None else label, *cells])
         pokes = []
         for row in self.rows:

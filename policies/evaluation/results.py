@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -11,10 +12,10 @@ import numpy as np
 
 from policies.evaluation.config import EvaluationConfig
 from policies.stamp import Stamp
-from tacgraph_gym.envs.episode import EpisodeStep
+from tacgraph_gym.envs.scoring import EpisodeStep
 from tacgraph_gym.sim.pokes import Poke
 
-__all__ = ["RESULTS_FORMAT", "EpisodeResult", "EvaluationResult", "StepResult"]
+__all__ = ["RESULTS_FORMAT", "EpisodeResult", "EvaluationResult", "StepResult", "insertions"]
 
 #: The ``"format"`` of a results file (``tacgraph evaluate --json``, ``tacgraph report --json``).
 RESULTS_FORMAT = "tacgraph-evaluation/1"
@@ -83,7 +84,9 @@ class EpisodeResult:
         clearance_mm: The fixture's total clearance, mm.
         steps: One per estimator update (reset, then each poke).
         final_add_mm: ADD at the last step, mm.
-        inserted: The open-loop insertion from the final rest-pose estimate succeeded.
+        inserted: The open-loop insertion from the final rest-pose estimate succeeded; None
+            where it is not known (``tacgraph replay`` of another estimator: no simulator
+            to insert with).
         pokes: The pokes made, in order (angles rad, lengths m, world frame).
         insertion_max_force_n: Largest force the fixture felt, N.
         insertion_depth_m: How deep the true tip went below the fixture's top, m.
@@ -102,7 +105,7 @@ class EpisodeResult:
     clearance_mm: float
     steps: tuple[StepResult, ...]
     final_add_mm: float
-    inserted: bool
+    inserted: bool | None
     pokes: tuple[Poke, ...]
     insertion_max_force_n: float
     insertion_depth_m: float
@@ -228,11 +231,18 @@ class EvaluationResult:
                 "policy": key[5],
                 "episodes": len(episodes),
                 "final_add_mm_mean": float(np.mean([e.final_add_mm for e in episodes])),
-                "inserted": sum(e.inserted for e in episodes),
+                "inserted": insertions(episodes)[0],
+                "insertions_known": insertions(episodes)[1],
                 "pokes_mean": float(np.mean([len(e.pokes) for e in episodes])),
             }
             for key, episodes in groups.items()
         ]
+
+
+def insertions(episodes: Iterable[EpisodeResult]) -> tuple[int, int]:
+    """(successes, attempts) over the episodes whose insertion is known."""
+    known = [episode.inserted for episode in episodes if episode.inserted is not None]
+    return sum(known), len(known)
 
 
 def _jsonable(value: Any) -> Any:

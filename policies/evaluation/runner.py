@@ -38,12 +38,12 @@ import functools
 import io
 import itertools
 import json
+import os
 import time
-import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
-import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
@@ -55,45 +55,18 @@ from policies.evaluation.best_fixed import play_fixed_sequences, select_best_fix
 from policies.evaluation.config import BEST_FIXED, HINDSIGHT, EvaluationConfig, object_label
 from policies.evaluation.hindsight import hindsight_best
 from policies.evaluation.journal import Journal
-from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
+from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult, _jsonable
+from policies.evaluation.rngs import episode_rngs, policy_rng
 from policies.scripted import make_policy
 from policies.stamp import Stamp
 from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
+from tacgraph_gym.envs.recording import RecordedStep, Recording, write_recording
+from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.world import TactileWorld
 from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
 
 __all__ = ["EvaluationConfig", "episode_rngs", "policy_rng", "run_evaluation"]
-
-
-def episode_rngs(
-    episode_seed: int, object_name: str, estimator: str, regime: str, tactile: str, policy: str
-) -> tuple[np.random.Generator, np.random.Generator]:
-    """The (tactile-source, estimator) generators of one episode (see the module docstring).
-
-    Keys are ``zlib.crc32`` of the "|"-joined names, so they are stable across processes and
-    Python versions (``hash()`` of a string is not).
-    """
-    return _keyed_rng(episode_seed, object_name, regime, tactile, policy), _keyed_rng(
-        episode_seed, object_name, estimator, regime, tactile, policy
-    )
-
-
-def policy_rng(
-    episode_seed: int, object_name: str, regime: str, tactile: str, policy: str
-) -> np.random.Generator:
-    """The policy's generator of one episode.
-
-    It is keyed like the tactile source's, not by the estimator, so a random policy makes
-    the same pokes for every estimator (under a tag of its own, so its draws are not the
-    sensor's).
-    """
-    return _keyed_rng(episode_seed, "policy", object_name, regime, tactile, policy)
-
-
-def _keyed_rng(episode_seed: int, *names: str) -> np.random.Generator:
-    key = zlib.crc32("|".join(names).encode("utf-8"))
-    return np.random.default_rng([episode_seed, key])
 
 
 @dataclass(frozen=True)
@@ -109,10 +82,25 @@ class _Task:
     seed: int
 
 
+@dataclass(frozen=True)
+class _Extras:
+    """What a run keeps besides the results: pictures and recordings.
+
+    Attributes:
+        thumbnails: Picture each policy's first grasp of every cell.
+        record_dir: Write each policy's episodes there as recordings (None: none).
+        provenance: The run's stamp, for the recordings.
+    """
+
+    thumbnails: bool = False
+    record_dir: str | None = None
+    provenance: tuple[tuple[str, str], ...] = ()
+
+
 def _run_task(
     config: EvaluationConfig,
     estimator_specs: dict[str, EstimatorSpec],
-    thumbnails: bool,
+    extras: _Extras,
     task: _Task,
 ) -> list[EpisodeResult]:
     """The task's episodes: the policy's at its budget, or a reference's at each.
@@ -124,8 +112,9 @@ def _run_task(
         estimator_specs: name -> its :class:`~estimation.registry.EstimatorSpec`, resolved in
             the parent process so that estimators registered at run time reach the workers
             too.
-        thumbnails: Picture the policy's episode on the first grasp of each cell
-            (:attr:`EpisodeResult.thumbnail_png`); the references' are not pictured.
+        extras: Pictures (the policy's episode on the first grasp of each cell,
+            :attr:`EpisodeResult.thumbnail_png`) and recordings of the policy's episodes; the
+            references' episodes are neither pictured nor recorded.
         task: Which grasp, policy and budget(s).
     """
     if task.policy == HINDSIGHT:
@@ -139,8 +128,8 @@ def _run_task(
             lambda pokes, budget: _play(config, estimator_specs, task, budget, pokes),
             task.budgets,
         )
-    picture = thumbnails and task.seed == config.seed
-    return [_play(config, estimator_specs, task, task.budgets[0], None, picture)]
+    picture = extras.thumbnails and task.seed == config.seed
+    return [_play(config, estimator_specs, task, task.budgets[0], None, picture, extras)]
 
 
 def _play(
@@ -150,6 +139,7 @@ def _play(
     budget: int,
     pokes_given: Sequence[Poke] | None,
     thumbnail: bool = False,
+    extras: _Extras | None = None,
 ) -> EpisodeResult:
     """Runs one episode: grasp, reset, pokes with updates, insertion.
 
@@ -166,6 +156,7 @@ def _play(
         pokes_given: Make exactly these pokes instead of asking the task's policy (the
             hindsight search's replays).
         thumbnail: Picture the last step before the insertion (:func:`episode_thumbnail`).
+        extras: Where to record the episode (:mod:`tacgraph_gym.envs.recording`), if at all.
     """
     start = time.perf_counter()
     label = object_label(task.object_spec)
@@ -185,6 +176,7 @@ def _play(
             policy.reset(episode.scene, rng, budget)
         step = episode.reset(task.seed, sensor_rng, estimator_rng)
         steps = [StepResult.of(step)]
+        played = [step]
         pokes: list[Poke] = []
         while len(pokes) < budget:
             if policy is None:
@@ -199,8 +191,11 @@ def _play(
             step = episode.poke(poke)
             pokes.append(poke)
             steps.append(StepResult.of(step))
+            played.append(step)
         picture = episode_thumbnail(world, step) if thumbnail else None
         insertion = episode.insert()
+        if extras is not None and extras.record_dir is not None:
+            _record(config, task, budget, label, world, played, insertion, extras)
     return EpisodeResult(
         object=label,
         estimator=task.estimator,
@@ -247,6 +242,42 @@ def episode_thumbnail(world: TactileWorld, step: EpisodeStep) -> str:
     buffer = io.BytesIO()
     sheet.save(buffer, format="PNG", optimize=True)
     return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def recording_name(task: _Task, label: str, budget: int) -> str:
+    """The file name of a task's recording: its names, budget, clearance and seed."""
+    parts = [label, task.estimator, task.regime, task.policy, f"b{budget}",
+             f"c{task.clearance_mm:g}", f"s{task.seed}"]  # fmt: skip
+    return (
+        "_".join("".join(c if c.isalnum() or c in "-." else "-" for c in p) for p in parts) + ".h5"
+    )
+
+
+def _record(
+    config: EvaluationConfig,
+    task: _Task,
+    budget: int,
+    label: str,
+    world: TactileWorld,
+    played: list[EpisodeStep],
+    insertion: InsertionResult,
+    extras: _Extras,
+) -> None:
+    """Writes the episode's recording into ``extras.record_dir``."""
+    assert extras.record_dir is not None
+    episode = {"object": label, "estimator": task.estimator, "regime": task.regime,
+               "tactile": config.tactile, "policy": task.policy, "seed": task.seed,
+               "budget": budget, "clearance_mm": task.clearance_mm}  # fmt: skip
+    recording = Recording(
+        episode=episode,
+        object_mesh=world.object.mesh,
+        environment_mesh=world.environment.mesh,
+        steps=tuple(RecordedStep(s.frame, s.observation, s.estimate) for s in played),
+        insertion=insertion,
+        provenance=dict(extras.provenance),
+        config=_jsonable(dataclasses.asdict(config)),
+    )
+    write_recording(Path(extras.record_dir) / recording_name(task, label, budget), recording)
 
 
 def task_key(task: _Task) -> str:
@@ -325,6 +356,7 @@ def run_evaluation(
     journal: Journal | None = None,
     backend: Backend | None = None,
     thumbnails: bool = False,
+    record_dir: str | os.PathLike | None = None,
 ) -> EvaluationResult:
     """Runs every episode of ``config`` and returns the results (see the module docstring).
 
@@ -346,6 +378,9 @@ def run_evaluation(
         backend: Where the grasps run; None: ``Backend("process", config.workers)``.
         thumbnails: Picture each policy's episode on the first grasp of every cell
             (object, regime, clearance, budget, estimator, policy), for the HTML report.
+        record_dir: Write every episode of the policies (not the references' replays) there,
+            one HDF5 file each (:mod:`tacgraph_gym.envs.recording`); a folder the workers
+            can write to.
 
     Raises:
         ValueError, FileNotFoundError: For an object that does not load.
@@ -364,7 +399,12 @@ def run_evaluation(
         results += done.get(task_key(task), [])
     todo = [task for task in tasks if task_key(task) not in done]
 
-    finished = backend.map(functools.partial(_run_task, config, specs, thumbnails), todo)
+    extras = _Extras(
+        thumbnails=thumbnails,
+        record_dir=None if record_dir is None else str(record_dir),
+        provenance=tuple((key, str(value)) for key, value in stamp.to_json().items()),
+    )
+    finished = backend.map(functools.partial(_run_task, config, specs, extras), todo)
     # closing: an error here (the journal's disk full, Ctrl-C) cancels the tasks at once.
     with tqdm(
         total=len(tasks), initial=len(tasks) - len(todo), desc="evaluate", unit="grasp",

@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from estimation.geometry.se3 import transform_points
-from estimation.validate import check_output_dir
+from estimation.validate import check_output_dir, check_seed
 from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection
 from tacgraph_gym.sim.objects import load_object
@@ -54,6 +54,7 @@ def render_episode(
     from tacgraph_gym.envs.episode import EpisodeRunner
     from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
+    check_seed("--seed", seed)
     out = check_output_dir("--out", out_dir)
     paths: list[Path] = []
     with TactileWorld(WorldConfig(object=object_spec)) as world:

@@ -32,6 +32,7 @@ from tacgraph_gym.sim.bullet import BulletSim
 from tacgraph_gym.sim.camera import CameraConfig, view_projection, vision_point_cloud
 from tacgraph_gym.sim.environment import EnvironmentConfig, build_environment, load_environment
 from tacgraph_gym.sim.fixture import build_fixture
+from tacgraph_gym.sim.frame import Frame, Truth
 from tacgraph_gym.sim.grasp_sampler import Grasp, GraspSampler, GripperConfig
 from tacgraph_gym.sim.grasp_spring import ElasticGrasp, ElasticGraspConfig, SpringState
 from tacgraph_gym.sim.insertion import (
@@ -43,7 +44,7 @@ from tacgraph_gym.sim.insertion import (
 from tacgraph_gym.sim.objects import load_object
 from tacgraph_gym.sim.overlay import ESTIMATE_RGB, TRUTH_RGB, CameraView, compose, rgba
 from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, WORLD_R_GRIPPER_HOME, Poke, free_travel_m
-from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
+from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
 
 __all__ = ["Frame", "MotionConfig", "TactileWorld", "Truth", "WorldConfig"]
 
@@ -131,59 +132,6 @@ class WorldConfig:
                 f"WorldConfig.time_step_s must be at most 0.01 s (the grasp spring is stiff), "
                 f"got {self.time_step_s}"
             )
-
-
-@dataclass(frozen=True, eq=False)
-class Truth:
-    """Ground truth from the simulator at one frame.
-
-    Attributes:
-        gripper_T_object_rest: (4, 4) rest pose o_r.
-        world_T_object: (4, 4) object pose o_t.
-        in_hand_T: (4, 4) in-hand displacement δ_t, gripper frame: o_t = g_t · δ_t · o_r.
-        contact_point_world: (3,) m summary contact point c_t, or None without contact.
-        contact_force_world: (3,) N force on the object from the environment f_t, or None.
-        grasp_wrench: (6,) [N, N·m] force then torque about the gripper origin, gripper frame,
-            caused by the contact (what the pads transmit; zero without contact).
-    """
-
-    gripper_T_object_rest: np.ndarray
-    world_T_object: np.ndarray
-    in_hand_T: np.ndarray
-    contact_point_world: np.ndarray | None
-    contact_force_world: np.ndarray | None
-    grasp_wrench: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class Frame:
-    """What the robot observes at one step, and the truth behind it.
-
-    Attributes:
-        t: Step index: 0 after the grasp, then one per poke.
-        world_T_gripper: (4, 4) gripper pose g_t (proprioception).
-        left, right: The two pads' readings.
-        vision_points_world: (N, 3) m camera cloud at t = 0 in the vision regime, else None.
-        truth: Ground truth.
-        poke: The poke that produced this frame (None at t = 0).
-        travel_m: How far the gripper moved along the poke before stopping (0 at t = 0).
-        gripper_gap_m: Distance between the two undeformed gels (the finger opening).
-    """
-
-    t: int
-    world_T_gripper: np.ndarray
-    left: PadReading
-    right: PadReading
-    vision_points_world: np.ndarray | None
-    truth: Truth
-    poke: Poke | None = None
-    travel_m: float = 0.0
-    gripper_gap_m: float = 0.0
-
-    @property
-    def in_contact(self) -> bool:
-        """Whether the object touches the environment (or the fixture) at this frame."""
-        return self.truth.contact_point_world is not None
 
 
 class TactileWorld:

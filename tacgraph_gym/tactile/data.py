@@ -40,7 +40,7 @@ import zipfile
 from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -50,11 +50,14 @@ from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
 from estimation.tactile.inputs import PadGeometry, pool_depth, pool_rgb
 from estimation.tactile.training import SAMPLE_FIELDS
 from estimation.validate import check_int, check_number, check_output_dir, check_positive_int
+from tacgraph_gym.sim.frame import Frame
 from tacgraph_gym.sim.grasp_spring import ElasticGrasp
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.pokes import Poke
-from tacgraph_gym.sim.world import Frame, TactileWorld, WorldConfig
 from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
+
+if TYPE_CHECKING:
+    from tacgraph_gym.sim.world import TactileWorld
 
 __all__ = ["KINDS", "TactileDataConfig", "make_shard", "make_tactile_data", "pad_geometry"]
 
@@ -143,6 +146,8 @@ class _Collector:
     def world(self, name: str) -> TactileWorld:
         """The open world of object ``name``, opened on first use."""
         if name not in self.worlds:
+            from tacgraph_gym.sim.world import TactileWorld, WorldConfig  # PyBullet loads here
+
             world = TactileWorld(WorldConfig(object=name))
             self.worlds[name] = world
             self.renderers[name] = PadRenderer(world.object.mesh, world.config.pad)

@@ -34,7 +34,7 @@ from estimation.tactile import WEIGHTS_DIR
 from estimation.tactile.inputs import deproject
 from estimation.tactile.models import TactileModels, TactilePrediction
 from estimation.validate import check_generator, check_positive_int
-from tacgraph_gym.sim.world import Frame
+from tacgraph_gym.sim.frame import Frame
 from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
 from tacgraph_gym.tactile.source import check_frame, frame_observation, subsample_rows
 

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from estimation.config_checks import check_fields
 from estimation.interface import Observation
 from estimation.validate import check_generator, check_int, check_number
-from tacgraph_gym.sim.world import Frame
+from tacgraph_gym.sim.frame import Frame
 from tacgraph_gym.tactile.source import check_frame, frame_observation, subsample_rows
 
 __all__ = ["OracleNoiseConfig", "OracleTactileSource"]

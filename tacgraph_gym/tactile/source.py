@@ -22,7 +22,7 @@ from estimation.interface import Observation
 from estimation.lazy import import_object
 from estimation.tactile import shipped_weights_present
 from estimation.validate import check_choice
-from tacgraph_gym.sim.world import Frame
+from tacgraph_gym.sim.frame import Frame
 
 __all__ = [
     "TACTILE_SOURCES",

@@ -1,0 +1,154 @@
+"""``tacgraph replay``: estimators run on recorded episodes, with no simulator.
+
+Each recording (:mod:`tacgraph_gym.envs.recording`, from ``tacgraph evaluate --record`` or
+written from a robot's logs) is replayed with each estimator asked for. Its tactile inputs are
+either the recorded ones (``recorded``: the observations the loop's tactile source gave) or
+made again from the recorded pad images (``learned``: the learned models on the RGB images and
+marker fields). The estimator is reset with the t = 0 observation and updated with each later
+one, and scored against the recorded truth, as the loop scores it. The generators are keyed as
+the evaluation keys them (:func:`policies.evaluation.runner.episode_rngs`), so the recorded
+estimator on the recorded inputs gives the recorded estimates, bit for bit.
+
+There is no simulator to insert with: an episode's ``inserted`` is the recorded insertion's
+outcome where its final rest-pose estimate is the recorded one exactly, and None (not known)
+otherwise. Nothing here imports PyBullet.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from estimation.interface import Estimate, Scene
+from estimation.registry import ESTIMATORS
+from estimation.validate import check_choice
+from policies.evaluation.config import EvaluationConfig
+from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
+from policies.evaluation.rngs import episode_rngs
+from policies.stamp import Stamp
+from tacgraph_gym.envs.recording import Recording, read_recording
+from tacgraph_gym.envs.scoring import EpisodeStep, StepScorer
+
+__all__ = ["REPLAY_TACTILE", "replay", "replay_episode"]
+
+#: Where a replay's tactile inputs come from.
+REPLAY_TACTILE = ("recorded", "learned")
+
+
+def replay_episode(recording: Recording, estimator: str, tactile: str) -> EpisodeResult:
+    """One recording replayed with ``estimator`` on ``tactile`` inputs (module docstring).
+
+    Raises:
+        ValueError: For an unknown estimator or tactile choice.
+    """
+    check_choice("estimator", estimator, ESTIMATORS)
+    check_choice("tactile", tactile, REPLAY_TACTILE)
+    start = time.perf_counter()
+    names = recording.episode
+    source_name = names["tactile"] if tactile == "recorded" else tactile
+    sensor_rng, estimator_rng = episode_rngs(
+        int(names["seed"]), names["object"], estimator, names["regime"], source_name,
+        names["policy"],
+    )  # fmt: skip
+    source = None
+    if tactile == "learned":
+        from tacgraph_gym.tactile.source import make_tactile_source
+
+        source = make_tactile_source("learned")
+    scene = Scene(recording.object_mesh, recording.environment_mesh)
+    scorer = StepScorer(recording.object_mesh)
+    model = ESTIMATORS[estimator].build(estimator)
+    steps: list[StepResult] = []
+    estimate: Estimate | None = None
+    for recorded in recording.steps:
+        observation = (
+            recorded.observation if source is None else source.observe(recorded.frame, sensor_rng)
+        )
+        began = time.perf_counter()
+        if estimate is None:
+            estimate = model.reset(scene, observation, estimator_rng)
+        else:
+            estimate = model.update(observation)
+        update_ms = 1e3 * (time.perf_counter() - began)
+        steps.append(StepResult.of(EpisodeStep(recorded.frame, observation, estimate, update_ms,
+                                               scorer)))  # fmt: skip
+    assert estimate is not None
+    last = recording.steps[-1].estimate
+    same = last is not None and np.array_equal(
+        last.gripper_T_object_rest, estimate.gripper_T_object_rest
+    )
+    insertion = recording.insertion
+    return EpisodeResult(
+        object=names["object"],
+        estimator=estimator,
+        regime=names["regime"],
+        tactile=source_name,
+        policy=names["policy"],
+        seed=int(names["seed"]),
+        budget=int(names["budget"]),
+        clearance_mm=float(names["clearance_mm"]),
+        steps=tuple(steps),
+        final_add_mm=steps[-1].add_mm,
+        inserted=insertion.success if (same and insertion is not None) else None,
+        pokes=tuple(s.frame.poke for s in recording.steps[1:] if s.frame.poke is not None),
+        insertion_max_force_n=insertion.max_force_n if same and insertion else float("nan"),
+        insertion_depth_m=insertion.depth_m if same and insertion else float("nan"),
+        wall_s=time.perf_counter() - start,
+    )
+
+
+def replay(
+    files: Sequence[str | os.PathLike],
+    estimators: Sequence[str],
+    tactile: str = "recorded",
+    command: str | None = None,
+) -> EvaluationResult:
+    """Every recording replayed with every estimator, as one evaluation result.
+
+    The result's config lists the recordings' objects, regimes, policies, budgets, clearances
+    and seeds; they must make one seed range (as ``tacgraph report`` requires) and share one
+    tactile source.
+
+    Raises:
+        FileNotFoundError, ValueError: For a file that is not a recording, an unknown
+            estimator, or recordings that do not make one run.
+    """
+    if not files:
+        raise ValueError("give at least one recording (.h5)")
+    for name in estimators:
+        check_choice("estimator", name, ESTIMATORS)
+    check_choice("tactile", tactile, REPLAY_TACTILE)
+    stamp = Stamp.collect(command)
+    start = time.perf_counter()
+    recordings = [read_recording(Path(path)) for path in files]
+    episodes = [
+        replay_episode(recording, name, tactile) for recording in recordings for name in estimators
+    ]
+    sources = {recording.episode["tactile"] for recording in recordings}
+    if len(sources) > 1 and tactile == "recorded":
+        raise ValueError(f"the recordings' tactile sources differ: {', '.join(sorted(sources))}")
+    seeds = sorted({episode.seed for episode in episodes})
+    if seeds != list(range(seeds[0], seeds[-1] + 1)):
+        raise ValueError(f"the recordings' seeds are not one range: {seeds}")
+
+    def unique(values: list) -> tuple:
+        return tuple(dict.fromkeys(values))
+
+    config = EvaluationConfig(
+        objects=unique([e.object for e in episodes]),
+        estimators=tuple(estimators),
+        regimes=unique([e.regime for e in episodes]),
+        tactile=episodes[0].tactile,
+        policies=unique([e.policy for e in episodes]),
+        budgets=unique([e.budget for e in episodes]),
+        clearances_mm=unique([e.clearance_mm for e in episodes]),
+        episodes=len(seeds),
+        seed=seeds[0],
+        workers=1,
+        check_files=False,
+    )
+    return EvaluationResult(config, tuple(episodes), time.perf_counter() - start, stamp)

@@ -1,0 +1,162 @@
+"""``evaluate --record`` and ``tacgraph replay``: the loop's estimates again, bit for bit, with
+no simulator; a recording written by hand with h5py, as a robot's logs would be, replays."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+import trimesh
+
+from policies.cli import main
+from policies.replay import replay
+from tacgraph_gym.envs.recording import RECORDING_FORMAT, read_recording
+
+TIMING = ("update_ms", "wall_s", "thumbnail_png")
+RUN = ["evaluate", "--objects", "wrench", "--policies", "scripted", "--budgets", "2"]
+RUN += ["--episodes", "1", "--seed", "5", "--workers", "1", "--tactile"]
+
+
+def _episodes(path) -> list:
+    def strip(value):
+        if isinstance(value, dict):
+            return {key: strip(item) for key, item in value.items() if key not in TIMING}
+        if isinstance(value, list):
+            return [strip(item) for item in value]
+        return value
+
+    return strip(json.loads(path.read_text())["episodes"])
+
+
+@pytest.fixture(scope="module", params=["oracle", "learned"])
+def recorded(request, tmp_path_factory):
+    """One episode in the loop, recorded, on each tactile source: (folder, its .h5 files)."""
+    folder = tmp_path_factory.mktemp(f"record-{request.param}")
+    argv = [
+        *RUN,
+        request.param,
+        "--record",
+        str(folder / "rec"),
+        "--json",
+        str(folder / "loop.json"),
+    ]
+    assert main(argv) == 0
+    return folder, sorted((folder / "rec").glob("*.h5"))
+
+
+def test_a_recording_holds_the_episode(recorded):
+    _, files = recorded
+    (path,) = files
+    recording = read_recording(path)
+    assert recording.episode["object"] == "wrench" and recording.episode["seed"] == 5
+    assert [step.frame.t for step in recording.steps] == [0, 1, 2]
+    assert recording.steps[0].frame.left.rgb.dtype == np.uint8
+    assert recording.steps[1].frame.poke is not None and recording.insertion is not None
+    assert recording.provenance["version"] and recording.config["objects"] == ["wrench"]
+    assert len(recording.steps[-1].estimate.particles) > 1
+
+
+def test_replay_gives_the_loops_estimates_bit_for_bit_without_pybullet(recorded):
+    folder, files = recorded
+    out = folder / "replay.json"
+    code = (
+        "import sys; from policies.cli import main; code = main(sys.argv[1:]); "
+        "assert 'pybullet' not in sys.modules, 'pybullet was imported'; sys.exit(code)"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, "replay", *map(str, files), "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert _episodes(out) == _episodes(folder / "loop.json")
+
+
+def test_the_learned_models_on_the_recorded_pads_give_the_loops_inputs(recorded):
+    folder, files = recorded
+    loop = _episodes(folder / "loop.json")
+    if loop[0]["tactile"] != "learned":
+        pytest.skip("the learned models remake the learned source's inputs only")
+    result = replay(files, ["tacgraph"], tactile="learned")
+    ours = [episode.to_json() for episode in result.episodes]
+    for key in TIMING:
+        for episode in ours:
+            episode.pop(key, None)
+            for step in episode["steps"]:
+                step.pop(key, None)
+    assert json.loads(json.dumps(ours)) == loop
+
+
+def test_another_estimator_replays_with_its_insertion_unknown(recorded, capsys):
+    _, files = recorded
+    result = replay(files, ["icp"])
+    (episode,) = result.episodes
+    assert episode.estimator == "icp" and episode.inserted is None
+    assert np.isfinite(episode.final_add_mm) and len(episode.steps) == 3
+
+
+def _box_points(extents, faces_x, count, rng):
+    """Points on the ±x faces of a box centred at the origin (a pad's contact patch)."""
+    points = rng.uniform(-0.5, 0.5, (count, 3)) * extents
+    points[:, 0] = np.where(rng.uniform(size=count) < 0.5, -1, 1) * extents[0] / 2
+    return points[np.isin(np.sign(points[:, 0]), faces_x)]
+
+
+def test_a_recording_written_by_hand_with_h5py_replays(tmp_path):
+    """A robot user's file: their meshes, pad images, tracked markers, their own observations."""
+    rng = np.random.default_rng(0)
+    extents = np.array([0.02, 0.02, 0.06])
+    peg = trimesh.creation.box(extents=extents)
+    plate = trimesh.creation.box(extents=(0.3, 0.3, 0.02))
+    plate.apply_translation((0.0, 0.0, -0.01))
+    gripper_T_rest = np.eye(4)
+    world_T_gripper = np.eye(4)
+    world_T_gripper[:3, 3] = (0.0, 0.0, 0.1)
+    path = tmp_path / "robot.h5"
+    with h5py.File(path, "w") as file:
+        file.attrs["format"] = RECORDING_FORMAT
+        file.attrs["episode"] = json.dumps({
+            "object": "my_peg", "estimator": "tacgraph", "regime": "tactile",
+            "tactile": "learned", "policy": "teleop", "seed": 0, "budget": 0,
+            "clearance_mm": 3.0,
+        })  # fmt: skip
+        for name, mesh in (("object", peg), ("environment", plate)):
+            file[f"scene/{name}/vertices"] = mesh.vertices
+            file[f"scene/{name}/faces"] = mesh.faces
+        step = file.create_group("steps/000")
+        step.attrs.update({"t": 0, "travel_m": 0.0, "gripper_gap_m": 0.02})
+        step["world_T_gripper"] = world_T_gripper
+        for side in ("left", "right"):
+            pad = step.create_group(f"pads/{side}")
+            pad["rgb"] = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+            pad["marker_rest_px"] = rng.uniform(0, 160, (63, 2))
+            pad["marker_shift_px"] = np.zeros((63, 2))
+            pad["gripper_T_pad"] = np.eye(4)
+        truth = step.create_group("truth")
+        truth["gripper_T_object_rest"] = gripper_T_rest
+        truth["world_T_object"] = world_T_gripper @ gripper_T_rest
+        truth["in_hand_T"] = np.eye(4)
+        truth["grasp_wrench"] = np.zeros(6)
+        seen = step.create_group("observation")
+        seen["world_T_gripper"] = world_T_gripper
+        seen["points_gripper"] = _box_points(extents, (-1, 1), 600, rng)
+        seen["in_hand_T"] = np.eye(4)
+        seen["grasp_wrench"] = np.zeros(6)
+        seen.attrs.update({"in_contact": False, "gripper_gap_m": 0.02})
+    result = replay([path], ["tacgraph"])
+    (episode,) = result.episodes
+    assert episode.object == "my_peg" and episode.policy == "teleop"
+    assert episode.inserted is None and len(episode.steps) == 1
+    assert np.isfinite(episode.steps[0].add_mm)
+
+
+def test_a_file_that_is_not_a_recording_is_named(tmp_path, capsys):
+    bad = tmp_path / "x.h5"
+    bad.write_text("not hdf5")
+    assert main(["replay", str(bad)]) == 2
+    assert "x.h5 is not a readable recording" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "none.h5")]) == 2
+    assert "no recording" in capsys.readouterr().err
