@@ -132,8 +132,12 @@ def replay(
     if len(sources) > 1 and tactile == "recorded":
         raise ValueError(f"the recordings' tactile sources differ: {', '.join(sorted(sources))}")
     seeds = sorted({episode.seed for episode in episodes})
-    if seeds != list(range(seeds[0], seeds[-1] + 1)):
-        raise ValueError(f"the recordings' seeds are not one range: {seeds}")
+    if seeds[-1] - seeds[0] + 1 != len(seeds):
+        shown = ", ".join(map(str, seeds[:8])) + (" ..." if len(seeds) > 8 else "")
+        raise ValueError(
+            f"the recordings' seeds are not one range ({shown}): replay each run of "
+            "consecutive seeds on its own, and merge the results with tacgraph report"
+        )
 
     def unique(values: list) -> tuple:
         return tuple(dict.fromkeys(values))

@@ -18,21 +18,31 @@ which registers the ids, in each worker.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+import tacgraph_gym
 from estimation.config_checks import check_fields
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate
 from estimation.registry import ESTIMATORS, make_estimator
-from estimation.validate import check_choice, check_int, check_number, check_positive, check_seed
+from estimation.validate import (
+    check_choice,
+    check_int,
+    check_number,
+    check_output_dir,
+    check_positive,
+    check_seed,
+)
 from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
 from tacgraph_gym.envs.observation import (
     estimate_observation,
@@ -41,6 +51,7 @@ from tacgraph_gym.envs.observation import (
     tactile_image_space,
 )
 from tacgraph_gym.sim.camera import CameraConfig
+from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 from tacgraph_gym.sim.pokes import (
@@ -142,6 +153,9 @@ class PegInsertionConfig:
             object's centre.
         world: The world's other settings; its ``object``, ``vision`` and
             ``env.clearance_m`` are replaced by the fields above.
+        record_dir: Write every finished episode to this folder as an HDF5 recording
+            (:mod:`tacgraph_gym.envs.recording`; policy ``"env"``, seed the ``reset`` seed, or
+            the world's grasp seed without one); None records nothing.
 
     Raises:
         ValueError: For an unknown estimator or tactile source (the message lists the known
@@ -170,6 +184,7 @@ class PegInsertionConfig:
         default_factory=lambda: CameraConfig(distance_m=0.2, yaw_deg=45.0, pitch_deg=-20.0)
     )
     world: WorldConfig = field(default_factory=WorldConfig)
+    record_dir: str | None = None
 
     def __post_init__(self):
         # Every field's type (flags, the render size, the nested configs), and the size > 0.
@@ -194,6 +209,10 @@ class PegInsertionConfig:
             )
         if not -1.0 <= check_number("commit_threshold", self.commit_threshold) < 1.0:
             raise ValueError(f"commit_threshold must be in [-1, 1), got {self.commit_threshold}")
+        if self.record_dir is not None:
+            object.__setattr__(
+                self, "record_dir", str(check_output_dir("record_dir", self.record_dir))
+            )
 
     def world_config(self, object_spec: str | os.PathLike | None = None) -> WorldConfig:
         """The world of this env, holding ``object_spec`` (default: ``object``)."""
@@ -208,6 +227,9 @@ class _Episode:
 
     step: EpisodeStep
     log_det: float | None
+    world_seed: int = 0
+    steps: list[EpisodeStep] = field(default_factory=list)
+    reset_seed: int | None = None
     pokes_used: int = 0
     done: bool = False
     final_render: np.ndarray | None = None
@@ -352,7 +374,8 @@ class PegInsertionEnv(gym.Env):
     image of the scene at the latest step, the estimated object (yellow-olive) and contact
     (purple) drawn beside the true ones (green, red) as in the paper's figures, with a legend,
     a 20 mm scale bar at the object, the estimate's ADD and contact error, and the last poke's
-    direction; after the end, the image of the last step before the insertion.
+    direction; after the end, the scene at the end of the insertion's descent, with its
+    outcome, peak force, tip depth and the final ADD.
 
     Fewer particles make each update faster, e.g.
     ``estimator_kwargs={"config": TacGraphConfig(particles=4)}`` (``tacgraph bench`` times
@@ -385,6 +408,7 @@ class PegInsertionEnv(gym.Env):
         self.config = dataclasses.replace(config or PegInsertionConfig(), **fields)
         self.render_mode = render_mode
         self._closed = False
+        self._recorded = 0  # episodes written to record_dir
         self._episode: _Episode | None = None
         self._object_set = OBJECT_SETS.get(str(self.config.object))
         held = self.config.object if self._object_set is None else self._object_set[0]
@@ -419,7 +443,7 @@ class PegInsertionEnv(gym.Env):
         estimator_rng = np.random.default_rng(self.np_random.integers(2**63))
         self._episode = None
         step = self._runner.reset(world_seed, tactile_rng, estimator_rng)
-        self._episode = _Episode(step, _log_det(step.estimate))
+        self._episode = _Episode(step, _log_det(step.estimate), world_seed, [step], seed)
         return self._observation(), self._info()
 
     def step(self, action):
@@ -439,14 +463,17 @@ class PegInsertionEnv(gym.Env):
                 terms["information"] = cfg.information_weight * nats
             terms["poke_cost"] = -cfg.poke_cost
             episode.step = step
+            episode.steps.append(step)
             episode.log_det = log_det if log_det is not None else episode.log_det
             episode.pokes_used += 1
             episode.last_poke = poke
         insertion = None
         if poke is None or episode.pokes_used >= cfg.max_pokes:
-            if self.render_mode == "rgb_array":
-                episode.final_render = self._render_latest()  # the world cannot after insert()
             insertion = self._runner.insert()
+            if self.render_mode == "rgb_array":
+                episode.final_render = self._render_insertion(insertion)
+            if cfg.record_dir is not None:
+                self._record(episode, insertion)
             episode.done = True
             if insertion.success:
                 terms["success_bonus"] = cfg.success_bonus
@@ -601,6 +628,56 @@ class PegInsertionEnv(gym.Env):
             scale_at_world_m=center,
             poke_direction_world=None if poke is None else poke.direction_world,
             poke_end_world_m=None if poke is None else frame.world_T_gripper[:3, 3],
+        )
+
+    def _record(self, episode: _Episode, insertion: InsertionResult) -> None:
+        """Writes the finished episode into ``record_dir`` (see :class:`PegInsertionConfig`)."""
+        from tacgraph_gym.envs.recording import RecordedStep, Recording, write_recording
+
+        cfg = self.config
+        self._recorded += 1
+        names = {
+            "object": self.object_name, "estimator": cfg.estimator,
+            "regime": "vision+tactile" if cfg.vision else "tactile", "tactile": cfg.tactile,
+            "policy": "env", "budget": cfg.max_pokes, "clearance_mm": cfg.clearance_mm,
+            "seed": episode.world_seed if episode.reset_seed is None else episode.reset_seed,
+            "world_seed": episode.world_seed,
+        }  # fmt: skip
+        recording = Recording(
+            episode=names,
+            object_mesh=self._world.object.mesh,
+            environment_mesh=self._world.environment.mesh,
+            steps=tuple(RecordedStep(s.frame, s.observation, s.estimate) for s in episode.steps),
+            insertion=insertion,
+            provenance={"version": tacgraph_gym.__version__},
+            config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+        )
+        assert cfg.record_dir is not None
+        name = f"{self.object_name}_s{episode.world_seed}_{os.getpid()}_{self._recorded:06d}.h5"
+        write_recording(Path(cfg.record_dir) / name, recording)
+
+    def _render_insertion(self, insertion: InsertionResult) -> np.ndarray:
+        """The scene at the end of the insertion's descent, with its outcome."""
+        episode = self._latest()
+        height, width = self.config.render_size_px
+        hole = self._world.fixture.world_T_hole[:3, 3]
+        target = (float(hole[0]), float(hole[1]), float(hole[2]) + 0.03)
+        rgb = self._world.render_scene(
+            width_px=int(width), height_px=int(height), camera=self.config.render_camera,
+            target_world_m=target,
+        )  # fmt: skip
+        outcome = "inserted" if insertion.success else "missed"
+        return annotate_scene(
+            rgb,
+            self._world.scene_camera(int(width), int(height), self.config.render_camera, target),
+            f"{self.object_name}: {outcome} after {episode.pokes_used} pokes",
+            [
+                f"peak force {insertion.max_force_n:.1f} N",
+                f"tip depth {1e3 * insertion.depth_m:.1f} mm",
+                f"final ADD {episode.step.errors.add_mm:.2f} mm",
+            ],
+            scale_at_world_m=np.asarray(target),
+            estimate=False,
         )
 
     def _latest(self) -> _Episode:

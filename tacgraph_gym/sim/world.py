@@ -384,7 +384,7 @@ class TactileWorld:
             speed_m_s=cfg.speed_m_s,
         )
         world_p_vertices = transform_points(self._sim.pose("object"), self._vertices)
-        self._episode = None
+        self._check_episode().inserted = True  # over; the scene can still be rendered
         return insertion_result(world_p_vertices, max_force_n, self.fixture, cfg)
 
     def render_scene(
@@ -420,7 +420,7 @@ class TactileWorld:
             estimate_world_T_object: (4, 4) estimated object pose o_t, or None.
             estimate_contact_world: (3,) m estimated contact point c_t, world frame, or None.
         """
-        self._check_episode()
+        self._check_episode(after_insertion=True)
         overlay = estimate_world_T_object is not None or estimate_contact_world is not None
         if estimate_world_T_object is not None:
             estimate_world_T_object = check_rigid_transform(
@@ -755,7 +755,7 @@ class TactileWorld:
     def _place_gripper_visuals(self) -> None:
         """Puts fingers and palm where the gripper is (only needed for images)."""
         cfg = self.config.gripper
-        gap = self._check_episode().grasp.gap_m
+        gap = self._check_episode(after_insertion=True).grasp.gap_m
         z_mid = cfg.fingertip_z_m - cfg.finger_length_m / 2
         for side, sign in (("left", -1.0), ("right", 1.0)):
             y = sign * (gap / 2 + cfg.finger_thickness_m / 2)
@@ -769,10 +769,14 @@ class TactileWorld:
         if self._closed:
             raise RuntimeError("this TactileWorld is closed; create a new one")
 
-    def _check_episode(self) -> _Episode:
-        """The current episode; refuses a closed world or one without a grasp."""
+    def _check_episode(self, after_insertion: bool = False) -> _Episode:
+        """The current episode; refuses a closed world, or one without a grasp.
+
+        An episode that its insertion ended is refused too, unless ``after_insertion``: its
+        scene may still be drawn.
+        """
         self._check_open()
-        if self._episode is None:
+        if self._episode is None or (self._episode.inserted and not after_insertion):
             raise RuntimeError("no grasp: call reset() first (an insertion ends the episode too)")
         return self._episode
 
@@ -785,3 +789,4 @@ class _Episode:
     grasp: Grasp
     t: int = 0
     max_penetration_m: float = 0.0
+    inserted: bool = False

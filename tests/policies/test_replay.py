@@ -160,3 +160,25 @@ def test_a_file_that_is_not_a_recording_is_named(tmp_path, capsys):
     assert "x.h5 is not a readable recording" in capsys.readouterr().err
     assert main(["replay", str(tmp_path / "none.h5")]) == 2
     assert "no recording" in capsys.readouterr().err
+
+
+def test_the_env_records_each_finished_episode_for_replay(tmp_path):
+    import gymnasium as gym
+
+    import tacgraph_gym  # noqa: F401  (registers the envs)
+    from estimation.tacgraph.config import TacGraphConfig
+
+    kwargs = {"object": "wrench", "tactile": "oracle", "max_pokes": 1,
+              "estimator_kwargs": {"config": TacGraphConfig(particles=2)}}  # fmt: skip
+    with gym.make("TacGraph/PegInsertionDiscrete-v0", record_dir=str(tmp_path), **kwargs) as env:
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            env.step(0)
+    files = sorted(tmp_path.glob("*.h5"))
+    assert len(files) == 2
+    recording = read_recording(files[0])
+    assert recording.episode["policy"] == "env" and len(recording.steps) == 2
+    (episode, _) = replay(files, ["tacgraph"]).episodes
+    assert np.isfinite(episode.final_add_mm)
+    with pytest.raises(ValueError, match="record_dir"):
+        gym.make("TacGraph/PegInsertionDiscrete-v0", record_dir=str(files[0]), **kwargs)

@@ -301,7 +301,11 @@ def test_observations_are_clipped_into_the_space(env):
 
 # ----------------------------------------------------------------------------- rendering
 def _pixels(image: np.ndarray, rgb) -> int:
-    return int(np.all(image == np.asarray(rgb, np.uint8), axis=-1).sum())
+    """Pixels of exactly ``rgb``, outside the legend (its swatches are those colours too)."""
+    height, width = image.shape[:2]
+    scene = image.copy()
+    scene[int(0.7 * height) :, int(0.65 * width) :] = 0
+    return int(np.all(scene == np.asarray(rgb, np.uint8), axis=-1).sum())
 
 
 def test_render_shows_the_estimate_beside_the_truth(env_id):
@@ -313,8 +317,10 @@ def test_render_shows_the_estimate_beside_the_truth(env_id):
         assert _pixels(image, ESTIMATE_RGB) > 50 and _pixels(image, TRUTH_RGB) > 50
         assert info["truth"]["in_contact"]
         assert _pixels(image, TRUTH_CONTACT_RGB) > 5 and _pixels(image, ESTIMATE_CONTACT_RGB) > 5
-        env.step(commit(env))
-        np.testing.assert_array_equal(env.render(), image)  # the end shows the last estimate
+        _, _, _, _, info = env.step(commit(env))
+        final = env.render()  # the end shows the insertion: the object over or in the hole
+        assert final.shape == image.shape and not np.array_equal(final, image)
+        np.testing.assert_array_equal(env.render(), final)  # and keeps showing it
 
 
 def test_subproc_vec_env_runs(env_id):
