@@ -181,7 +181,7 @@ class PegInsertionConfig:
     success_bonus: float = 10.0
     render_size_px: tuple[int, int] = (480, 640)
     render_camera: CameraConfig = field(
-        default_factory=lambda: CameraConfig(distance_m=0.2, yaw_deg=45.0, pitch_deg=-20.0)
+        default_factory=lambda: CameraConfig(distance_m=0.2, yaw_deg=10.0, pitch_deg=-20.0)
     )
     world: WorldConfig = field(default_factory=WorldConfig)
     record_dir: str | None = None
@@ -368,7 +368,7 @@ class PegInsertionEnv(gym.Env):
     | ``tactile_images``, ``tactile_image_stride`` | False, 2 | add the pads' images, strided |
     | ``information_weight``, ``max_information_nats`` | 1.0, 10.0 nats | the information term |
     | ``poke_cost``, ``success_bonus`` | 1.0, 10.0 | the other reward terms |
-    | ``render_size_px``, ``render_camera`` | (480, 640), 0.2 m at 45°, −20° | ``render()`` |
+    | ``render_size_px``, ``render_camera`` | (480, 640), 0.2 m at 10°, −20° | ``render()`` |
 
     ``render_mode="rgb_array"``: ``render()`` returns an (H, W, 3) uint8
     image of the scene at the latest step, the estimated object (yellow-olive) and contact
@@ -670,7 +670,8 @@ class PegInsertionEnv(gym.Env):
         return annotate_scene(
             rgb,
             self._world.scene_camera(int(width), int(height), self.config.render_camera, target),
-            f"{self.object_name}: {outcome} after {episode.pokes_used} pokes",
+            f"{self.object_name}: {outcome} after {episode.pokes_used} "
+            f"poke{'' if episode.pokes_used == 1 else 's'}",
             [
                 f"peak force {insertion.max_force_n:.1f} N",
                 f"tip depth {1e3 * insertion.depth_m:.1f} mm",
@@ -678,6 +679,7 @@ class PegInsertionEnv(gym.Env):
             ],
             scale_at_world_m=np.asarray(target),
             estimate=False,
+            legend=False,
         )
 
     def _latest(self) -> _Episode:

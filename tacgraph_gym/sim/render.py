@@ -2,7 +2,8 @@
 
 For the rest grasp and each of the paper's pokes: the scene with TacGraph's estimate (on the
 default tactile source) over the truth, a legend, a scale bar, the estimate's error and the
-poke's direction (:mod:`tacgraph_gym.sim.scene_figure`); both pads' raw RGB images; and one
+poke's direction (:mod:`tacgraph_gym.sim.scene_figure`), then the open-loop insertion from the
+last estimate at the end of its descent, with its outcome; both pads' raw RGB images; and one
 panel per step with each pad's RGB, depth and marker field, a mm scale and the pad's axes. A
 gallery draws objects side by side at one scale, tip down (``docs/images/procedural_pegs.png``).
 """
@@ -32,6 +33,7 @@ from tacgraph_gym.tactile.pad import GelPadConfig
 
 if TYPE_CHECKING:
     from tacgraph_gym.envs.episode import EpisodeStep
+    from tacgraph_gym.sim.insertion import InsertionResult
 
 __all__ = ["ARROW_SCALE", "render_episode", "render_gallery"]
 
@@ -67,6 +69,8 @@ def render_episode(
             steps.append(runner.poke(poke))
             scene = _scene(world, steps[-1], (index, poke), tactile)
             paths.append(_save(scene, out / f"scene_poke{index}.png"))
+        insertion = runner.insert()
+        paths.append(_save(_insertion_scene(world, insertion, steps[-1]), out / "scene_insert.png"))
         frames = [step.frame for step in steps]
         for frame in frames:
             label = "rest" if frame.t == 0 else f"poke{frame.t}"
@@ -162,6 +166,30 @@ def _scene(
         scale_at_world_m=center,
         poke_direction_world=None if poke is None else poke[1].direction_world,
         poke_end_world_m=None if poke is None else frame.world_T_gripper[:3, 3],
+    )
+
+
+def _insertion_scene(
+    world: TactileWorld, insertion: InsertionResult, last: EpisodeStep
+) -> np.ndarray:
+    """The end of the insertion's descent: the object over or in the hole, and the outcome."""
+    hole = world.fixture.world_T_hole[:3, 3]
+    target = (float(hole[0]), float(hole[1]), float(hole[2]) + 0.03)
+    camera = CameraConfig(distance_m=0.3, yaw_deg=10.0, pitch_deg=-25.0)
+    rgb = world.render_scene(camera=camera, target_world_m=target)
+    outcome = "inserted" if insertion.success else "missed"
+    return annotate_scene(
+        rgb,
+        world.scene_camera(rgb.shape[1], rgb.shape[0], camera, target),
+        f"{world.object.name}: {outcome}, open loop from the estimate after {last.frame.t} pokes",
+        [
+            f"peak force {insertion.max_force_n:5.1f} N",
+            f"tip depth  {1e3 * insertion.depth_m:5.1f} mm",
+            f"final ADD  {last.errors.add_mm:5.2f} mm",
+        ],  # fmt: skip
+        scale_at_world_m=np.asarray(target),
+        estimate=False,
+        legend=False,
     )
 
 

@@ -39,6 +39,7 @@ def annotate_scene(
     poke_direction_world: np.ndarray | None = None,
     poke_end_world_m: np.ndarray | None = None,
     estimate: bool = True,
+    legend: bool = True,
 ) -> np.ndarray:
     """The (H, W, 3) uint8 image ``rgb`` with a legend, a scale bar, a title and figures.
 
@@ -52,6 +53,7 @@ def annotate_scene(
         poke_direction_world: (3,) unit direction of the poke's motion, world frame.
         poke_end_world_m: (3,) m, where the arrow ends (the gripper's tip at the poke).
         estimate: The render shows an estimate: its colours join the legend.
+        legend: Draw the legend (a render without the overlay has the object's own colour).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -70,7 +72,8 @@ def annotate_scene(
     if estimate:
         entries += [(ESTIMATE_RGB, "estimate"), (ESTIMATE_CONTACT_RGB, "estimated contact")]
     handles = [Patch(color=np.array(colour) / 255, label=label) for colour, label in entries]
-    axis.legend(handles=handles, loc="lower right", fontsize=size, framealpha=0.85)
+    if legend:
+        axis.legend(handles=handles, loc="lower right", fontsize=size, framealpha=0.85)
     axis.text(width / 2, 0.02 * height, title, ha="center", va="top", fontsize=size * 1.15,
               bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "none"})  # fmt: skip
     if lines:

@@ -478,14 +478,24 @@ class TactileWorld:
         estimate_contact: np.ndarray | None,
         truth_contact: np.ndarray | None,
     ) -> np.ndarray:
-        """The truth, then the estimate with the true object moved away, composed in one image."""
+        """The truth, then the estimate with the true object moved away, composed in one image.
+
+        The fingers and the palm are see-through: both objects are rendered without them, and
+        a render with them (the gripper's own pixels) is blended in at half strength, so an
+        object the fingers hide still shows.
+        """
         sim, (width_px, height_px) = self._sim, camera.size_px
         view, projection = camera.view, camera.projection
         object_id = sim.body_id("object")
         object_rgba = self._object_rgba
         assert object_rgba is not None, "render_scene adds the estimate's visuals first"
+        gripper = ("finger_left", "finger_right", "palm")
         sim.set_color("object", rgba(TRUTH_RGB))
         try:
+            with_gripper, _, seg = sim.camera_image(view, projection, width_px, height_px)
+            gripper_mask = np.isin(seg, [sim.body_id(name) for name in gripper])
+            for name in gripper:  # render_scene puts them back
+                sim.set_pose(name, _PARKED_T)
             truth_rgb, _, truth_seg = sim.camera_image(view, projection, width_px, height_px)
             estimate_rgb, ghost = truth_rgb, np.zeros(truth_seg.shape, bool)
             if world_T_estimate is not None:
@@ -497,7 +507,7 @@ class TactileWorld:
                 ghost = estimate_seg == sim.body_id("estimate_object")
         finally:
             sim.set_color("object", object_rgba)
-        return compose(
+        composed = compose(
             camera,
             truth_rgb,
             truth_seg == object_id,
@@ -506,6 +516,9 @@ class TactileWorld:
             truth_contact,
             estimate_contact,
         )
+        blend = 0.5 * with_gripper[gripper_mask] + 0.5 * composed[gripper_mask]
+        composed[gripper_mask] = np.round(blend).astype(np.uint8)
+        return composed
 
     def current_truth(self) -> Truth:
         """Ground truth now, without rendering the pads (for tests and debugging)."""
