@@ -32,6 +32,7 @@ from policies.evaluation.rngs import episode_rngs
 from policies.stamp import Stamp
 from tacgraph_gym.envs.recording import Recording, read_recording
 from tacgraph_gym.envs.scoring import EpisodeStep, StepScorer
+from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 
 __all__ = ["REPLAY_TACTILE", "replay", "replay_episode"]
 
@@ -119,19 +120,41 @@ def replay(
     """
     if not files:
         raise ValueError("give at least one recording (.h5)")
+    if not estimators:
+        raise ValueError("give at least one estimator (--estimators)")
     for name in estimators:
         check_choice("estimator", name, ESTIMATORS)
     check_choice("tactile", tactile, REPLAY_TACTILE)
     stamp = Stamp.collect(command)
     start = time.perf_counter()
     recordings = [read_recording(Path(path)) for path in files]
+    config = _config(recordings, estimators, tactile)  # every check before any replay
     episodes = [
         replay_episode(recording, name, tactile) for recording in recordings for name in estimators
     ]
-    sources = {recording.episode["tactile"] for recording in recordings}
+    sources = tuple(
+        Stamp(**{key: (r.provenance or {}).get(key, "unknown") for key in _STAMP_KEYS})
+        for r in recordings
+    )
+    return EvaluationResult(config, tuple(episodes), time.perf_counter() - start, stamp, sources)
+
+
+_STAMP_KEYS = ("command", "version", "commit", "date", "machine")
+
+
+def _config(
+    recordings: Sequence[Recording], estimators: Sequence[str], tactile: str
+) -> EvaluationConfig:
+    """The replay's config, from the recordings; ValueError where they do not make one run."""
+    names = [recording.episode for recording in recordings]
+    keys = [(n["object"], n["regime"], n["policy"], n["budget"], n["clearance_mm"], n["seed"])
+            for n in names]  # fmt: skip
+    if len(set(keys)) < len(keys):
+        raise ValueError("a recording is given twice (the same episode twice): give it once")
+    sources = {n["tactile"] for n in names}
     if len(sources) > 1 and tactile == "recorded":
         raise ValueError(f"the recordings' tactile sources differ: {', '.join(sorted(sources))}")
-    seeds = sorted({episode.seed for episode in episodes})
+    seeds = sorted({int(n["seed"]) for n in names})
     if seeds[-1] - seeds[0] + 1 != len(seeds):
         shown = ", ".join(map(str, seeds[:8])) + (" ..." if len(seeds) > 8 else "")
         raise ValueError(
@@ -139,20 +162,24 @@ def replay(
             "consecutive seeds on its own, and merge the results with tacgraph report"
         )
 
-    def unique(values: list) -> tuple:
-        return tuple(dict.fromkeys(values))
+    def unique(key: str) -> tuple:
+        return tuple(dict.fromkeys(n[key] for n in names))
 
-    config = EvaluationConfig(
-        objects=unique([e.object for e in episodes]),
-        estimators=tuple(estimators),
-        regimes=unique([e.regime for e in episodes]),
-        tactile=episodes[0].tactile,
-        policies=unique([e.policy for e in episodes]),
-        budgets=unique([e.budget for e in episodes]),
-        clearances_mm=unique([e.clearance_mm for e in episodes]),
-        episodes=len(seeds),
-        seed=seeds[0],
-        workers=1,
-        check_files=False,
-    )
-    return EvaluationResult(config, tuple(episodes), time.perf_counter() - start, stamp)
+    noise = (recordings[0].config or {}).get("oracle_noise")
+    try:
+        return EvaluationConfig(
+            objects=unique("object"),
+            estimators=tuple(estimators),
+            regimes=unique("regime"),
+            tactile=names[0]["tactile"] if tactile == "recorded" else tactile,
+            policies=unique("policy"),
+            budgets=tuple(int(b) for b in unique("budget")),
+            clearances_mm=tuple(float(c) for c in unique("clearance_mm")),
+            episodes=len(seeds),
+            seed=seeds[0],
+            workers=1,
+            **({"oracle_noise": OracleNoiseConfig(**noise)} if isinstance(noise, dict) else {}),
+            check_files=False,
+        )
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"the recordings do not describe one run: {error}") from error

@@ -63,6 +63,7 @@ from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
 from tacgraph_gym.envs.recording import RecordedStep, Recording, write_recording
 from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.pokes import Poke
+from tacgraph_gym.sim.scene_figure import annotate_scene
 from tacgraph_gym.sim.world import TactileWorld
 from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
 
@@ -219,18 +220,31 @@ def _play(
 def episode_thumbnail(world: TactileWorld, step: EpisodeStep) -> str:
     """The scene with the estimate over the truth, beside both pads, as base64 PNG.
 
-    The scene (320 × 240 px) in the paper's colours (:meth:`TactileWorld.render_scene`), the
-    left pad's RGB image above the right's, at the step given.
+    The scene (320 × 240 px) in the paper's colours (:meth:`TactileWorld.render_scene`) with a
+    legend, a scale bar, the ADD and the last poke's direction
+    (:func:`~tacgraph_gym.sim.scene_figure.annotate_scene`), the left pad's RGB image above the
+    right's, at the step given.
     """
     frame, estimate = step.frame, step.estimate
     center = transform_points(frame.truth.world_T_object, world.object.mesh.centroid)
+    target = (float(center[0]), float(center[1]), float(center[2]))
     scene = world.render_scene(
         frame,
         width_px=320,
         height_px=240,
-        target_world_m=(float(center[0]), float(center[1]), float(center[2])),
+        target_world_m=target,
         estimate_world_T_object=estimate.world_T_object,
         estimate_contact_world=estimate.contact_point_world,
+    )
+    poke = frame.poke
+    scene = annotate_scene(
+        scene,
+        world.scene_camera(320, 240, target_world_m=target),
+        f"t = {frame.t}",
+        [f"ADD {step.errors.add_mm:.2f} mm"],
+        scale_at_world_m=center,
+        poke_direction_world=None if poke is None else poke.direction_world,
+        poke_end_world_m=None if poke is None else frame.world_T_gripper[:3, 3],
     )
     pads = [Image.fromarray(getattr(frame, side).rgb) for side in ("left", "right")]
     pad_h = 240 // 2

@@ -30,7 +30,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-import tacgraph_gym
 from estimation.config_checks import check_fields
 from estimation.geometry.se3 import transform_points
 from estimation.interface import Estimate
@@ -50,6 +49,7 @@ from tacgraph_gym.envs.observation import (
     tactile_image_observation,
     tactile_image_space,
 )
+from tacgraph_gym.provenance import provenance
 from tacgraph_gym.sim.camera import CameraConfig
 from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
@@ -154,8 +154,9 @@ class PegInsertionConfig:
         world: The world's other settings; its ``object``, ``vision`` and
             ``env.clearance_m`` are replaced by the fields above.
         record_dir: Write every finished episode to this folder as an HDF5 recording
-            (:mod:`tacgraph_gym.envs.recording`; policy ``"env"``, seed the ``reset`` seed, or
-            the world's grasp seed without one); None records nothing.
+            (:mod:`tacgraph_gym.envs.recording`; policy ``"env"``, seed this env's episode
+            count from 0, so one env's recordings replay together; the world's grasp seed and
+            the ``reset`` seed are kept beside it); None records nothing.
 
     Raises:
         ValueError: For an unknown estimator or tactile source (the message lists the known
@@ -472,9 +473,9 @@ class PegInsertionEnv(gym.Env):
             insertion = self._runner.insert()
             if self.render_mode == "rgb_array":
                 episode.final_render = self._render_insertion(insertion)
+            episode.done = True
             if cfg.record_dir is not None:
                 self._record(episode, insertion)
-            episode.done = True
             if insertion.success:
                 terms["success_bonus"] = cfg.success_bonus
         reward = terms["information"] + terms["poke_cost"] + terms["success_bonus"]
@@ -640,8 +641,8 @@ class PegInsertionEnv(gym.Env):
             "object": self.object_name, "estimator": cfg.estimator,
             "regime": "vision+tactile" if cfg.vision else "tactile", "tactile": cfg.tactile,
             "policy": "env", "budget": cfg.max_pokes, "clearance_mm": cfg.clearance_mm,
-            "seed": episode.world_seed if episode.reset_seed is None else episode.reset_seed,
-            "world_seed": episode.world_seed,
+            "seed": self._recorded - 1, "world_seed": episode.world_seed,
+            "reset_seed": episode.reset_seed,
         }  # fmt: skip
         recording = Recording(
             episode=names,
@@ -649,7 +650,7 @@ class PegInsertionEnv(gym.Env):
             environment_mesh=self._world.environment.mesh,
             steps=tuple(RecordedStep(s.frame, s.observation, s.estimate) for s in episode.steps),
             insertion=insertion,
-            provenance={"version": tacgraph_gym.__version__},
+            provenance=provenance("gymnasium.make(..., record_dir=...)"),
             config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
         )
         assert cfg.record_dir is not None

@@ -118,6 +118,16 @@ def write_recording(path: str | os.PathLike, recording: Recording) -> Path:
         raise ValueError("a recording needs at least the t = 0 step")
     path = Path(path)
     partial = path.with_name(f".{path.name}.partial")
+    try:
+        _write_file(h5py, partial, recording)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    os.replace(partial, path)
+    return path
+
+
+def _write_file(h5py: Any, partial: Path, recording: Recording) -> None:
     with h5py.File(partial, "w") as file:
         file.attrs["format"] = RECORDING_FORMAT
         for key, value in (recording.provenance or {}).items():
@@ -136,8 +146,6 @@ def write_recording(path: str | os.PathLike, recording: Recording) -> Path:
             group.attrs["success"] = bool(recording.insertion.success)
             group.attrs["max_force_n"] = float(recording.insertion.max_force_n)
             group.attrs["depth_m"] = float(recording.insertion.depth_m)
-    os.replace(partial, path)
-    return path
 
 
 def _put(group: Any, name: str, value: np.ndarray | None) -> None:
@@ -206,6 +214,11 @@ def read_recording(path: str | os.PathLike) -> Recording:
             if file.attrs.get("format") != RECORDING_FORMAT:
                 raise ValueError(f"not a {RECORDING_FORMAT} file")
             episode = json.loads(file.attrs["episode"])
+            if not isinstance(episode, dict):
+                raise ValueError("its episode attribute is not a JSON object")
+            missing = [key for key in EPISODE_KEYS if key not in episode]
+            if missing:
+                raise ValueError(f"its episode attribute lacks {', '.join(missing)}")
             meshes = [
                 trimesh.Trimesh(
                     np.asarray(file[f"scene/{name}/vertices"], float),
@@ -214,7 +227,17 @@ def read_recording(path: str | os.PathLike) -> Recording:
                 )
                 for name in ("object", "environment")
             ]
-            steps = tuple(_read_step(file["steps"][key]) for key in sorted(file["steps"]))
+            steps = tuple(
+                sorted(
+                    (_read_step(group) for group in file["steps"].values()),
+                    key=lambda step: step.frame.t,
+                )
+            )
+            if [step.frame.t for step in steps] != list(range(len(steps))) or not steps:
+                raise ValueError(
+                    "its steps must be t = 0, 1, 2, ... (the grasp, then one per poke), got "
+                    f"{[step.frame.t for step in steps]}"
+                )
             insertion = None
             if "insertion" in file:
                 attrs = file["insertion"].attrs
@@ -227,7 +250,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
                 if key in file.attrs
             }
             config = json.loads(file.attrs.get("config", "{}"))
-    except (OSError, KeyError, ValueError, TypeError) as error:
+    except (OSError, KeyError, ValueError, TypeError, json.JSONDecodeError) as error:
         raise ValueError(f"{path} is not a readable recording: {error}") from error
     return Recording(episode, meshes[0], meshes[1], steps, insertion, provenance, config)
 

@@ -60,15 +60,19 @@ def test_a_recording_holds_the_episode(recorded):
     assert len(recording.steps[-1].estimate.particles) > 1
 
 
-def test_replay_gives_the_loops_estimates_bit_for_bit_without_pybullet(recorded):
+@pytest.mark.parametrize("tactile", ["recorded", "learned"])
+def test_replay_gives_the_loops_estimates_bit_for_bit_without_pybullet(recorded, tactile):
     folder, files = recorded
-    out = folder / "replay.json"
+    if tactile == "learned" and _episodes(folder / "loop.json")[0]["tactile"] != "learned":
+        pytest.skip("the learned models remake the learned source's inputs only")
+    out = folder / f"replay-{tactile}.json"
     code = (
         "import sys; from policies.cli import main; code = main(sys.argv[1:]); "
         "assert 'pybullet' not in sys.modules, 'pybullet was imported'; sys.exit(code)"
     )
     done = subprocess.run(
-        [sys.executable, "-c", code, "replay", *map(str, files), "--json", str(out)],
+        [sys.executable, "-c", code, "replay", *map(str, files), "--tactile", tactile,
+         "--json", str(out)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
@@ -151,6 +155,21 @@ def test_a_recording_written_by_hand_with_h5py_replays(tmp_path):
     assert episode.object == "my_peg" and episode.policy == "teleop"
     assert episode.inserted is None and len(episode.steps) == 1
     assert np.isfinite(episode.steps[0].add_mm)
+
+
+def test_bad_replays_are_named_before_any_work(recorded, tmp_path, capsys):
+    _, files = recorded
+    assert main(["replay", str(files[0]), str(files[0])]) == 2
+    assert "given twice" in capsys.readouterr().err
+    assert main(["replay", str(files[0]), "--estimators", ""]) == 2
+    assert "at least one estimator" in capsys.readouterr().err
+    broken = tmp_path / "broken.h5"
+    with h5py.File(files[0], "r") as source, h5py.File(broken, "w") as copy:
+        for key, value in source.attrs.items():
+            copy.attrs[key] = value
+        copy.attrs["episode"] = json.dumps({"object": "wrench"})
+    assert main(["replay", str(broken)]) == 2
+    assert "lacks estimator, regime" in capsys.readouterr().err
 
 
 def test_a_file_that_is_not_a_recording_is_named(tmp_path, capsys):

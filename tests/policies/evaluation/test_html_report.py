@@ -46,6 +46,22 @@ def test_the_page_is_self_contained_and_pictures_each_cells_first_grasp(page):
     assert text.count('class="card"') == 4
 
 
+def test_pictures_leave_the_results_unchanged(page, tmp_path):
+    plain = tmp_path / "plain.json"
+    assert main([*RUN, "--json", str(plain)]) == 0
+
+    def figures(path):
+        episodes = json.loads(path.read_text())["episodes"]
+        for episode in episodes:
+            for key in ("thumbnail_png", "wall_s"):
+                episode.pop(key)
+            for step in episode["steps"]:
+                step.pop("update_ms")
+        return episodes
+
+    assert figures(plain) == figures(page / "r.json")
+
+
 def test_report_writes_the_page_from_results_files(page, capsys):
     out = page / "again.html"
     assert main(["report", str(page / "r.json"), "--html", str(out)]) == 0
