@@ -46,6 +46,7 @@ class MarkerTrackerConfig:
         dot_radius_px: The printed dots' radius in the image (the simulated pad's: 2.7 px).
         background_sigma_px: Smoothing of the background the dots are dark against.
         min_darkness: Levels (0-255) a pixel must be below the background to count.
+        min_contrast: ... and this fraction of the background's level.
         min_area_fraction: Smallest blob, as a fraction of a dot's area (smaller: noise, or a
             dot mostly off the image).
         max_area_fraction: Largest blob, likewise (larger: dots merged).
@@ -56,6 +57,7 @@ class MarkerTrackerConfig:
     dot_radius_px: float = 2.7
     background_sigma_px: float = 6.0
     min_darkness: float = 12.0
+    min_contrast: float = 0.4
     min_area_fraction: float = 0.25
     max_area_fraction: float = 2.5
     gate_px: float = 7.0
@@ -103,7 +105,8 @@ def detect_markers(rgb: np.ndarray, config: MarkerTrackerConfig | None = None) -
         ndimage.grey_closing(gray, size=(size, size)), config.background_sigma_px / 3
     )
     darkness = np.clip(background - gray, 0.0, None)
-    mask = darkness > config.min_darkness
+    # A dot covers most of the gel's light; a stripe's edge only dims it: relative darkness.
+    mask = (darkness > config.min_darkness) & (darkness > config.min_contrast * background)
     labels, count = ndimage.label(mask)
     if count == 0:
         return np.zeros((0, 2))
@@ -162,6 +165,52 @@ def track_markers(
     return TrackedMarkers(shift, found, detected)
 
 
+def track_sequence(
+    images: list[np.ndarray], rest_px: np.ndarray, config: MarkerTrackerConfig | None = None
+) -> TrackedMarkers:
+    """Tracks through a stream of images, each frame from the last (a camera at 25 Hz would).
+
+    Each frame's prediction is the previous frame's field, so a shear of a whole pitch is
+    followed a few pixels at a time.
+    """
+    config = config or MarkerTrackerConfig()
+    rest = np.asarray(rest_px, float)
+    shift = np.zeros_like(rest)
+    found = np.ones(len(rest), bool)
+    detected = np.zeros((0, 2))
+    for rgb in images:
+        detected = detect_markers(rgb, config)
+        predicted = rest + shift
+        if len(detected) == 0:
+            found[:] = False
+            continue
+        distance = np.linalg.norm(predicted[:, None, :] - detected[None, :, :], axis=2)
+        cost = np.where(distance <= config.gate_px, distance, 1e6)
+        rows, cols = linear_sum_assignment(cost)
+        good = cost[rows, cols] < 1e6
+        found = np.zeros(len(rest), bool)
+        found[rows[good]] = True
+        shift[rows[good]] = detected[cols[good]] - rest[rows[good]]
+    return TrackedMarkers(shift, found, detected)
+
+
+def _stream(world, frame, steps: int, rng: np.random.Generator) -> dict[str, list[np.ndarray]]:
+    """Both pads rendered along the in-hand motion from none to the frame's, in ``steps``."""
+    from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
+
+    rotvec, translation = pose_to_rotvec(frame.truth.in_hand_T)
+    rest = frame.truth.gripper_T_object_rest
+    images: dict[str, list[np.ndarray]] = {"left": [], "right": []}
+    for k in range(1, steps + 1):
+        fraction = k / steps
+        in_hand = pose_from_rotvec(fraction * rotvec, fraction * translation)
+        left, right = world._pads.render(in_hand @ rest, in_hand, frame.gripper_gap_m, rng)
+        images["left"].append(left.rgb)
+        images["right"].append(right.rgb)
+    images["left"][-1], images["right"][-1] = frame.left.rgb, frame.right.rgb
+    return images
+
+
 def main() -> None:
     """Tracks every pad of the paper's pokes and prints the errors against the truth."""
     import argparse
@@ -172,7 +221,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", default="wrench,cylinder,rectangle")
     parser.add_argument("--seeds", default="0:3", help="first:last+1 grasp seeds")
+    parser.add_argument(
+        "--stream",
+        type=int,
+        default=0,
+        help="track through this many frames along the in-hand motion (0: from rest alone)",
+    )
     args = parser.parse_args()
+    rng = np.random.default_rng(0)
     first, last = (int(x) for x in args.seeds.split(":"))
     rows = []
     for name in args.objects.split(","):
@@ -182,7 +238,11 @@ def main() -> None:
                 for frame in frames:
                     for side in ("left", "right"):
                         reading = getattr(frame, side)
-                        tracked = track_markers(reading.rgb, reading.marker_rest_px)
+                        if args.stream and frame.t > 0:
+                            images = _stream(world, frame, args.stream, rng)[side]
+                            tracked = track_sequence(images, reading.marker_rest_px)
+                        else:
+                            tracked = track_markers(reading.rgb, reading.marker_rest_px)
                         error = np.linalg.norm(tracked.shift_px - reading.marker_shift_px, axis=1)
                         peak = float(np.linalg.norm(reading.marker_shift_px, axis=1).max())
                         rows.append((name, seed, frame.t, side, peak, tracked.found, error))
@@ -191,10 +251,12 @@ def main() -> None:
         found = np.concatenate([r[5] for r in selected])
         error = np.concatenate([r[6][r[5]] for r in selected])
         wrong = np.mean(error > 2.0)
+        worst = max(1.0 - r[5].mean() for r in selected)
         print(
             f"{label}: {len(selected)} pads, markers found {found.mean():.1%}, error of found "
             f"median {np.median(error):.3f} px, p95 {np.percentile(error, 95):.2f} px, "
-            f"matched to the wrong dot (> 2 px) {wrong:.1%}; largest true shift "
+            f"matched to the wrong dot (> 2 px) {wrong:.1%}; most lost on one pad {worst:.1%}; "
+            "largest true shift "
             f"{max(r[4] for r in selected):.1f} px"
         )
 
