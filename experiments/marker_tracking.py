@@ -245,18 +245,27 @@ def main() -> None:
                             tracked = track_markers(reading.rgb, reading.marker_rest_px)
                         error = np.linalg.norm(tracked.shift_px - reading.marker_shift_px, axis=1)
                         peak = float(np.linalg.norm(reading.marker_shift_px, axis=1).max())
-                        rows.append((name, seed, frame.t, side, peak, tracked.found, error))
+                        height, width = reading.rgb.shape[:2]
+                        where = reading.marker_rest_px + reading.marker_shift_px
+                        inside = (
+                            (where[:, 0] >= 0) & (where[:, 0] <= width - 1)
+                            & (where[:, 1] >= 0) & (where[:, 1] <= height - 1)
+                        )  # fmt: skip
+                        rows.append((name, seed, frame.t, side, peak, tracked.found, error, inside))
     for label, selected in (("rest (t = 0)", [r for r in rows if r[2] == 0]),
                             ("pokes", [r for r in rows if r[2] > 0])):  # fmt: skip
         found = np.concatenate([r[5] for r in selected])
         error = np.concatenate([r[6][r[5]] for r in selected])
         wrong = np.mean(error > 2.0)
         worst = max(1.0 - r[5].mean() for r in selected)
+        worst_inside = max(1.0 - r[5][r[7]].mean() for r in selected)
+        left_pad = np.mean(np.concatenate([~r[7] for r in selected]))
         print(
             f"{label}: {len(selected)} pads, markers found {found.mean():.1%}, error of found "
             f"median {np.median(error):.3f} px, p95 {np.percentile(error, 95):.2f} px, "
-            f"matched to the wrong dot (> 2 px) {wrong:.1%}; most lost on one pad {worst:.1%}; "
-            "largest true shift "
+            f"matched to the wrong dot (> 2 px) {wrong:.1%}; most lost on one pad {worst:.1%} "
+            f"({worst_inside:.1%} of the dots still in the image; {left_pad:.1%} of all dots "
+            "left the image); largest true shift "
             f"{max(r[4] for r in selected):.1f} px"
         )
 
