@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from policies.distributed.scaling import CLUSTER_CORES, ScalingConfig, run_scaling, scaling_markdown
+from policies.distributed.scaling import (
+    CLUSTER_CORES,
+    ScalingConfig,
+    _efficiency,
+    run_scaling,
+    scaling_markdown,
+)
 
 pytest.importorskip("ray")
 
@@ -24,10 +30,11 @@ def test_the_scaling_page_measures_both_backends_and_sizes_a_sweep():
         assert title in page
     sizing = next(line for line in page.splitlines() if line.startswith("| icp "))
     cells = [cell.strip() for cell in sizing.strip("|").split("|")]
-    core_hours = float(cells[2].replace(",", ""))
-    assert [float(cell) for cell in cells[3:]] == pytest.approx(
-        [core_hours / cores for cores in CLUSTER_CORES], rel=0.02, abs=0.006
-    )
+    # The sizing from the measured figures: episodes x episode time / efficiency, per core.
+    core_hours = 50_000 * icp["episode_s"] / _efficiency(result) / 3600
+    assert cells[2] == f"{core_hours:,.0f}"
+    assert cells[3:] == [f"{core_hours / cores:.2f}" for cores in CLUSTER_CORES]
+    assert 0 < _efficiency(result) <= 1.5
 
 
 def test_bad_scaling_requests_are_named():
