@@ -37,8 +37,6 @@ __all__ = ["load_result", "merge_results"]
 _AXES = ("objects", "regimes", "clearances_mm", "budgets", "estimators", "policies")
 #: Fields every run must share.
 _SHARED = ("tactile", "oracle_noise")
-#: Fields of an episode that may differ between two runs of it: its timing and its picture.
-_TIMINGS = ("wall_s", "thumbnail_png")
 
 
 def load_result(path: str | os.PathLike) -> EvaluationResult:
@@ -188,16 +186,6 @@ def _grid(config: EvaluationConfig, labels: list[str]) -> list[tuple]:
     ]
 
 
-def _comparable(episode: EpisodeResult) -> dict[str, Any]:
-    """The episode's fields but its timings."""
-    data = episode.to_json()
-    for name in _TIMINGS:
-        data.pop(name)
-    for step in data["steps"]:
-        step.pop("update_ms")
-    return data
-
-
 def _episodes(runs: Sequence[tuple[str, EvaluationResult]]) -> dict[tuple, EpisodeResult]:
     """Every episode once, by key; ValueError for two runs that disagree on one."""
     kept: dict[tuple, tuple[str, EpisodeResult]] = {}
@@ -208,7 +196,7 @@ def _episodes(runs: Sequence[tuple[str, EvaluationResult]]) -> dict[tuple, Episo
                 kept[key] = (name, episode)
                 continue
             other_name, other = kept[key]
-            theirs, ours = _comparable(other), _comparable(episode)
+            theirs, ours = other.figures(), episode.figures()
             if theirs != ours:
                 fields = sorted(field for field in ours if ours[field] != theirs[field])
                 raise ValueError(

@@ -116,6 +116,20 @@ class EpisodeResult:
         """A JSON-ready dict (pokes as dicts, tuples as lists)."""
         return _jsonable(dataclasses.asdict(self))
 
+    def figures(self) -> dict[str, Any]:
+        """:meth:`to_json` without what may differ between two runs of the same episode.
+
+        The wall times (``wall_s``, each step's ``update_ms``) and the picture
+        (``thumbnail_png``) go; two runs of one episode on any backend or machine of the same
+        install give the same figures (what ``tacgraph report`` and the tests compare).
+        """
+        data = self.to_json()
+        for name in ("wall_s", "thumbnail_png"):
+            data.pop(name)
+        for step in data["steps"]:
+            step.pop("update_ms")
+        return data
+
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> EpisodeResult:
         """The episode that :meth:`to_json` wrote (plain data only: nothing is executed).

@@ -13,23 +13,18 @@ import pytest
 import trimesh
 
 from policies.cli import main
+from policies.evaluation.results import EpisodeResult
 from policies.replay import replay
 from tacgraph_gym.envs.recording import RECORDING_FORMAT, read_recording
 
-TIMING = ("update_ms", "wall_s", "thumbnail_png")
 RUN = ["evaluate", "--objects", "wrench", "--policies", "scripted", "--budgets", "2"]
 RUN += ["--episodes", "1", "--seed", "5", "--workers", "1", "--tactile"]
 
 
 def _episodes(path) -> list:
-    def strip(value):
-        if isinstance(value, dict):
-            return {key: strip(item) for key, item in value.items() if key not in TIMING}
-        if isinstance(value, list):
-            return [strip(item) for item in value]
-        return value
-
-    return strip(json.loads(path.read_text())["episodes"])
+    """A results file's episodes without their timings (:meth:`EpisodeResult.figures`)."""
+    data = json.loads(path.read_text())["episodes"]
+    return [EpisodeResult.from_json(episode).figures() for episode in data]
 
 
 @pytest.fixture(scope="module", params=["oracle", "learned"])
@@ -85,13 +80,7 @@ def test_the_learned_models_on_the_recorded_pads_give_the_loops_inputs(recorded)
     if loop[0]["tactile"] != "learned":
         pytest.skip("the learned models remake the learned source's inputs only")
     result = replay(files, ["tacgraph"], tactile="learned")
-    ours = [episode.to_json() for episode in result.episodes]
-    for key in TIMING:
-        for episode in ours:
-            episode.pop(key, None)
-            for step in episode["steps"]:
-                step.pop(key, None)
-    assert json.loads(json.dumps(ours)) == loop
+    assert [episode.figures() for episode in result.episodes] == loop
 
 
 def test_another_estimator_replays_with_its_insertion_unknown(recorded, capsys):

@@ -18,6 +18,7 @@ from policies.cli import main
 from policies.distributed.tasks import Backend
 from policies.evaluation.config import EvaluationConfig
 from policies.evaluation.journal import Journal, journal_path
+from policies.evaluation.results import EpisodeResult
 from policies.evaluation.runner import run_evaluation
 
 #: Four grasps (two policies × two seeds), one poke each, oracle inputs: a small sweep.
@@ -27,21 +28,13 @@ CONFIG = EvaluationConfig(
     objects=("cylinder",), tactile="oracle", policies=("scripted", "random"), budgets=(1,),
     episodes=2, seed=3, workers=1,
 )  # fmt: skip
-TIMING = ("update_ms", "wall_s")
 
 
 def _episodes(result) -> list:
-    """The episodes as JSON without their timings."""
-
-    def strip(value):
-        if isinstance(value, dict):
-            return {key: strip(item) for key, item in value.items() if key not in TIMING}
-        if isinstance(value, list):
-            return [strip(item) for item in value]
-        return value
-
-    data = result if isinstance(result, dict) else result.to_json()
-    return strip(data["episodes"])
+    """The episodes without their timings, from a result or a results file's JSON."""
+    if isinstance(result, dict):
+        return [EpisodeResult.from_json(episode).figures() for episode in result["episodes"]]
+    return [episode.figures() for episode in result.episodes]
 
 
 @pytest.fixture(scope="module")

@@ -25,10 +25,7 @@ CONFIG = EvaluationConfig(
 
 
 def _episodes(result) -> list:
-    return [
-        {key: value for key, value in e.to_json().items() if key not in ("wall_s", "steps")}
-        for e in result.episodes
-    ]
+    return [episode.figures() for episode in result.episodes]
 
 
 def test_a_lost_nodes_grasps_run_again_elsewhere(tmp_path):

@@ -12,6 +12,7 @@ import pytest
 from PIL import Image
 
 from policies.cli import main
+from policies.evaluation.results import EpisodeResult
 
 RUN = ["evaluate", "--objects", "cylinder", "--tactile", "oracle", "--policies", "scripted,random"]
 RUN += ["--budgets", "1,2", "--episodes", "2", "--seed", "7", "--workers", "1"]
@@ -52,12 +53,7 @@ def test_pictures_leave_the_results_unchanged(page, tmp_path):
 
     def figures(path):
         episodes = json.loads(path.read_text())["episodes"]
-        for episode in episodes:
-            for key in ("thumbnail_png", "wall_s"):
-                episode.pop(key)
-            for step in episode["steps"]:
-                step.pop("update_ms")
-        return episodes
+        return [EpisodeResult.from_json(episode).figures() for episode in episodes]
 
     assert figures(plain) == figures(page / "r.json")
 

@@ -10,18 +10,14 @@ import pytest
 
 from policies.cli import main
 from policies.evaluation.merge import load_result, merge_results
-from policies.evaluation.results import EvaluationResult
+from policies.evaluation.results import EpisodeResult, EvaluationResult
 
 TINY = ["--objects", "cylinder", "--tactile", "oracle", "--budgets", "1", "--workers", "1"]
-TIMING = ("update_ms", "wall_s")
 
 
-def _strip(value):
-    if isinstance(value, dict):
-        return {key: _strip(item) for key, item in value.items() if key not in TIMING}
-    if isinstance(value, list):
-        return [_strip(item) for item in value]
-    return value
+def _figures(episodes: list) -> list:
+    """Results-file episodes without their timings (:meth:`EpisodeResult.figures`)."""
+    return [EpisodeResult.from_json(episode).figures() for episode in episodes]
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +44,7 @@ def test_split_runs_merge_into_the_whole_run(runs, capsys):
         == 0
     )
     merged, whole = json.loads(out.read_text()), json.loads((runs / "whole.json").read_text())
-    assert _strip(merged["episodes"]) == _strip(whole["episodes"])
+    assert _figures(merged["episodes"]) == _figures(whole["episodes"])
     assert merged["summary"] == whole["summary"]
     assert merged["config"]["seed"] == 0 and merged["config"]["episodes"] == 2
     assert len(merged["sources"]) == 3
@@ -60,9 +56,7 @@ def test_split_runs_merge_into_the_whole_run(runs, capsys):
 def test_an_episode_in_two_runs_is_kept_once(runs):
     whole, part = load_result(runs / "whole.json"), load_result(runs / "seed0.json")
     merged = merge_results([("whole", whole), ("seed0", part)])
-    assert _strip([e.to_json() for e in merged.episodes]) == _strip(
-        [e.to_json() for e in whole.episodes]
-    )
+    assert [e.figures() for e in merged.episodes] == [e.figures() for e in whole.episodes]
 
 
 def _edited(path, edit) -> EvaluationResult:
