@@ -136,7 +136,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         result = run_evaluation(
             config, command=args.command_line, journal=journal, backend=backend,
-            thumbnails=bool(args.html), record_dir=record_dir,
+            thumbnails=args.html_pictures if args.html else "none", record_dir=record_dir,
         )  # fmt: skip
         _write_evaluation_outputs(result, args)
     except BaseException:
@@ -676,8 +676,14 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--html",
         default=None,
-        help="write a self-contained HTML report here: tables, figures, and the first grasp "
-        "of each cell pictured",
+        help="write a self-contained HTML report here: tables, figures, and pictured episodes",
+    )
+    evaluate.add_argument(
+        "--html-pictures",
+        default="first",
+        choices=("first", "all"),
+        help="with --html: picture the first grasp of each cell, or every episode of the "
+        "policies (a picture is about 40 kB)",
     )
     evaluate.add_argument(
         "--figure",

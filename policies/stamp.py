@@ -8,14 +8,12 @@ and the computer that made it.
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import shlex
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import tacgraph_gym
-from tacgraph_gym.provenance import git_commit, machine_description
+from tacgraph_gym.provenance import git_commit, machine_description, provenance
 
 __all__ = ["STAMP_PREFIX", "Stamp", "git_commit", "machine_description"]
 
@@ -51,14 +49,7 @@ class Stamp:
         """
         if command is None:
             command = shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
-        now = datetime.datetime.now(datetime.timezone.utc)
-        return cls(
-            command=command,
-            version=tacgraph_gym.__version__,
-            commit=git_commit(),
-            date=now.strftime("%Y-%m-%dT%H:%M:%SZ"),
-            machine=machine_description(),
-        )
+        return cls(**provenance(command))
 
     def to_json(self) -> dict[str, str]:
         """The fields as a JSON-ready dict."""

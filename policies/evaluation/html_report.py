@@ -16,6 +16,7 @@ script error (a test opens the page in headless Chromium and reads both).
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import io
 import json
@@ -76,7 +77,7 @@ def evaluation_html(result: EvaluationResult) -> str:
 
     stamp = result.stamp
     tables = markdown.markdown(evaluation_markdown(result), extensions=["tables"])
-    config_json = json.dumps(_jsonable(_config_dict(result)), indent=1)
+    config_json = json.dumps(_jsonable(dataclasses.asdict(result.config)), indent=1)
     sources = "".join(
         f"<li><code>{_e(s.command)}</code> · commit {_e(s.commit)} · {_e(s.date)} · "
         f"{_e(s.machine)}</li>"
@@ -102,12 +103,6 @@ def evaluation_html(result: EvaluationResult) -> str:
         "</body></html>",
     ]
     return "\n".join(part for part in parts if part) + "\n"
-
-
-def _config_dict(result: EvaluationResult) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(result.config)
 
 
 def _e(text: object) -> str:

@@ -83,17 +83,22 @@ class _Task:
     seed: int
 
 
+#: Which episodes ``run_evaluation`` pictures.
+THUMBNAILS = ("none", "first", "all")
+
+
 @dataclass(frozen=True)
 class _Extras:
     """What a run keeps besides the results: pictures and recordings.
 
     Attributes:
-        thumbnails: Picture each policy's first grasp of every cell.
+        thumbnails: Which of the policies' episodes to picture: ``"none"``, ``"first"`` (the
+            first grasp of every cell) or ``"all"``.
         record_dir: Write each policy's episodes there as recordings (None: none).
         provenance: The run's stamp, for the recordings.
     """
 
-    thumbnails: bool = False
+    thumbnails: str = "none"
     record_dir: str | None = None
     provenance: tuple[tuple[str, str], ...] = ()
 
@@ -129,8 +134,7 @@ def _run_task(
             lambda pokes, budget: _play(config, estimator_specs, task, budget, pokes),
             task.budgets,
         )
-    picture = extras.thumbnails and task.seed == config.seed
-    return [_play(config, estimator_specs, task, task.budgets[0], None, picture, extras)]
+    return [_play(config, estimator_specs, task, task.budgets[0], None, extras)]
 
 
 def _play(
@@ -139,7 +143,6 @@ def _play(
     task: _Task,
     budget: int,
     pokes_given: Sequence[Poke] | None,
-    thumbnail: bool = False,
     extras: _Extras | None = None,
 ) -> EpisodeResult:
     """Runs one episode: grasp, reset, pokes with updates, insertion.
@@ -156,8 +159,9 @@ def _play(
         budget: The most pokes the policy may make.
         pokes_given: Make exactly these pokes instead of asking the task's policy (the
             hindsight search's replays).
-        thumbnail: Picture the last step before the insertion (:func:`episode_thumbnail`).
-        extras: Where to record the episode (:mod:`tacgraph_gym.envs.recording`), if at all.
+        extras: Whether to picture the last step before the insertion
+            (:func:`episode_thumbnail`) and where to record the episode
+            (:mod:`tacgraph_gym.envs.recording`); None: neither (the references' replays).
     """
     start = time.perf_counter()
     label = object_label(task.object_spec)
@@ -193,7 +197,11 @@ def _play(
             pokes.append(poke)
             steps.append(StepResult.of(step))
             played.append(step)
-        picture = episode_thumbnail(world, step) if thumbnail else None
+        pictured = extras is not None and (
+            extras.thumbnails == "all"
+            or (extras.thumbnails == "first" and task.seed == config.seed)
+        )
+        picture = episode_thumbnail(world, step) if pictured else None
         insertion = episode.insert()
         if extras is not None and extras.record_dir is not None:
             _record(config, task, budget, label, world, played, insertion, extras)
@@ -369,7 +377,7 @@ def run_evaluation(
     command: str | None = None,
     journal: Journal | None = None,
     backend: Backend | None = None,
-    thumbnails: bool = False,
+    thumbnails: str = "none",
     record_dir: str | os.PathLike | None = None,
 ) -> EvaluationResult:
     """Runs every episode of ``config`` and returns the results (see the module docstring).
@@ -390,8 +398,9 @@ def run_evaluation(
         journal: Record each finished task there, and skip those it already holds (a
             resumed run, :mod:`policies.evaluation.journal`).
         backend: Where the grasps run; None: ``Backend("process", config.workers)``.
-        thumbnails: Picture each policy's episode on the first grasp of every cell
-            (object, regime, clearance, budget, estimator, policy), for the HTML report.
+        thumbnails: Picture the policies' episodes for the HTML report: ``"none"``,
+            ``"first"`` (the first grasp of every cell: object, regime, clearance, budget,
+            estimator, policy) or ``"all"``.
         record_dir: Write every episode of the policies (not the references' replays) there,
             one HDF5 file each (:mod:`tacgraph_gym.envs.recording`); a folder the workers
             can write to.
@@ -413,6 +422,8 @@ def run_evaluation(
         results += done.get(task_key(task), [])
     todo = [task for task in tasks if task_key(task) not in done]
 
+    if thumbnails not in THUMBNAILS:
+        raise ValueError(f"thumbnails must be one of {', '.join(THUMBNAILS)}, got {thumbnails!r}")
     extras = _Extras(
         thumbnails=thumbnails,
         record_dir=None if record_dir is None else str(record_dir),

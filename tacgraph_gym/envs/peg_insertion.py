@@ -464,7 +464,8 @@ class PegInsertionEnv(gym.Env):
                 terms["information"] = cfg.information_weight * nats
             terms["poke_cost"] = -cfg.poke_cost
             episode.step = step
-            episode.steps.append(step)
+            if cfg.record_dir is not None:  # only a recording needs the earlier steps
+                episode.steps.append(step)
             episode.log_det = log_det if log_det is not None else episode.log_det
             episode.pokes_used += 1
             episode.last_poke = poke

@@ -58,6 +58,13 @@ def test_pictures_leave_the_results_unchanged(page, tmp_path):
     assert figures(plain) == figures(page / "r.json")
 
 
+def test_every_episode_can_be_pictured(tmp_path):
+    out = tmp_path / "all.html"
+    assert main([*RUN, "--html", str(out), "--html-pictures", "all"]) == 0
+    # Two policies x two budgets x two grasps, each pictured.
+    assert out.read_text().count('class="card"') == 8
+
+
 def test_report_writes_the_page_from_results_files(page, capsys):
     out = page / "again.html"
     assert main(["report", str(page / "r.json"), "--html", str(out)]) == 0
