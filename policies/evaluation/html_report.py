@@ -259,7 +259,7 @@ def _cards(episodes: Sequence[EpisodeResult]) -> list[str]:
         )
     return [
         "<h2>Episodes</h2>",
-        "<p>The first grasp of each cell before its insertion: the scene with the truth in "
+        "<p>The pictured episodes before their insertion: the scene with the truth in "
         "green and the estimate in yellow-olive (contacts: true red, estimated purple), and "
         "the left pad above the right.</p>",
         f'<div class="cards">{"".join(cards)}</div>',

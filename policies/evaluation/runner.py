@@ -118,9 +118,9 @@ def _run_task(
         estimator_specs: name -> its :class:`~estimation.registry.EstimatorSpec`, resolved in
             the parent process so that estimators registered at run time reach the workers
             too.
-        extras: Pictures (the policy's episode on the first grasp of each cell,
-            :attr:`EpisodeResult.thumbnail_png`) and recordings of the policy's episodes; the
-            references' episodes are neither pictured nor recorded.
+        extras: Pictures (:attr:`EpisodeResult.thumbnail_png`, as ``extras.thumbnails`` asks)
+            and recordings of the policy's episodes; the references' episodes are neither
+            pictured nor recorded.
         task: Which grasp, policy and budget(s).
     """
     if task.policy == HINDSIGHT:
