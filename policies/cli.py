@@ -323,6 +323,10 @@ def _tactile_data_config(args: argparse.Namespace) -> TactileDataConfig:
         pokes_per_grasp=args.pokes_per_grasp,
         deltas_per_grasp=args.deltas_per_grasp,
         end_in_pad_probability=args.end_in_pad,
+        marker_field=args.marker_field,
+        stream_frames=args.stream_frames,
+        sensors=args.sensors,
+        sensor_band=_pair(args.sensor_band, "--sensor-band"),
     )
 
 
@@ -459,6 +463,19 @@ CONFIG_OF = {
 
 def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def _pair(text: str, flag: str) -> tuple[float, float]:
+    """A ``LOW,HIGH`` flag as two floats.
+
+    Raises:
+        ValueError: Naming the flag, for anything but two numbers.
+    """
+    try:
+        low, high = (float(item) for item in _split(text))
+    except ValueError:
+        raise ValueError(f"{flag} takes two numbers LOW,HIGH, got {text!r}") from None
+    return low, high
 
 
 def _count(number: int, noun: str) -> str:
@@ -891,6 +908,31 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=data_defaults.end_in_pad_probability,
         help="share of delta motions with the grasp slid so an object end lies in the pads",
+    )
+    data.add_argument(
+        "--marker-field",
+        choices=("renderer", "tracked"),
+        default=data_defaults.marker_field,
+        help="what the marker models read: the renderer's true field, or the field tracked "
+        "from the images",
+    )
+    data.add_argument(
+        "--stream-frames",
+        type=int,
+        default=data_defaults.stream_frames,
+        help="images the tracker follows per poke and delta motion (with --marker-field tracked)",
+    )
+    data.add_argument(
+        "--sensors",
+        choices=("nominal", "varied"),
+        default=data_defaults.sensors,
+        help="every shard seen by the default pad, or by its own randomly drawn sensor pair",
+    )
+    data.add_argument(
+        "--sensor-band",
+        default=_joined(data_defaults.sensor_band),
+        help="LOW,HIGH: the fraction of each sensor parameter's spread a draw moves (0,1: the "
+        "training range; 1,1.5: held-out sensors just outside it)",
     )
     data.add_argument(
         "--workers",

@@ -221,7 +221,8 @@ class TactileModels:
 
         Args:
             rgb_pooled: (N, 2, h, w, 3) uint8 pooled images of the (left, right) pads.
-            background_pooled: (h, w, 3) uint8 pooled no-contact image.
+            background_pooled: (h, w, 3) uint8 pooled no-contact image of both pads, or
+                (2, h, w, 3) each pad's own.
             marker_shift_px: (N, 2, M, 2) marker fields, native px.
             gap_m: (N,) gel gap, m.
 
@@ -266,7 +267,7 @@ class TactileModels:
     def predict(
         self,
         rgb: tuple[np.ndarray, np.ndarray],
-        background_rgb: np.ndarray,
+        background_rgb: np.ndarray | tuple[np.ndarray, np.ndarray],
         marker_shift_px: tuple[np.ndarray, np.ndarray],
         gap_m: float,
     ) -> TactilePrediction:
@@ -274,13 +275,15 @@ class TactileModels:
 
         Args:
             rgb: The (left, right) (H, W, 3) uint8 images.
-            background_rgb: (H, W, 3) uint8 no-contact image of the pad.
+            background_rgb: (H, W, 3) uint8 no-contact image of both pads, or the (left,
+                right) pads' own.
             marker_shift_px: The (left, right) (M, 2) marker fields, native px.
             gap_m: Distance between the undeformed gels, m.
         """
         pool = self.geometry.pool
         expected = (*self.geometry.resolution_px, 3)
-        for image in (*rgb, background_rgb):
+        backgrounds = (background_rgb,) if np.ndim(background_rgb) == 3 else tuple(background_rgb)
+        for image in (*rgb, *backgrounds):
             if np.shape(image) != expected:
                 raise ValueError(
                     f"the tactile models were trained on {expected} images, got "
@@ -288,7 +291,7 @@ class TactileModels:
                 )
         depth_m, in_hand, wrench = self.predict_batch(
             pool_rgb(np.stack(rgb), pool)[None],
-            pool_rgb(background_rgb, pool),
+            pool_rgb(np.asarray(background_rgb), pool),
             np.stack(marker_shift_px)[None],
             np.array([gap_m]),
         )

@@ -221,15 +221,28 @@ class _Run:
 
 
 def _depth_batch(
-    rgb: np.ndarray, depth_mm: np.ndarray, background: np.ndarray, index: torch.Tensor
+    rgb: np.ndarray,
+    depth_mm: np.ndarray,
+    background: tuple[np.ndarray, np.ndarray],
+    index: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(2B, 6, h, w) inputs and (2B, h, w) mm labels of the samples ``index``."""
     idx = index.numpy()
-    x = depth_inputs(rgb[idx], background)  # (B, 2, 6, h, w)
+    x = depth_inputs(rgb[idx], _background(background, idx))  # (B, 2, 6, h, w)
     y = _label_depth(depth_mm[idx])
     return torch.from_numpy(x.reshape(-1, *x.shape[2:])), torch.from_numpy(
         y.reshape(-1, *y.shape[2:])
     )
+
+
+def _background(background: tuple[np.ndarray, np.ndarray], idx: np.ndarray) -> np.ndarray:
+    """(B, 2, h, w, 3) the sensors' no-contact images of the samples ``idx``.
+
+    ``background`` is ``(table, index)``: (S, 2, h, w, 3) the data's sensor pairs and (N,)
+    each sample's row of it.
+    """
+    table, index = background
+    return table[index[idx]]
 
 
 def _label_depth(depth_mm: np.ndarray) -> np.ndarray:
@@ -245,13 +258,17 @@ def _depth_loss(prediction: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
 
 
 def _predict_depth(
-    model: nn.Module, rgb: np.ndarray, background: np.ndarray, batch: int = 64
+    model: nn.Module,
+    rgb: np.ndarray,
+    background: tuple[np.ndarray, np.ndarray],
+    batch: int = 64,
 ) -> np.ndarray:
-    """(N, 2, h, w) mm predicted depth of every sample."""
+    """(N, 2, h, w) mm predicted depth of every sample (``background`` as :func:`_background`)."""
     out = []
     with torch.inference_mode():
         for start in range(0, len(rgb), batch):
-            x = depth_inputs(rgb[start : start + batch], background)
+            idx = np.arange(start, min(start + batch, len(rgb)))
+            x = depth_inputs(rgb[idx], _background(background, idx))
             pred = model(torch.from_numpy(x.reshape(-1, *x.shape[2:]))).clamp_min(0.0)
             out.append(pred.numpy().reshape(-1, 2, *pred.shape[1:]))
     return np.concatenate(out)
@@ -268,7 +285,8 @@ def _train_depth(
 
     torch.manual_seed(int(np.random.default_rng([config.seed, 0]).integers(2**62)))
     run = _Run("depth", 0, DepthUNet(config.depth), _DEPTH_LR, config, out)
-    rgb, depth_mm, background = data["rgb"], data["depth_mm"], data["background"]
+    rgb, depth_mm = data["rgb"], data["depth_mm"]
+    background = (data["background"], data["background_index"])
     train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
     while not run.finished:
         start = time.perf_counter()
@@ -288,7 +306,9 @@ def _train_depth(
             if config.max_steps is not None and run.steps >= config.max_steps:
                 break
         run.model.eval()
-        prediction = _predict_depth(run.model, rgb[val_idx], background)
+        prediction = _predict_depth(
+            run.model, rgb[val_idx], (background[0], background[1][val_idx])
+        )
         label = _label_depth(depth_mm[val_idx])
         contact = label > 0.05
         error = np.abs(prediction - label)
@@ -433,8 +453,10 @@ def _open_shard(path: Path):
 def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
     """Concatenates every shard in one or more folders (see ``tacgraph_gym.tactile.data``).
 
-    Besides the :data:`SAMPLE_FIELDS`, the result holds the ``background`` (h, w, 3) uint8
-    pooled no-contact image and the ``objects`` names, which must agree across folders.
+    Besides the :data:`SAMPLE_FIELDS`, the result holds the sensors' pooled no-contact
+    images: ``background`` (S, 2, h, w, 3) uint8, one row per sensor pair (a shard made with
+    one pad for both sides stored a single (h, w, 3) image), and ``background_index`` (N,)
+    each sample's row; and the ``objects`` names, which must agree across folders.
 
     Raises:
         FileNotFoundError: If a folder has no shard.
@@ -442,7 +464,8 @@ def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
     """
     folders = [Path(folders)] if isinstance(folders, str | Path) else [Path(f) for f in folders]
     parts: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_FIELDS}
-    background: np.ndarray | None = None
+    backgrounds: list[np.ndarray] = []
+    background_index: list[np.ndarray] = []
     objects: np.ndarray | None = None
     for index, folder in enumerate(folders):
         paths = sorted(folder.glob("shard_*.npz"))
@@ -458,16 +481,25 @@ def load_shards(folders: Path | list[Path]) -> dict[str, np.ndarray]:
                     if name == "group":
                         values = values.astype(np.int64) + index * _GROUP_STRIDE
                     parts[name].append(values)
-                if (background is not None and objects is not None) and (
-                    not np.array_equal(background, shard["background"])
-                    or not np.array_equal(objects, shard["objects"])
-                ):
-                    raise ValueError(f"{path} has other objects or another pad than {folders[0]}")
-                background, objects = shard["background"], shard["objects"]
-    if background is None or objects is None:
+                if objects is not None and not np.array_equal(objects, shard["objects"]):
+                    raise ValueError(f"{path} has other objects than {folders[0]}")
+                objects = shard["objects"]
+                pair = shard["background"]
+                pair = np.stack([pair, pair]) if pair.ndim == 3 else pair
+                if backgrounds and pair.shape != backgrounds[0].shape:
+                    raise ValueError(f"{path} was made for another pad than {folders[0]}")
+                row = next(
+                    (i for i, known in enumerate(backgrounds) if np.array_equal(known, pair)),
+                    len(backgrounds),
+                )
+                if row == len(backgrounds):
+                    backgrounds.append(pair)
+                background_index.append(np.full(len(shard["kind"]), row, dtype=np.int32))
+    if not backgrounds or objects is None:
         raise ValueError("no tactile data folder given")
     data = {name: np.concatenate(values) for name, values in parts.items()}
-    data["background"], data["objects"] = background, objects
+    data["background"], data["objects"] = np.stack(backgrounds), objects
+    data["background_index"] = np.concatenate(background_index)
     return data
 
 
@@ -522,7 +554,9 @@ def train_tactile(
         runs = {"depth": depth_run}
 
         # The marker models see the trained depth model's depths, as they will in the loop.
-        depth_mm = _predict_depth(depth_model, data["rgb"], data["background"])
+        depth_mm = _predict_depth(
+            depth_model, data["rgb"], (data["background"], data["background_index"])
+        )
         inputs = marker_inputs(
             data["marker_shift_px"],
             depth_at_markers(depth_mm, geometry),

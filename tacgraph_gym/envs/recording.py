@@ -22,6 +22,8 @@ written in it with h5py alone, and reading a file executes nothing. SI units; po
     gripper_T_pad      (4, 4)
     depth_m            (H, W) m, the gel's indentation (optional: the simulator's truth)
     points_gripper     (N, 3) m, the contact pixels on the object (optional: likewise)
+    stream_rgb         (S, H, W, 3) uint8, the images streamed before rgb during the poke
+                       (optional: only from a world with pad_stream_frames > 1)
   poke                 attrs: tilt_rad, azimuth_rad, target_xy_m, force_threshold_n,
                               travel_limit_m (t > 0)
   truth                gripper_T_object_rest, world_T_object, in_hand_T, grasp_wrench (6,),
@@ -166,6 +168,8 @@ def _write_step(group: Any, step: RecordedStep) -> None:
         for name in ("rgb", "marker_rest_px", "marker_shift_px", "gripper_T_pad", "depth_m",
                      "points_gripper"):  # fmt: skip
             _put(pad, name, getattr(reading, name))
+        if reading.stream_rgb:
+            _put(pad, "stream_rgb", np.stack(reading.stream_rgb))
     if frame.poke is not None:
         poke = group.create_group("poke")
         for name in ("tilt_rad", "azimuth_rad", "target_xy_m", "force_threshold_n",
@@ -266,6 +270,7 @@ def _read_step(group: Any) -> RecordedStep:
         rgb = np.asarray(pad["rgb"], np.uint8)
         depth = _get(pad, "depth_m")
         points = _get(pad, "points_gripper")
+        stream = _get(pad, "stream_rgb")
         pads[side] = PadReading(
             rgb=rgb,
             depth_m=np.zeros(rgb.shape[:2]) if depth is None else depth,
@@ -273,6 +278,7 @@ def _read_step(group: Any) -> RecordedStep:
             marker_shift_px=np.asarray(pad["marker_shift_px"], float),
             points_gripper=np.zeros((0, 3)) if points is None else points,
             gripper_T_pad=np.asarray(pad["gripper_T_pad"], float),
+            stream_rgb=() if stream is None else tuple(np.asarray(stream, np.uint8)),
         )
     truth_group = group["truth"]
     truth = Truth(

@@ -44,7 +44,7 @@ from tacgraph_gym.sim.insertion import (
 from tacgraph_gym.sim.objects import load_object
 from tacgraph_gym.sim.overlay import ESTIMATE_RGB, TRUTH_RGB, CameraView, compose, rgba
 from tacgraph_gym.sim.pokes import POKE_START_DISTANCE_M, WORLD_R_GRIPPER_HOME, Poke, free_travel_m
-from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
+from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer, with_pad_stream
 
 __all__ = ["Frame", "MotionConfig", "TactileWorld", "Truth", "WorldConfig"]
 
@@ -101,7 +101,14 @@ class WorldConfig:
         env: Where the plate, the step and the fixture are.
         gripper: The gripper and how it grasps.
         grasp: The elastic grasp's stiffness.
-        pad: The gel pads.
+        pad: The gel pads (both, unless ``right_pad`` is given).
+        right_pad: The right pad's own sensor, for two that differ
+            (:class:`tacgraph_gym.tactile.sensors.SensorVariation`); None: the same as ``pad``.
+        pad_stream_frames: The images each pad streams during a poke, the observed one
+            included (``PadReading.stream_rgb`` holds the others). A camera at 25 Hz sees the
+            grasp load over several frames; they are rendered along the in-hand motion from
+            rest to the observed one, in equal steps, each with its own noise. A marker
+            tracker follows large shears through them. 1: the observed image alone.
         camera: The external camera of the vision regime.
         motion: How the gripper moves.
         insertion: The insertion protocol.
@@ -116,12 +123,16 @@ class WorldConfig:
     gripper: GripperConfig = field(default_factory=GripperConfig)
     grasp: ElasticGraspConfig = field(default_factory=ElasticGraspConfig)
     pad: GelPadConfig = field(default_factory=GelPadConfig)
+    right_pad: GelPadConfig | None = None
+    pad_stream_frames: int = 1
     camera: CameraConfig = field(default_factory=CameraConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     insertion: InsertionConfig = field(default_factory=InsertionConfig)
 
     def __post_init__(self) -> None:
-        check_fields(self, positive=("time_step_s",), non_negative=("friction",))
+        check_fields(
+            self, positive=("time_step_s", "pad_stream_frames"), non_negative=("friction",)
+        )
         if isinstance(self.object, str) and not self.object.strip():
             raise ValueError(
                 "WorldConfig.object is empty: give a built-in name (e.g. 'cylinder'), a "
@@ -153,7 +164,7 @@ class TactileWorld:
             self.environment = load_environment(config.environment, config.env)
         self.fixture = build_fixture(self.object, config.env)
         self._grasps = GraspSampler(self.object, config.gripper)
-        self._pads = PadRenderer(self.object.mesh, config.pad)
+        self._pads = PadRenderer(self.object.mesh, config.pad, config.right_pad)
         self._spring = ElasticGrasp(config.grasp)
         self._vertices = np.asarray(self.object.mesh.vertices)
         self._seeds = np.random.SeedSequence()
@@ -705,6 +716,8 @@ class TactileWorld:
             episode.grasp.gap_m,
             self._frame_rng(episode.t, "pads"),
         )
+        if poke is not None and self.config.pad_stream_frames > 1:
+            left, right = self._with_stream(left, right, truth, episode.grasp.gap_m, episode.t)
         frame = Frame(
             t=episode.t,
             world_T_gripper=self._world_T_gripper.copy(),
@@ -719,13 +732,28 @@ class TactileWorld:
         episode.t += 1
         return frame
 
+    def _with_stream(
+        self, left: PadReading, right: PadReading, truth: Truth, gap_m: float, t: int
+    ) -> tuple[PadReading, PadReading]:
+        """The readings with the images streamed before them (see ``pad_stream_frames``)."""
+        return with_pad_stream(
+            self._pads,
+            left,
+            right,
+            truth.in_hand_T,
+            truth.gripper_T_object_rest,
+            gap_m,
+            self.config.pad_stream_frames,
+            self._frame_rng(t, "stream"),
+        )
+
     def _frame_rng(self, t: int, stream: str) -> np.random.Generator:
         """The sensor noise of one (episode seed, step, sensor).
 
         Each has its own stream, so rendering more or less never changes the grasp or the
-        physics.
+        physics (nor the observed images: the streamed ones draw from their own).
         """
-        code = {"pads": 1, "camera": 2}[stream]
+        code = {"pads": 1, "camera": 2, "stream": 3}[stream]
         return np.random.default_rng([self._check_episode().seed, t, code])
 
     # ------------------------------------------------------------------------- helpers

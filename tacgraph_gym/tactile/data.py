@@ -13,6 +13,16 @@ grasp of a train object each:
   with that displacement and the spring's equilibrium wrench for it (what an F/T sensor under
   the fixture would read). These cover displacements the pokes rarely make.
 
+What the marker models read is chosen by ``marker_field``: ``"renderer"`` stores the
+renderer's true marker displacements; ``"tracked"`` stores the field that
+:class:`~tacgraph_gym.tactile.markers.MarkerTracker` measures from the images alone, followed
+through ``stream_frames`` images along each poke's and each delta motion's in-hand motion
+(the truth is kept beside it as ``marker_truth_px``, and ``marker_found`` says which dots were
+measured). With ``sensors="varied"`` each shard is seen by its own pair of sensors, drawn by
+:class:`~tacgraph_gym.tactile.sensors.SensorVariation` in ``sensor_band`` (LEDs, gel
+thickness and stiffness, marker print, camera pose and focus, vignetting, noise); the shard
+stores both pads' no-contact images as its ``background`` (2, h, w, 3).
+
 Storage per sample (both pads, images pooled by ``PadGeometry.pool``): ``rgb`` (2, h, w, 3)
 uint8, ``depth_mm`` (2, h, w) float16, ``marker_shift_px`` (2, M, 2) float32 native px,
 ``gap_m``, ``in_hand`` (6,) ``[t m, rotation vector rad]`` and ``wrench`` (6,) ``[N, N·m]``
@@ -43,18 +53,32 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+import trimesh
 
 from estimation.cache import atomic_write, npz_bytes
 from estimation.config_checks import check_fields
 from estimation.geometry.se3 import pose_from_rotvec, pose_to_rotvec
 from estimation.tactile.inputs import PadGeometry, pool_depth, pool_rgb
 from estimation.tactile.training import SAMPLE_FIELDS
-from estimation.validate import check_int, check_number, check_output_dir, check_positive_int
+from estimation.validate import (
+    check_choice,
+    check_int,
+    check_number,
+    check_output_dir,
+    check_positive_int,
+)
 from tacgraph_gym.sim.frame import Frame
 from tacgraph_gym.sim.grasp_spring import ElasticGrasp
 from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.pokes import Poke
-from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer
+from tacgraph_gym.tactile.markers import (
+    MARKER_FIELDS,
+    MarkerTracker,
+    MarkerTrackerConfig,
+    rest_markers,
+)
+from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer, with_pad_stream
+from tacgraph_gym.tactile.sensors import TRAINING_BAND, SensorPair, SensorVariation
 
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import TactileWorld
@@ -63,6 +87,8 @@ __all__ = ["KINDS", "TactileDataConfig", "make_shard", "make_tactile_data", "pad
 
 #: Sample kinds, by their code in ``kind``.
 KINDS = ("rest", "poke", "delta")
+#: Who sees the data: the default pad, or a sensor pair drawn per shard.
+SENSORS = ("nominal", "varied")
 _FIELDS = SAMPLE_FIELDS
 
 
@@ -85,6 +111,13 @@ class TactileDataConfig:
             that stops inside the pad, as near an object's end). Valid for objects of
             constant cross-section along z, as the three train objects are; 0 draws nothing
             extra, so data made without it is unchanged.
+        marker_field: ``"renderer"`` (the true marker field) or ``"tracked"`` (measured from
+            the images; see the module docstring).
+        stream_frames: Images per poke and per delta motion that the tracker follows, the
+            last included (``WorldConfig.pad_stream_frames``); used with ``"tracked"``.
+        sensors: ``"nominal"`` (every shard sees the default pad) or ``"varied"``.
+        sensor_band: The variation's band (``SensorVariation.draw``) with ``"varied"``.
+        variation: How far sensors spread with ``"varied"``.
     """
 
     objects: tuple[str, ...] = TRAIN_OBJECTS
@@ -97,9 +130,21 @@ class TactileDataConfig:
     max_rotation_rad: tuple[float, float, float] = (0.07, 0.17, 0.07)
     force_range_n: tuple[float, float] = (0.5, 5.0)
     end_in_pad_probability: float = 0.0
+    marker_field: str = "renderer"
+    stream_frames: int = 3
+    sensors: str = "nominal"
+    sensor_band: tuple[float, float] = TRAINING_BAND
+    variation: SensorVariation = SensorVariation()
 
     def __post_init__(self) -> None:
-        check_fields(self)  # every field's type (estimation.config_checks)
+        check_fields(  # every field's type (estimation.config_checks)
+            self,
+            positive=("stream_frames",),
+            non_negative=("sensor_band",),
+            ordered=("sensor_band",),
+        )
+        check_choice("--marker-field", self.marker_field, MARKER_FIELDS)
+        check_choice("--sensors", self.sensors, SENSORS)
         if not self.objects:
             raise ValueError("--objects must name at least one object")
         for name in ("samples", "shard_size"):
@@ -136,22 +181,52 @@ def pad_geometry(pad: GelPadConfig | None = None, pool: int = 2) -> PadGeometry:
 class _Collector:
     """The open worlds (one per object) and the per-sample arrays of one shard."""
 
-    def __init__(self, config: TactileDataConfig, geometry: PadGeometry):
+    def __init__(self, config: TactileDataConfig, geometry: PadGeometry, sensors: SensorPair):
         self.config = config
         self.geometry = geometry
+        self.sensors = sensors
         self.worlds: dict[str, TactileWorld] = {}
         self.renderers: dict[str, PadRenderer] = {}
         self.rows: list[dict[str, np.ndarray | bool]] = []
+        self.trackers: tuple[MarkerTracker, MarkerTracker] | None = None
+        if config.marker_field == "tracked":
+            self.trackers = _trackers(sensors)
 
     def world(self, name: str) -> TactileWorld:
         """The open world of object ``name``, opened on first use."""
         if name not in self.worlds:
             from tacgraph_gym.sim.world import TactileWorld, WorldConfig  # PyBullet loads here
 
-            world = TactileWorld(WorldConfig(object=name))
+            cfg = self.config
+            world = TactileWorld(
+                WorldConfig(
+                    object=name,
+                    pad=self.sensors.left,
+                    right_pad=self.sensors.right,
+                    grasp=self.sensors.grasp(),
+                    pad_stream_frames=cfg.stream_frames if cfg.marker_field == "tracked" else 1,
+                )
+            )
             self.worlds[name] = world
-            self.renderers[name] = PadRenderer(world.object.mesh, world.config.pad)
+            self.renderers[name] = PadRenderer(
+                world.object.mesh, world.config.pad, world.config.right_pad
+            )
         return self.worlds[name]
+
+    def marker_fields(self, left: PadReading, right: PadReading) -> dict[str, np.ndarray]:
+        """What the models read of the markers, and with ``"tracked"`` the truth beside it."""
+        truth = np.stack([left.marker_shift_px, right.marker_shift_px]).astype(np.float32)
+        if self.trackers is None:
+            return {"marker_shift_px": truth}
+        tracked = [
+            tracker.track((*reading.stream_rgb, reading.rgb))
+            for tracker, reading in zip(self.trackers, (left, right), strict=True)
+        ]
+        return {
+            "marker_shift_px": np.stack([t.shift_px for t in tracked]).astype(np.float32),
+            "marker_truth_px": truth,
+            "marker_found": np.stack([t.found for t in tracked]),
+        }
 
     def close(self) -> None:
         """Closes every world."""
@@ -179,9 +254,7 @@ class _Collector:
                 "depth_mm": (
                     1e3 * pool_depth(np.stack([left.depth_m, right.depth_m]), pool)
                 ).astype(np.float16),
-                "marker_shift_px": np.stack([left.marker_shift_px, right.marker_shift_px]).astype(
-                    np.float32
-                ),
+                **self.marker_fields(left, right),
                 "gap_m": np.float32(gap_m),
                 "in_hand": np.concatenate([translation, rotvec]).astype(np.float32),
                 "wrench": np.asarray(wrench, dtype=np.float32),
@@ -234,6 +307,17 @@ class _Collector:
             in_hand_T = pose_from_rotvec(rotvec, shift)
             gripper_T_object = in_hand_T @ gripper_T_rest
             left, right = renderer.render(gripper_T_object, in_hand_T, rest.gripper_gap_m, rng)
+            if self.trackers is not None and cfg.stream_frames > 1:
+                left, right = with_pad_stream(
+                    renderer,
+                    left,
+                    right,
+                    in_hand_T,
+                    gripper_T_rest,
+                    rest.gripper_gap_m,
+                    cfg.stream_frames,
+                    rng,
+                )
             still = (np.zeros(3), np.zeros(3))
             state = spring.state(
                 np.eye(4), gripper_T_object, gripper_T_rest, np.zeros(3), still, still
@@ -266,6 +350,25 @@ def _slide_to_end(
     slid = gripper_T_rest.copy()
     slid[:3, 3] += (center_z - target_z) * gripper_T_rest[:3, 2]
     return slid
+
+
+def _trackers(sensors: SensorPair) -> tuple[MarkerTracker, MarkerTracker]:
+    """One tracker per pad, on the markers of its sensor's rest image."""
+    renderer = PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), sensors.left, sensors.right)
+    trackers = []
+    for side, pad in zip(("left", "right"), (sensors.left, sensors.right), strict=True):
+        config = MarkerTrackerConfig.for_pad(pad.marker_radius_px)
+        rest = rest_markers(renderer.background_rgb(side), pad.marker_grid, config)
+        trackers.append(MarkerTracker(rest, pad.marker_grid, config))
+    return trackers[0], trackers[1]
+
+
+def shard_sensors(config: TactileDataConfig, index: int) -> SensorPair:
+    """The sensors that see shard ``index``: the default pad, or a pair drawn for it."""
+    if config.sensors == "nominal":
+        return SensorPair(GelPadConfig(), GelPadConfig(), 1.0)
+    rng = np.random.default_rng([config.seed, index, 24])
+    return config.variation.draw_pair(rng, band=config.sensor_band)
 
 
 def _shard_path(out: Path, index: int) -> Path:
@@ -301,7 +404,8 @@ def make_shard(config: TactileDataConfig, index: int) -> bytes:
     ``config`` and ``index``.
     """
     geometry = pad_geometry()
-    collector = _Collector(config, geometry)
+    sensors = shard_sensors(config, index)
+    collector = _Collector(config, geometry, sensors)
     try:
         rng = np.random.default_rng([config.seed, index])
         group = index * 10_000
@@ -311,8 +415,12 @@ def make_shard(config: TactileDataConfig, index: int) -> bytes:
             group += 1
         rows = collector.rows[:expected]
         renderer = next(iter(collector.renderers.values()))
-        arrays: dict[str, Any] = {name: np.stack([row[name] for row in rows]) for name in _FIELDS}
-        arrays["background"] = pool_rgb(renderer.background_rgb("left"), geometry.pool)
+        arrays: dict[str, Any] = {name: np.stack([row[name] for row in rows]) for name in rows[0]}
+        if config.sensors == "nominal":
+            arrays["background"] = pool_rgb(renderer.background_rgb("left"), geometry.pool)
+        else:
+            pair = np.stack([renderer.background_rgb(side) for side in ("left", "right")])
+            arrays["background"] = pool_rgb(pair, geometry.pool)
         arrays["objects"] = np.array([str(name) for name in config.objects])
     finally:
         collector.close()

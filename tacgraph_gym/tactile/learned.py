@@ -1,7 +1,12 @@
 """The ``learned`` tactile source: the paper's tactile models run on the simulated pad images.
 
 Where the ``oracle`` source reads the simulator's truth, this one sees only what a real robot
-would: both pads' RGB images and marker fields, and the gripper's opening. The models
+would: both pads' RGB images, each sensor's rest image, and the gripper's opening. The marker
+field the models read is either the renderer's (``marker_field="renderer"``, the sim's best
+case) or tracked from the images alone (``"tracked"``,
+:class:`~tacgraph_gym.tactile.markers.MarkerTracker`): from the rest image's dots, through the
+images the pad streamed during the poke (``WorldConfig.pad_stream_frames``; with one frame the
+tracker matches from rest alone and loses dots under large shears). The models
 (:mod:`estimation.tactile.models`, trained by ``tacgraph train-tactile`` on the three train
 objects only) give, per frame:
 
@@ -33,8 +38,14 @@ from estimation.interface import Observation
 from estimation.tactile import WEIGHTS_DIR
 from estimation.tactile.inputs import deproject
 from estimation.tactile.models import TactileModels, TactilePrediction
-from estimation.validate import check_generator, check_positive_int
+from estimation.validate import check_choice, check_generator, check_positive_int
 from tacgraph_gym.sim.frame import Frame
+from tacgraph_gym.tactile.markers import (
+    MARKER_FIELDS,
+    MarkerTracker,
+    MarkerTrackerConfig,
+    rest_markers,
+)
 from tacgraph_gym.tactile.pad import GelPadConfig, PadRenderer
 from tacgraph_gym.tactile.source import check_frame, frame_observation, subsample_rows
 
@@ -50,24 +61,36 @@ class LearnedSourceConfig:
             weights shipped in ``estimation/tactile/weights``.
         max_points_per_pad: Each pad's predicted contact points are subsampled to at most
             this many (uniformly, without replacement), as the oracle does.
-        pad: The pads' model; its lighting gives the no-contact image the depth model
-            subtracts (a real sensor would take one with nothing touching).
+        pad: The pads' sensor; its rest image (nothing touching) is the no-contact image the
+            depth model subtracts and the tracker's rest grid (a real sensor takes one).
+        right_pad: The right pad's own sensor where it differs; None: ``pad``.
+        marker_field: ``"renderer"`` or ``"tracked"`` (see the module docstring).
+        tracker: The tracker's settings; None: scaled to the pad's dots.
     """
 
     weights: str | Path | None = None
     max_points_per_pad: int = 800
     pad: GelPadConfig = field(default_factory=GelPadConfig)
+    right_pad: GelPadConfig | None = None
+    marker_field: str = "renderer"
+    tracker: MarkerTrackerConfig | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)  # every field's type (estimation.config_checks)
         check_positive_int("LearnedSourceConfig.max_points_per_pad", self.max_points_per_pad)
+        check_choice("LearnedSourceConfig.marker_field", self.marker_field, MARKER_FIELDS)
+
+    @property
+    def pads(self) -> tuple[GelPadConfig, GelPadConfig]:
+        """The (left, right) sensors."""
+        return self.pad, self.pad if self.right_pad is None else self.right_pad
 
 
 def no_contact_image(pad: GelPadConfig | None = None) -> np.ndarray:
     """The (H, W, 3) uint8 image of a pad with nothing touching it (markers at rest).
 
-    The image depends on the pad's lighting only, not on any object: a small box stands in
-    for the object the renderer needs. ``pad`` defaults to ``GelPadConfig()``.
+    The image depends on the sensor only, not on any object: a small box stands in for the
+    object the renderer needs. ``pad`` defaults to ``GelPadConfig()``.
     """
     pad = GelPadConfig() if pad is None else pad
     return PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), pad).background_rgb("left")
@@ -111,14 +134,34 @@ class LearnedTactileSource:
             folder = WEIGHTS_DIR if config.weights is None else Path(config.weights)
             models = _load(folder.resolve())
         self.models = models
-        self._background = no_contact_image(config.pad)
+        left, right = config.pads
+        self._backgrounds = (no_contact_image(left), no_contact_image(right))
+        self._trackers: tuple[MarkerTracker, ...] = ()
+        if config.marker_field == "tracked":
+            trackers = []
+            for pad, background in zip(config.pads, self._backgrounds, strict=True):
+                settings = config.tracker or MarkerTrackerConfig.for_pad(pad.marker_radius_px)
+                rest = rest_markers(background, pad.marker_grid, settings)
+                trackers.append(MarkerTracker(rest, pad.marker_grid, settings))
+            self._trackers = tuple(trackers)
+
+    def marker_fields(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+        """The (left, right) (M, 2) px marker fields the models read for ``frame``."""
+        pads = (frame.left, frame.right)
+        if not self._trackers:
+            return pads[0].marker_shift_px, pads[1].marker_shift_px
+        left, right = (
+            tracker.track((*pad.stream_rgb, pad.rgb)).shift_px
+            for tracker, pad in zip(self._trackers, pads, strict=True)
+        )
+        return left, right
 
     def predict(self, frame: Frame) -> TactilePrediction:
         """The models' raw outputs for one frame (no t = 0 convention)."""
         return self.models.predict(
             (frame.left.rgb, frame.right.rgb),
-            self._background,
-            (frame.left.marker_shift_px, frame.right.marker_shift_px),
+            self._backgrounds,
+            self.marker_fields(frame),
             frame.gripper_gap_m,
         )
 

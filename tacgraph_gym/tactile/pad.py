@@ -24,8 +24,8 @@ that follow the object's in-hand displacement inside the contact patch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import trimesh
@@ -33,7 +33,14 @@ from scipy import ndimage
 from trimesh.ray import ray_triangle
 
 from estimation.config_checks import check_fields
-from estimation.geometry.se3 import invert_pose, make_pose, rotate_vectors, transform_points
+from estimation.geometry.se3 import (
+    invert_pose,
+    make_pose,
+    pose_from_rotvec,
+    pose_to_rotvec,
+    rotate_vectors,
+    transform_points,
+)
 from estimation.validate import (
     check_choice,
     check_number,
@@ -45,7 +52,7 @@ from estimation.validate import (
 if TYPE_CHECKING:
     from trimesh.ray import ray_pyembree
 
-__all__ = ["SIDES", "GelPadConfig", "PadReading", "PadRenderer"]
+__all__ = ["SIDES", "GelPadConfig", "PadReading", "PadRenderer", "with_pad_stream"]
 
 #: The two pads, in the order they are rendered.
 SIDES = ("left", "right")
@@ -91,6 +98,19 @@ class GelPadConfig:
             shading (the elastomer rounds off sharp edges).
         marker_rgb: Colour of the marker dots.
         marker_opacity: How much a marker dot covers the gel behind it, in [0, 1].
+        marker_offset_px: (du, dv) shift of the printed grid from its nominal place, px.
+        marker_spacing_scale: The printed grid's pitch relative to nominal, about the image
+            centre.
+        marker_jitter_px: Standard deviation of each printed dot's own misplacement, px.
+        marker_seed: Which print: seeds the dots' misplacements (a sensor keeps its own).
+        camera_offset_px: (du, dv) how far the camera is shifted against the gel, px: pixel
+            (u, v) sees the gel point that a nominal camera sees at (u + du, v + dv).
+        camera_roll_rad: The camera's rotation about its axis against the gel, rad.
+        focus_blur_px: Standard deviation of the defocus blur of the whole image, px.
+        shot_noise: Photon noise: each level's variance grows by this much per level of
+            signal (so noise std = sqrt(image_noise_std^2 + shot_noise * level)).
+        frame_rate_hz: Frames the camera delivers a second (what a stream of frames during a
+            poke is timed by).
     """
 
     size_m: tuple[float, float] = (0.018, 0.024)
@@ -116,9 +136,26 @@ class GelPadConfig:
     blur_sigma_m: float = 0.0003
     marker_rgb: tuple[float, float, float] = (38.0, 38.0, 44.0)
     marker_opacity: float = 0.9
+    marker_offset_px: tuple[float, float] = (0.0, 0.0)
+    marker_spacing_scale: float = 1.0
+    marker_jitter_px: float = 0.0
+    marker_seed: int = 0
+    camera_offset_px: tuple[float, float] = (0.0, 0.0)
+    camera_roll_rad: float = 0.0
+    focus_blur_px: float = 0.0
+    shot_noise: float = 0.0
+    frame_rate_hz: float = 25.0
 
     def __post_init__(self) -> None:
-        check_fields(self)  # every field's type (estimation.config_checks)
+        check_fields(  # every field's type (estimation.config_checks), and these signs
+            self,
+            positive=("marker_spacing_scale", "frame_rate_hz"),
+            non_negative=("marker_jitter_px", "focus_blur_px", "shot_noise", "marker_seed"),
+            fractions=("marker_opacity",),
+        )
+        for name in ("marker_offset_px", "camera_offset_px"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"GelPadConfig.{name} must be a pair, got {getattr(self, name)}")
         for name in ("size_m", "resolution_px", "marker_grid"):
             if len(getattr(self, name)) != 2:
                 raise ValueError(f"GelPadConfig.{name} must be a pair, got {getattr(self, name)}")
@@ -151,6 +188,30 @@ class GelPadConfig:
         check_number("GelPadConfig.image_noise_std", self.image_noise_std, minimum=0.0)
         check_number("GelPadConfig.blur_sigma_m", self.blur_sigma_m, minimum=0.0)
 
+    @classmethod
+    def gelsight_mini(cls, **overrides: Any) -> GelPadConfig:
+        """A pad with a GelSight Mini's published geometry; ``overrides`` set any field.
+
+        The Mini's sensing area is 18.6 x 14.3 mm, imaged at 320 x 240 px and 25 frames a
+        second; its gel is about 4 mm thick with a 7 x 9 marker grid. Lighting and noise
+        keep this model's defaults. The shipped tactile models are trained for the default
+        pad (120 x 160 px over 18 x 24 mm), so a Mini needs its own (``tacgraph
+        train-tactile`` on data made with it).
+        """
+        fields: dict[str, Any] = {
+            "size_m": (0.0143, 0.0186),
+            "resolution_px": (240, 320),
+            "gel_thickness_m": 0.004,
+            "marker_grid": (7, 9),
+            "frame_rate_hz": 25.0,
+        }
+        return cls(**{**fields, **overrides})
+
+    @property
+    def marker_radius_px(self) -> float:
+        """The printed dots' radius in the image, px (at the finer pixel pitch)."""
+        return self.marker_radius_m / min(self.pixel_pitch_m)
+
     @property
     def pixel_pitch_m(self) -> tuple[float, float]:
         """(along rows / pad y, along columns / pad x) size of one pixel, m."""
@@ -175,6 +236,8 @@ class PadReading:
             Where the object reaches through the whole gel (depth saturated at
             gel_thickness_m) the point is on the back of the gel instead.
         gripper_T_pad: (4, 4) pose of the pad frame.
+        stream_rgb: The (H, W, 3) uint8 images the pad streamed before this one during the
+            poke, oldest first (see ``WorldConfig.pad_stream_frames``); empty by default.
     """
 
     rgb: np.ndarray
@@ -183,6 +246,7 @@ class PadReading:
     marker_shift_px: np.ndarray
     points_gripper: np.ndarray
     gripper_T_pad: np.ndarray
+    stream_rgb: tuple[np.ndarray, ...] = ()
 
 
 def _make_intersector(
@@ -204,18 +268,37 @@ class PadRenderer:
 
     Args:
         mesh: The object, in its own frame, m. Should be watertight.
-        config: The pad model.
+        config: The pad model (of both pads, unless ``right`` is given).
+        right: The right pad's own model, for two sensors that differ (e.g. drawn by
+            :class:`tacgraph_gym.tactile.sensors.SensorVariation`); same resolution and
+            marker grid as ``config``.
+
+    Raises:
+        ValueError: For an empty mesh, or a right pad of another resolution or grid.
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, config: GelPadConfig = GelPadConfig()):
+    def __init__(
+        self,
+        mesh: trimesh.Trimesh,
+        config: GelPadConfig = GelPadConfig(),
+        right: GelPadConfig | None = None,
+        *,
+        _shared: PadRenderer | None = None,
+    ):
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError("mesh must be a non-empty trimesh.Trimesh")
+        if not isinstance(config, GelPadConfig):
+            raise TypeError(f"config must be a GelPadConfig, got {type(config).__name__}")
         self.mesh = mesh
         self.config = config
-        self._intersector = _make_intersector(mesh)
-        # float64 plane of every face, object frame: the exact hit point along a ray
-        self._face_normals = np.asarray(mesh.face_normals, dtype=float)
-        self._face_offsets = np.einsum("ij,ij->i", self._face_normals, mesh.triangles[:, 0, :])
+        if _shared is None:
+            self._intersector = _make_intersector(mesh)
+            # float64 plane of every face, object frame: the exact hit point along a ray
+            self._face_normals = np.asarray(mesh.face_normals, dtype=float)
+            self._face_offsets = np.einsum("ij,ij->i", self._face_normals, mesh.triangles[:, 0, :])
+        else:
+            self._intersector = _shared._intersector
+            self._face_normals, self._face_offsets = _shared._face_normals, _shared._face_offsets
 
         height, width = config.resolution_px
         self._pitch_m = np.array(config.pixel_pitch_m)  # (rows, cols)
@@ -223,23 +306,40 @@ class PadRenderer:
         rows = np.arange(height, dtype=float)
         pad_x = (cols + 0.5 - width / 2) * self._pitch_m[1]
         pad_y = (rows + 0.5 - height / 2) * self._pitch_m[0]
-        grid_x, grid_y = np.meshgrid(pad_x, pad_y)  # (H, W) each
+        nominal_x, nominal_y = np.meshgrid(pad_x, pad_y)  # (H, W) each
+        # Where each pixel looks on the gel: the nominal grid through the camera's pose.
+        roll = config.camera_roll_rad
+        self._camera_R = np.array([[np.cos(roll), -np.sin(roll)], [np.sin(roll), np.cos(roll)]])
+        self._camera_offset_m = np.asarray(config.camera_offset_px, float) * self._pitch_m[::-1]
+        pixel_xy = self._camera_to_pad(np.stack([nominal_x.ravel(), nominal_y.ravel()], axis=1))
+        grid_x, grid_y = (pixel_xy[:, i].reshape(height, width) for i in range(2))
 
+        # The printed dots, on the gel: the nominal grid offset, scaled and jittered.
         marker_rows, marker_cols = config.marker_grid
         marker_v = (np.arange(marker_rows) + 0.5) * height / marker_rows - 0.5
         marker_u = (np.arange(marker_cols) + 0.5) * width / marker_cols - 0.5
         mu, mv = np.meshgrid(marker_u, marker_v)
-        self._marker_rest_px = np.stack([mu.ravel(), mv.ravel()], axis=1)
-        self._marker_pad_xy = self._px_to_pad_xy(self._marker_rest_px)
+        printed_px = np.stack([mu.ravel(), mv.ravel()], axis=1)
+        if config.marker_spacing_scale != 1.0:
+            centre_px = np.array([width / 2 - 0.5, height / 2 - 0.5])
+            printed_px = centre_px + config.marker_spacing_scale * (printed_px - centre_px)
+        if any(config.marker_offset_px):
+            printed_px = printed_px + np.asarray(config.marker_offset_px, float)
+        if config.marker_jitter_px > 0:
+            jitter = np.random.default_rng([config.marker_seed, 24]).standard_normal(
+                printed_px.shape
+            )
+            printed_px = printed_px + config.marker_jitter_px * jitter
+        self._marker_pad_xy = self._px_to_pad_xy(printed_px)
+        # ... and where the camera sees them at rest.
+        self._marker_rest_px = self._pad_xy_to_px(self._pad_to_camera(self._marker_pad_xy))
         self._marker_pixel = (
             np.clip(np.rint(self._marker_rest_px[:, 1]).astype(int), 0, height - 1),
             np.clip(np.rint(self._marker_rest_px[:, 0]).astype(int), 0, width - 1),
         )
 
         # Rays in the pad frame: every pixel, then every marker, from the back of the gel.
-        ray_xy = np.concatenate(
-            [np.stack([grid_x.ravel(), grid_y.ravel()], axis=1), self._marker_pad_xy]
-        )
+        ray_xy = np.concatenate([pixel_xy, self._marker_pad_xy])
         self._pad_ray_origins = np.column_stack(
             [ray_xy, np.full(len(ray_xy), -config.gel_thickness_m)]
         )
@@ -251,11 +351,27 @@ class PadRenderer:
         self._marker_radius_px = radius_px
         self._window_dv, self._window_du = (o.ravel() for o in np.meshgrid(offsets, offsets))
 
-        self._build_lighting(grid_x, grid_y)
+        self._build_lighting(grid_x, grid_y, nominal_x, nominal_y)
+
+        self._right = self
+        if right is not None and right != config:
+            if not isinstance(right, GelPadConfig):
+                raise TypeError(f"right must be a GelPadConfig, got {type(right).__name__}")
+            for name in ("resolution_px", "marker_grid"):
+                if getattr(right, name) != getattr(config, name):
+                    raise ValueError(
+                        f"the two pads must share {name}: left {getattr(config, name)}, right "
+                        f"{getattr(right, name)}"
+                    )
+            self._right = PadRenderer(mesh, right, _shared=self)
+
+    def _sensor(self, side: str) -> PadRenderer:
+        """The renderer of one side's sensor (this one, or the right pad's own)."""
+        return self if side == "left" else self._right
 
     # ----------------------------------------------------------------------------- geometry
     def _px_to_pad_xy(self, uv_px: np.ndarray) -> np.ndarray:
-        """(N, 2) pixel (u, v) to (N, 2) pad (x, y), m."""
+        """(N, 2) pixel (u, v) of the nominal camera to (N, 2) pad (x, y), m."""
         height, width = self.config.resolution_px
         return np.column_stack(
             [
@@ -263,6 +379,26 @@ class PadRenderer:
                 (uv_px[:, 1] + 0.5 - height / 2) * self._pitch_m[0],
             ]
         )
+
+    def _pad_xy_to_px(self, xy_m: np.ndarray) -> np.ndarray:
+        """(N, 2) pad (x, y), m, to (N, 2) pixel (u, v) of the nominal camera."""
+        height, width = self.config.resolution_px
+        return np.column_stack(
+            [xy_m[:, 0] / self._pitch_m[1] + width / 2 - 0.5,
+             xy_m[:, 1] / self._pitch_m[0] + height / 2 - 0.5]
+        )  # fmt: skip
+
+    def _camera_to_pad(self, xy_m: np.ndarray) -> np.ndarray:
+        """(N, 2) nominal-camera positions to the gel's, m (the camera's pose applied)."""
+        if self.config.camera_roll_rad == 0.0 and not self._camera_offset_m.any():
+            return xy_m
+        return xy_m @ self._camera_R.T + self._camera_offset_m
+
+    def _pad_to_camera(self, xy_m: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`_camera_to_pad`."""
+        if self.config.camera_roll_rad == 0.0 and not self._camera_offset_m.any():
+            return xy_m
+        return (xy_m - self._camera_offset_m) @ self._camera_R
 
     @staticmethod
     def gripper_T_pad(side: str, gap_m: float) -> np.ndarray:
@@ -282,8 +418,18 @@ class PadRenderer:
         return make_pose(_GRIPPER_R_PAD[side], [0.0, sign * gap / 2, 0.0])
 
     # ----------------------------------------------------------------------------- shading
-    def _build_lighting(self, grid_x: np.ndarray, grid_y: np.ndarray) -> None:
-        """Precomputes the LED positions, per-pixel LED intensities and the background."""
+    def _build_lighting(
+        self,
+        grid_x: np.ndarray,
+        grid_y: np.ndarray,
+        nominal_x: np.ndarray,
+        nominal_y: np.ndarray,
+    ) -> None:
+        """Precomputes the LED positions, per-pixel LED intensities and the background.
+
+        ``grid_x, grid_y`` are the (H, W) gel positions the pixels see (the LEDs belong to the
+        gel's housing), ``nominal_x, nominal_y`` the nominal ones (the vignette is the lens's).
+        """
         cfg = self.config
         azimuth = np.asarray(cfg.led_azimuth_rad, dtype=float)
         # LEDs at the border, on the camera side of the membrane (pad -z), pad frame.
@@ -305,7 +451,7 @@ class PadRenderer:
             distance = reach - (grid_x * toward[0] + grid_y * toward[1])
             glow = np.exp(-distance / cfg.led_falloff_m)
             intensity.append(cfg.led_floor + (1.0 - cfg.led_floor) * glow)
-        radius2 = (grid_x / half_extent[0]) ** 2 + (grid_y / half_extent[1]) ** 2
+        radius2 = (nominal_x / half_extent[0]) ** 2 + (nominal_y / half_extent[1]) ** 2
         vignette = 1.0 - cfg.vignetting * radius2 / 2.0  # corners have radius2 = 2
         # (H, W, 3 lights) intensity times vignette; (3 lights, 3 channels) colours
         self._led_field = (np.stack(intensity, axis=-1) * vignette[..., None]).astype(np.float32)
@@ -339,13 +485,23 @@ class PadRenderer:
     def background_rgb(self, side: str) -> np.ndarray:
         """The (H, W, 3) uint8 no-contact image of a pad, without noise or markers' motion.
 
-        Both pads are the same sensor, so both sides share one background; markers are drawn
-        at rest.
+        Each side's own sensor (the same one unless the renderer was given a ``right`` pad);
+        markers are drawn at rest, the defocus applied, no noise: what a sensor's rest image
+        averaged over many frames shows.
         """
         check_choice("side", side, SIDES)
-        image = self._background.copy()
-        self._draw_markers(image, self._marker_rest_px)
+        sensor = self._sensor(side)
+        image = sensor._background.copy()
+        sensor._draw_markers(image, sensor._marker_rest_px)
+        image = sensor._defocus(image)
         return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+    def _defocus(self, image: np.ndarray) -> np.ndarray:
+        """The (H, W, 3) float32 image blurred by the camera's defocus, if it has any."""
+        sigma = self.config.focus_blur_px
+        if sigma <= 0:
+            return image
+        return ndimage.gaussian_filter(image, (sigma, sigma, 0.0), mode="nearest", truncate=3.0)
 
     def _shade(self, depth_m: np.ndarray) -> np.ndarray:
         """(H, W, 3) float32 image of the gel under indentation ``depth_m`` (H, W), m."""
@@ -406,7 +562,7 @@ class PadRenderer:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         left = self._render_pad("left", gripper_T_object, in_hand_T, gap, rng)
-        right = self._render_pad("right", gripper_T_object, in_hand_T, gap, rng)
+        right = self._right._render_pad("right", gripper_T_object, in_hand_T, gap, rng)
         return left, right
 
     def _cast(self, pad_T_object: np.ndarray, first_ray: int = 0) -> np.ndarray:
@@ -484,7 +640,12 @@ class PadRenderer:
         )
         image = self._shade(depth_m)
         self._draw_markers(image, self._marker_rest_px + marker_shift_px)
-        if cfg.image_noise_std > 0:
+        image = self._defocus(image)
+        if cfg.shot_noise > 0:
+            noise = rng.standard_normal(image.shape, dtype=np.float32)
+            variance = cfg.image_noise_std**2 + cfg.shot_noise * np.maximum(image, 0.0)
+            image += np.sqrt(variance, dtype=np.float32) * noise
+        elif cfg.image_noise_std > 0:
             noise = rng.standard_normal(image.shape, dtype=np.float32)
             image += np.float32(cfg.image_noise_std) * noise
         rgb = np.clip(np.rint(image), 0, 255).astype(np.uint8)
@@ -525,9 +686,48 @@ class PadRenderer:
         # in_hand_T p - p, written so that an identity displacement gives exactly zero.
         gripper_motion = gripper_p_marker @ (in_hand_T[:3, :3] - np.eye(3)).T + in_hand_T[:3, 3]
         pad_motion = rotate_vectors(invert_pose(gripper_T_pad), gripper_motion)
-        shift_px = pad_motion[:, :2] / self._pitch_m[::-1]  # (x / col pitch, y / row pitch)
+        image_motion = pad_motion[:, :2]
+        if self.config.camera_roll_rad != 0.0:
+            image_motion = image_motion @ self._camera_R  # into the camera's axes
+        shift_px = image_motion / self._pitch_m[::-1]  # (x / col pitch, y / row pitch)
 
         distance_m = ndimage.distance_transform_edt(~contact, sampling=self._pitch_m)
         distance_m = distance_m[self._marker_pixel]
         weight = np.where(in_contact, 1.0, np.exp(-((distance_m / self.config.marker_fade_m) ** 2)))
         return shift_px * weight[:, None]
+
+
+def with_pad_stream(
+    renderer: PadRenderer,
+    left: PadReading,
+    right: PadReading,
+    in_hand_T: np.ndarray,
+    gripper_T_object_rest: np.ndarray,
+    gap_m: float,
+    frames: int,
+    rng: np.random.Generator,
+) -> tuple[PadReading, PadReading]:
+    """The two readings with the ``frames - 1`` images a camera streamed before them.
+
+    The stream follows the in-hand motion from rest to ``in_hand_T`` in equal steps of its
+    rotation vector and translation; the readings themselves are the last frame.
+
+    Args:
+        renderer: The pads' renderer.
+        left: The observed left reading.
+        right: The observed right reading.
+        in_hand_T: (4, 4) their in-hand displacement δ, gripper frame.
+        gripper_T_object_rest: (4, 4) the rest pose o_r.
+        gap_m: The gel gap, m.
+        frames: Frames in all, the observed one included (1: no stream).
+        rng: The streamed images' noise.
+    """
+    rotvec, translation = pose_to_rotvec(in_hand_T)
+    streams: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
+    for k in range(1, int(frames)):
+        fraction = k / frames
+        partial_T = pose_from_rotvec(fraction * rotvec, fraction * translation)
+        readings = renderer.render(partial_T @ gripper_T_object_rest, partial_T, gap_m, rng)
+        for stream, reading in zip(streams, readings, strict=True):
+            stream.append(reading.rgb)
+    return replace(left, stream_rgb=tuple(streams[0])), replace(right, stream_rgb=tuple(streams[1]))

@@ -190,3 +190,22 @@ def test_the_env_records_each_finished_episode_for_replay(tmp_path):
     assert np.isfinite(episode.final_add_mm)
     with pytest.raises(ValueError, match="record_dir"):
         gym.make("TacGraph/PegInsertionDiscrete-v0", record_dir=str(files[0]), **kwargs)
+
+
+def test_a_pads_streamed_images_survive_the_recording(recorded, tmp_path):
+    import dataclasses
+
+    from tacgraph_gym.envs.recording import write_recording
+
+    _, files = recorded
+    recording = read_recording(files[0])
+    step = recording.steps[1]
+    stream = (step.frame.left.rgb // 2, step.frame.left.rgb // 3)
+    left = dataclasses.replace(step.frame.left, stream_rgb=stream)
+    frame = dataclasses.replace(step.frame, left=left)
+    steps = [*recording.steps[:1], dataclasses.replace(step, frame=frame), *recording.steps[2:]]
+    path = write_recording(tmp_path / "streamed.h5", dataclasses.replace(recording, steps=steps))
+    again = read_recording(path).steps[1].frame
+    assert len(again.left.stream_rgb) == 2 and again.right.stream_rgb == ()
+    for a, b in zip(again.left.stream_rgb, stream, strict=True):
+        assert np.array_equal(a, b)

@@ -133,3 +133,37 @@ def test_a_run_killed_after_an_epoch_resumes_to_the_same_weights(tmp_path, monke
         for key, value in theirs.items():
             if isinstance(value, torch.Tensor):
                 assert torch.equal(ours[key], value), (name, key)
+
+
+def test_tracked_markers_on_varied_sensors_train_and_keep_the_truth_beside(tmp_path):
+    """Data made by two drawn sensor pairs with tracked markers: each shard stores its pair's
+    rest images, the tracked field within a pixel of the renderer's, and training reads it."""
+    config = TactileDataConfig(
+        objects=("cylinder",),
+        samples=6,
+        shard_size=3,
+        pokes_per_grasp=1,
+        deltas_per_grasp=1,
+        marker_field="tracked",
+        sensors="varied",
+    )
+    data_dir = tmp_path / "data"
+    make_tactile_data(config, data_dir, progress=False)
+    with np.load(data_dir / "shard_00000.npz") as first, np.load(data_dir / "shard_00001.npz") as b:
+        assert first["background"].shape == (2, 60, 80, 3)
+        assert not np.array_equal(first["background"], b["background"])
+        found = first["marker_found"]
+        error = np.linalg.norm(first["marker_shift_px"] - first["marker_truth_px"], axis=-1)
+        assert found.mean() > 0.9 and np.median(error[found]) < 0.3
+    data = load_shards(data_dir)
+    assert data["background"].shape == (2, 2, 60, 80, 3)
+    assert list(data["background_index"]) == [0, 0, 0, 1, 1, 1]
+    summary = train_tactile(data_dir, tmp_path / "weights", TINY_TRAIN, progress=False)
+    assert summary["samples"] == 6
+
+
+def test_data_options_are_checked():
+    with pytest.raises(ValueError, match="--marker-field"):
+        TactileDataConfig(marker_field="optical")
+    with pytest.raises(ValueError, match="--sensors"):
+        TactileDataConfig(sensors="random")

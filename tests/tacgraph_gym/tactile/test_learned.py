@@ -60,3 +60,40 @@ def test_the_env_runs_with_the_learned_source():
         assert np.isfinite(reward) and env.observation_space.contains(observation)
     finally:
         env.close()
+
+
+def test_tracked_markers_read_through_the_stream_match_the_renderers():
+    """With a streaming world the tracked source's marker fields are the renderer's to a
+    fraction of a pixel, and its estimates follow."""
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig, LearnedTactileSource
+
+    with TactileWorld(WorldConfig(object="wrench", pad_stream_frames=3)) as world:
+        frames = [world.reset(seed=4242)] + [world.poke(poke) for poke in PAPER_POKES]
+    assert all(len(frame.left.stream_rgb) == 2 for frame in frames[1:])
+    assert frames[0].left.stream_rgb == ()
+    tracked = LearnedTactileSource(LearnedSourceConfig(marker_field="tracked"))
+    renderer = LearnedTactileSource()
+    for frame in frames:
+        fields = tracked.marker_fields(frame)
+        for field, pad in zip(fields, (frame.left, frame.right), strict=True):
+            error = np.linalg.norm(field - pad.marker_shift_px, axis=1)
+            assert np.median(error) < 0.3
+        a, b = tracked.predict(frame), renderer.predict(frame)
+        assert np.abs(a.in_hand[:3] - b.in_hand[:3]).max() < 5e-4  # m
+
+
+def test_the_stream_leaves_the_observed_images_as_they_were():
+    with TactileWorld(WorldConfig(object="cylinder")) as plain:
+        a = [plain.reset(seed=7), plain.poke(PAPER_POKES[0])]
+    with TactileWorld(WorldConfig(object="cylinder", pad_stream_frames=4)) as streaming:
+        b = [streaming.reset(seed=7), streaming.poke(PAPER_POKES[0])]
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.left.rgb, y.left.rgb) and np.array_equal(x.right.rgb, y.right.rgb)
+    assert len(b[1].right.stream_rgb) == 3
+
+
+def test_a_bad_marker_field_is_refused():
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig
+
+    with pytest.raises(ValueError, match="marker_field"):
+        LearnedSourceConfig(marker_field="truth")

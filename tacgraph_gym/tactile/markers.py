@@ -1,0 +1,308 @@
+r"""Markers tracked from a pad's RGB image, as a real GelSight pipeline measures them.
+
+A GelSight Mini gives one RGB image per frame. The marker field (how far each printed dot has
+moved since the sensor's rest image) is measured from the images alone:
+
+1. **Detection** (:func:`detect_markers`): a dot is a blob of darkness against the gel's own
+   light. The background is the image with its dots filled in (a grey closing) and smoothed
+   (``scipy.ndimage``). A pixel counts if it lies both ``min_darkness`` levels below the
+   background and ``min_contrast`` of the way from the background down to the dots' colour
+   (the image's darkest level), so dots are found under bright LED stripes and in dark,
+   vignetted corners alike. Each blob of plausible area that the image's edge does not cut
+   gives its darkness-weighted centroid (sub-pixel).
+2. **The rest grid** (:func:`rest_markers`): the dots of the sensor's rest image (nothing
+   touching), sorted into the printed grid, row by row. Everything downstream (the models'
+   marker inputs) is in this order.
+3. **Tracking** (:class:`MarkerTracker`): each new frame's detections are matched to the
+   markers' predicted places with the Hungarian assignment
+   (``scipy.optimize.linear_sum_assignment``) inside a gate of ``gate_px``. The prediction is
+   the last frame's field plus its last change (constant velocity). Tracked frame to frame, as
+   a camera at 25 Hz sees a poke, a shear of a whole marker pitch (the paper's pokes reach 18
+   px on an 18 px grid) is followed a few pixels at a time; matched from the rest image alone
+   it would land dots on their neighbours' places.
+
+A marker without a match in a frame is *lost* for that frame: it was pushed out of the image
+(or far enough that the image's edge cuts its dot), moved farther than the gate, or merged
+with a neighbour. Two dots merged into a blob too large for one dot are both lost; two closer
+than about 3 px form one round blob at their midpoint, matched to one of them, and the other
+is lost.
+Its shift is then its prediction moved by the median change of its found grid neighbours
+(or the prediction alone when none is found), and it is tracked again from there in the next
+frame; :attr:`TrackedMarkers.found` says which markers were measured.
+
+Pixel coordinates are (u, v) = (column, row), as ``PadReading.marker_rest_px``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import linear_sum_assignment
+
+from estimation.config_checks import check_fields
+
+__all__ = [
+    "MARKER_FIELDS",
+    "MarkerTracker",
+    "MarkerTrackerConfig",
+    "MarkerTrackingError",
+    "TrackedMarkers",
+    "detect_markers",
+    "rest_markers",
+]
+
+#: Where a marker field comes from: the renderer's truth, or tracked from the images.
+MARKER_FIELDS = ("renderer", "tracked")
+
+_NO_MATCH = 1e6  # the assignment's cost of a pair outside the gate
+
+
+class MarkerTrackingError(ValueError):
+    """A rest image whose dots do not form the expected grid."""
+
+
+@dataclass(frozen=True)
+class MarkerTrackerConfig:
+    """How markers are found and matched. Lengths in px of the image tracked.
+
+    Attributes:
+        dot_radius_px: The printed dots' radius in the image (the simulated pad's: 2.7 px).
+        background_sigma_px: Smoothing of the background the dots are dark against.
+        min_darkness: Levels (0-255) a pixel must lie below the background to count.
+        min_contrast: ... and this fraction of the way from the background to the dots'
+            colour.
+        min_area_fraction: Smallest blob, as a fraction of a dot's area (smaller: noise, or a
+            dot mostly off the image).
+        max_area_fraction: Largest blob, likewise (larger: dots merged).
+        gate_px: Farthest a detection may lie from a marker's prediction and still be it.
+    """
+
+    dot_radius_px: float = 2.7
+    background_sigma_px: float = 6.0
+    min_darkness: float = 12.0
+    min_contrast: float = 0.8
+    min_area_fraction: float = 0.25
+    max_area_fraction: float = 1.3
+    gate_px: float = 7.0
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=(
+                "dot_radius_px",
+                "background_sigma_px",
+                "min_darkness",
+                "gate_px",
+                "max_area_fraction",
+            ),  # fmt: skip
+            non_negative=("min_area_fraction",),
+            fractions=("min_contrast",),
+        )
+
+    @classmethod
+    def for_pad(cls, dot_radius_px: float, **overrides: float) -> MarkerTrackerConfig:
+        """Settings scaled to a pad whose dots have ``dot_radius_px`` (e.g. a 240 x 320 Mini).
+
+        The smoothing and the gate grow with the dots; ``overrides`` set any field.
+        """
+        scale = dot_radius_px / cls.dot_radius_px
+        fields = {
+            "dot_radius_px": dot_radius_px,
+            "background_sigma_px": cls.background_sigma_px * scale,
+            "gate_px": cls.gate_px * scale,
+        }
+        return cls(**{**fields, **overrides})
+
+
+class TrackedMarkers(NamedTuple):
+    """The marker field measured in one frame.
+
+    Attributes:
+        shift_px: (M, 2) each rest marker's displacement, px (a lost one's: its prediction).
+        found: (M,) whether each marker was matched to a detection in this frame.
+        detections_px: (N, 2) every dot found in the frame, px.
+    """
+
+    shift_px: np.ndarray
+    found: np.ndarray
+    detections_px: np.ndarray
+
+
+def _gray(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 3 or rgb.shape[1] < 3:
+        raise ValueError(f"{name} must be an (H, W, 3) image, got shape {rgb.shape}")
+    if not np.issubdtype(rgb.dtype, np.number) or not np.isfinite(rgb).all():
+        raise ValueError(f"{name} must hold finite numbers (uint8 levels 0-255)")
+    return rgb.astype(np.float32).mean(axis=2)
+
+
+def detect_markers(rgb: np.ndarray, config: MarkerTrackerConfig | None = None) -> np.ndarray:
+    """The dark dots of an (H, W, 3) pad image: (N, 2) sub-pixel centres (u, v), px.
+
+    Raises:
+        ValueError: For an array that is not an (H, W, 3) image of finite levels.
+    """
+    config = config or MarkerTrackerConfig()
+    gray = _gray(rgb)
+    # The background without the dots: a grey closing fills each dot in before smoothing.
+    # A disk just wider than a dot: wider dark features (a contact's shading) stay.
+    half = int(np.ceil(config.dot_radius_px + 1.0))
+    offsets = np.arange(-half, half + 1)
+    disk = np.hypot(*np.meshgrid(offsets, offsets)) <= half + 0.5
+    background = ndimage.gaussian_filter(
+        ndimage.grey_closing(gray, footprint=disk, mode="nearest"),
+        config.background_sigma_px / 3,
+        mode="nearest",
+    )
+    darkness = np.clip(background - gray, 0.0, None)
+    # The dots' colour: the darkest levels of the image (dots cover most of the gel's light).
+    floor = float(np.percentile(gray, 0.5))
+    depth = np.maximum(background - floor, config.min_darkness)
+    mask = (darkness > config.min_darkness) & (darkness > config.min_contrast * depth)
+    labels, count = ndimage.label(mask)
+    if count == 0:
+        return np.zeros((0, 2))
+    index = np.arange(1, count + 1)
+    areas = ndimage.sum_labels(mask, labels, index)
+    dot_area = np.pi * config.dot_radius_px**2
+    keep = (areas >= config.min_area_fraction * dot_area) & (
+        areas <= config.max_area_fraction * dot_area
+    )
+    # A blob cut by the image's edge is part of a dot whose centre it would misplace.
+    edge = np.zeros_like(mask)
+    edge[[0, -1], :] = edge[:, [0, -1]] = True
+    keep[np.unique(labels[edge & mask]) - 1] = False
+    if not keep.any():
+        return np.zeros((0, 2))
+    centres = ndimage.center_of_mass(darkness, labels, index[keep])
+    rows_cols = np.asarray(centres, float).reshape(-1, 2)
+    return rows_cols[:, ::-1].copy()  # (row, col) -> (u, v)
+
+
+def rest_markers(
+    rest_rgb: np.ndarray, grid: tuple[int, int], config: MarkerTrackerConfig | None = None
+) -> np.ndarray:
+    """The markers of a sensor's rest image, in grid order: (rows * cols, 2) (u, v) px.
+
+    Args:
+        rest_rgb: (H, W, 3) image with nothing touching the gel.
+        grid: (rows, cols) of the printed marker grid.
+        config: The detector's settings.
+
+    Raises:
+        MarkerTrackingError: If the image does not show exactly rows * cols dots in that many
+            rows; the message says what was found.
+    """
+    rows, cols = (int(n) for n in grid)
+    found = detect_markers(rest_rgb, config)
+    if len(found) != rows * cols:
+        raise MarkerTrackingError(
+            f"the rest image shows {len(found)} marker dots where a {rows} x {cols} grid has "
+            f"{rows * cols}; take it with nothing touching the gel, or check the grid and "
+            "MarkerTrackerConfig.dot_radius_px"
+        )
+    by_row = found[np.argsort(found[:, 1], kind="stable")].reshape(rows, cols, 2)
+    # Each row's dots must lie above the next row's (a tilted grid still sorts this way).
+    if rows > 1 and not (by_row[:-1, :, 1].max(axis=1) < by_row[1:, :, 1].min(axis=1)).all():
+        raise MarkerTrackingError(
+            f"the rest image's {len(found)} dots do not fall into {rows} rows of {cols}; is the "
+            "camera rolled by more than the grid's slope allows, or the grid another?"
+        )
+    ordered = np.take_along_axis(by_row, np.argsort(by_row[:, :, :1], axis=1), axis=1)
+    return ordered.reshape(rows * cols, 2)
+
+
+def _grid_neighbours(grid: tuple[int, int]) -> list[np.ndarray]:
+    """Each marker's (up to 8) neighbours on the grid, as index arrays."""
+    rows, cols = grid
+    index = np.arange(rows * cols).reshape(rows, cols)
+    neighbours = []
+    for r in range(rows):
+        for c in range(cols):
+            block = index[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2].ravel()
+            neighbours.append(block[block != index[r, c]])
+    return neighbours
+
+
+class MarkerTracker:
+    """Tracks one pad's markers through a stream of frames (see the module docstring).
+
+    Args:
+        rest_px: (M, 2) the markers' rest centres (u, v) px, in grid order (e.g. from
+            :func:`rest_markers`).
+        grid: (rows, cols) of the grid, rows * cols = M.
+        config: The detector's and the matcher's settings.
+
+    Raises:
+        ValueError: For a rest grid that is not (rows * cols, 2) finite px.
+    """
+
+    def __init__(
+        self,
+        rest_px: np.ndarray,
+        grid: tuple[int, int],
+        config: MarkerTrackerConfig | None = None,
+    ):
+        self.config = config or MarkerTrackerConfig()
+        self.grid = (int(grid[0]), int(grid[1]))
+        rest = np.asarray(rest_px, dtype=float)
+        count = self.grid[0] * self.grid[1]
+        if rest.shape != (count, 2) or not np.isfinite(rest).all():
+            raise ValueError(
+                f"rest_px must be ({count}, 2) finite px for a {self.grid} grid, got "
+                f"shape {rest.shape}"
+            )
+        self.rest_px = rest
+        self._neighbours = _grid_neighbours(self.grid)
+        self.reset()
+
+    def reset(self, shift_px: np.ndarray | None = None) -> None:
+        """Starts a new stream from the rest grid, or from a known field (M, 2) px."""
+        self.shift_px = np.zeros_like(self.rest_px) if shift_px is None else np.array(shift_px)
+        self._velocity_px = np.zeros_like(self.rest_px)
+
+    def update(self, rgb: np.ndarray) -> TrackedMarkers:
+        """Tracks the next (H, W, 3) frame of the stream; returns its field.
+
+        Raises:
+            ValueError: For an array that is not an (H, W, 3) image (the tracker is unchanged).
+        """
+        detected = detect_markers(rgb, self.config)
+        predicted = self.shift_px + self._velocity_px
+        found = np.zeros(len(self.rest_px), bool)
+        shift = predicted.copy()
+        if len(detected):
+            where = self.rest_px + predicted
+            distance = np.linalg.norm(where[:, None, :] - detected[None, :, :], axis=2)
+            cost = np.where(distance <= self.config.gate_px, distance, _NO_MATCH)
+            rows, cols = linear_sum_assignment(cost)
+            good = cost[rows, cols] < _NO_MATCH
+            found[rows[good]] = True
+            shift[rows[good]] = detected[cols[good]] - self.rest_px[rows[good]]
+        change = shift - predicted
+        for marker in np.flatnonzero(~found):
+            near = self._neighbours[marker][found[self._neighbours[marker]]]
+            if len(near):
+                shift[marker] += np.median(change[near], axis=0)
+        self._velocity_px = shift - self.shift_px
+        self.shift_px = shift
+        return TrackedMarkers(shift.copy(), found, detected)
+
+    def track(self, images: list[np.ndarray] | tuple[np.ndarray, ...]) -> TrackedMarkers:
+        """Tracks a whole stream from rest; returns the last frame's field.
+
+        Raises:
+            ValueError: For an empty stream or a frame that is not an (H, W, 3) image.
+        """
+        if len(images) == 0:
+            raise ValueError("track needs at least one frame")
+        self.reset()
+        tracked = None
+        for rgb in images:
+            tracked = self.update(rgb)
+        assert tracked is not None
+        return tracked
