@@ -46,11 +46,11 @@ __all__ = [
 ]
 
 
-def _world(name: str) -> TactileWorld:
+def _world(name: str, pad_stream_frames: int = 1) -> TactileWorld:
     """A world holding ``name`` (PyBullet loads here, not when the command line is built)."""
     from tacgraph_gym.sim.world import TactileWorld, WorldConfig
 
-    return TactileWorld(WorldConfig(object=name))
+    return TactileWorld(WorldConfig(object=name, pad_stream_frames=pad_stream_frames))
 
 
 #: Target wall times on one core, ms: what each operation may take.
@@ -250,28 +250,33 @@ def _episode_inputs(name: str, seed: int):
 def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
     """The learned source on one object's frames (a grasp and its paper pokes per repeat).
 
-    Medians of the three models on both pads (``predict``) and of the whole ``observe``
+    Medians of the three models on both pads (``predict``), of the same with the markers
+    tracked from the images (three streamed frames a poke) and of the whole ``observe``
     (with the point cloud's de-projection); None where the models are not present.
     """
-    from tacgraph_gym.tactile.learned import LearnedTactileSource
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig, LearnedTactileSource
     from tacgraph_gym.tactile.source import default_tactile_source, make_tactile_source
 
     if default_tactile_source() != "learned":
         return None
     source = make_tactile_source("learned")
     assert isinstance(source, LearnedTactileSource)  # it has predict()
+    tracked = LearnedTactileSource(LearnedSourceConfig(marker_field="tracked"), source.models)
     frames = []
-    with _world(name) as world:
+    with _world(name, pad_stream_frames=3) as world:
         for seed in range(repeats):
             frames.append(world.reset(seed=seed))
             frames += [world.poke(poke) for poke in PAPER_POKES]
     rng = np.random.default_rng(0)
     source.observe(frames[0], rng)  # the first call loads the models
-    predict_s, observe_s = [], []
+    predict_s, tracked_s, observe_s = [], [], []
     for frame in frames:
         start = time.perf_counter()
         source.predict(frame)
         predict_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        tracked.predict(frame)
+        tracked_s.append(time.perf_counter() - start)
         start = time.perf_counter()
         source.observe(frame, rng)
         observe_s.append(time.perf_counter() - start)
@@ -280,6 +285,8 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
         "frames": len(frames),
         "predict_ms_median": 1e3 * float(np.median(predict_s)),
         "predict_ms_p95": 1e3 * float(np.percentile(predict_s, 95)),
+        "tracked_ms_median": 1e3 * float(np.median(tracked_s)),
+        "tracked_ms_p95": 1e3 * float(np.percentile(tracked_s, 95)),
         "observe_ms_median": 1e3 * float(np.median(observe_s)),
     }
 
@@ -475,10 +482,12 @@ def bench_markdown(result: dict[str, Any]) -> str:
     header = ["object", "grasp ms", "poke ms", "poke p90 ms", "pads ms"]
     parts += section("Simulator: grasp, poke, both pads", header, rows)
     if result["tactile_models"]:
-        header = ["object", "frames", "predict ms", "predict p95 ms", "observe ms"]
+        header = ["object", "frames", "predict ms", "predict p95 ms", "tracked ms",
+                  "tracked p95 ms", "observe ms"]  # fmt: skip
         rows = [
             [row["object"], str(row["frames"]), f"{row['predict_ms_median']:.1f}",
-             f"{row['predict_ms_p95']:.1f}", f"{row['observe_ms_median']:.1f}"]
+             f"{row['predict_ms_p95']:.1f}", f"{row['tracked_ms_median']:.1f}",
+             f"{row['tracked_ms_p95']:.1f}", f"{row['observe_ms_median']:.1f}"]
             for row in result["tactile_models"]
         ]  # fmt: skip
         parts += section("Learned tactile models, both pads", header, rows)

@@ -30,6 +30,8 @@ if TYPE_CHECKING:
     from policies.distributed.scaling import ScalingConfig
     from policies.distributed.tasks import Backend
     from policies.evaluation.config import EvaluationConfig
+    from policies.evaluation.markers import MarkerEvalConfig
+    from policies.evaluation.robustness import RobustnessConfig
     from policies.evaluation.tactile import TactileEvalConfig
     from policies.soak import SoakConfig
     from policies.train import TrainConfig
@@ -93,6 +95,8 @@ def _evaluation_config(args: argparse.Namespace) -> EvaluationConfig:
         episodes=args.episodes,
         seed=args.seed,
         workers=args.workers,
+        sensor_band=None if args.sensor_band is None else _pair(args.sensor_band, "--sensor-band"),
+        marker_field=args.marker_field,
     )
 
 
@@ -427,6 +431,77 @@ def _scaling(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robustness_config(args: argparse.Namespace) -> RobustnessConfig:
+    from policies.evaluation.robustness import RobustnessConfig
+
+    return RobustnessConfig(
+        base=_evaluation_config(args), levels=tuple(_numbers("--levels", args.levels, float))
+    )
+
+
+def _robustness(args: argparse.Namespace) -> int:
+    from policies.evaluation.robustness import (
+        robustness_figure,
+        robustness_markdown,
+        run_robustness,
+    )
+    from policies.stamp import Stamp
+
+    config = _robustness_config(args)
+    outputs = _prepare_outputs(args.json, args.markdown, args.figure)
+    results_dir = (
+        None if args.results_dir is None else check_output_dir("--results-dir", args.results_dir)
+    )
+    stamp = Stamp.collect(args.command_line)
+    result = run_robustness(
+        config, progress=not args.quiet, command=args.command_line, results_dir=results_dir
+    )
+    report = robustness_markdown(result, stamp.markdown())
+    print(report)
+    if args.json:
+        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
+    if args.markdown:
+        _write_atomically(args.markdown, report)
+    if args.figure:
+        Path(args.figure).write_bytes(robustness_figure(result))
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
+def _track_markers_config(args: argparse.Namespace) -> MarkerEvalConfig:
+    from policies.evaluation.config import OBJECT_GROUPS
+    from policies.evaluation.markers import MarkerEvalConfig
+
+    objects = [name for item in _split(args.objects) for name in OBJECT_GROUPS.get(item, (item,))]
+    return MarkerEvalConfig(
+        objects=tuple(objects),
+        grasps=args.grasps,
+        seed=args.seed,
+        stream_frames=args.stream_frames,
+        conditions=tuple(_split(args.conditions)),
+    )
+
+
+def _track_markers(args: argparse.Namespace) -> int:
+    from policies.evaluation.markers import evaluate_markers, markers_markdown
+    from policies.stamp import Stamp
+
+    config = _track_markers_config(args)
+    outputs = _prepare_outputs(args.json, args.markdown)
+    stamp = Stamp.collect(args.command_line)
+    result = evaluate_markers(config, progress=not args.quiet)
+    report = markers_markdown(result, stamp.markdown())
+    print(report)
+    if args.json:
+        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
+    if args.markdown:
+        _write_atomically(args.markdown, report)
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
 def _eval_tactile(args: argparse.Namespace) -> int:
     from policies.evaluation.tactile import evaluate_tactile
 
@@ -458,6 +533,8 @@ CONFIG_OF = {
     "train-tactile": _tactile_train_config,
     "eval-tactile": _tactile_eval_config,
     "scaling": _scaling_config,
+    "track-markers": _track_markers_config,
+    "robustness": _robustness_config,
 }
 
 
@@ -555,6 +632,19 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.tactile,
         help="tactile source: learned (the trained models; the default where they are "
         "present) or oracle (the truth with the learned models' measured noise)",
+    )
+    parser.add_argument(
+        "--sensor-band",
+        default=None,
+        help="LOW,HIGH: the learned source's sensors drawn per grasp in this band of the "
+        "sensor variation (0,1: the training range; 1,1.5: held-out); default: the nominal pad",
+    )
+    parser.add_argument(
+        "--marker-field",
+        choices=("renderer", "tracked"),
+        default=defaults.marker_field,
+        help="what the learned source's marker models read: the renderer's true field, or "
+        "the field tracked from the images",
     )
     parser.add_argument(
         "--policies",
@@ -1093,6 +1183,62 @@ def build_parser() -> argparse.ArgumentParser:
     scaling.add_argument("--markdown", default=None, help="also write the page here")
     scaling.add_argument("--quiet", action="store_true", help="no progress bars")
     scaling.set_defaults(func=_scaling)
+
+    robustness = command(
+        "robustness",
+        help="final ADD, contact error and insertion against sensor noise and variation "
+        "levels, as a table and a figure",
+        description="Runs the evaluation once per --levels value on the same grasps: for the "
+        "oracle source each level multiplies its noise; for the learned source each grasp's "
+        "sensor pair is drawn in the band (0, level) of the sensor variation. See "
+        "policies/evaluation/robustness.py.",
+    )
+    _add_run_arguments(robustness)
+    robustness.add_argument("--levels", default="0,1,2", help="noise / variation levels")
+    robustness.add_argument("--json", default=None, help="also write the figures here")
+    robustness.add_argument("--markdown", default=None, help="also write the page here")
+    robustness.add_argument("--figure", default=None, help="also write the PNG figure here")
+    robustness.add_argument(
+        "--results-dir", default=None, help="also write each level's full results JSON here"
+    )
+    robustness.add_argument("--quiet", action="store_true", help="no progress bars")
+    robustness.set_defaults(func=_robustness)
+
+    from policies.evaluation.markers import MarkerEvalConfig
+
+    markers_defaults = MarkerEvalConfig()
+    markers = command(
+        "track-markers",
+        help="the marker tracker against the renderer's truth on the paper's pokes, on "
+        "nominal, held-out and twice-varied sensors",
+        description="Presses every grasp with the paper's three pokes, tracks both pads' "
+        "markers through the images they stream, and compares the tracked fields with the "
+        "renderer's. See policies/evaluation/markers.py.",
+    )
+    markers.add_argument(
+        "--objects",
+        default=_joined(markers_defaults.objects),
+        help="objects, procedural pegs or sets (procedural-test), comma-separated",
+    )
+    markers.add_argument(
+        "--grasps", type=int, default=markers_defaults.grasps, help="grasps per object"
+    )
+    markers.add_argument("--seed", type=int, default=markers_defaults.seed, help="first seed")
+    markers.add_argument(
+        "--stream-frames",
+        type=int,
+        default=markers_defaults.stream_frames,
+        help="images a poke streams, the observed one included",
+    )
+    markers.add_argument(
+        "--conditions",
+        default=_joined(markers_defaults.conditions),
+        help="sensor conditions: nominal, held-out, twice",
+    )
+    markers.add_argument("--json", default=None, help="also write the figures here")
+    markers.add_argument("--markdown", default=None, help="also write the page here")
+    markers.add_argument("--quiet", action="store_true", help="no progress bar")
+    markers.set_defaults(func=_track_markers)
     return parser
 
 

@@ -166,6 +166,7 @@ def _config(
         return tuple(dict.fromkeys(n[key] for n in names))
 
     noise = (recordings[0].config or {}).get("oracle_noise")
+    oracle_noise = OracleNoiseConfig(**noise) if isinstance(noise, dict) else OracleNoiseConfig()
     try:
         return EvaluationConfig(
             objects=unique("object"),
@@ -178,7 +179,7 @@ def _config(
             episodes=len(seeds),
             seed=seeds[0],
             workers=1,
-            **({"oracle_noise": OracleNoiseConfig(**noise)} if isinstance(noise, dict) else {}),
+            oracle_noise=oracle_noise,
             check_files=False,
         )
     except (TypeError, ValueError) as error:

@@ -8,12 +8,15 @@ from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
+
 from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int, check_positive
 from policies.scripted import POLICIES, make_policy
 from tacgraph_gym.sim.environment import EnvironmentConfig
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
 from tacgraph_gym.sim.procedural import is_peg_name, peg_names
+from tacgraph_gym.tactile.markers import MARKER_FIELDS
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
 
@@ -28,9 +31,12 @@ __all__ = [
 
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import WorldConfig
+    from tacgraph_gym.tactile.sensors import SensorPair
 
 T = TypeVar("T")
 
+#: Images a poke streams where the learned source tracks its markers.
+STREAM_FRAMES = 3
 #: The reference policy that picks each poke knowing its outcome (the ceiling).
 HINDSIGHT = "hindsight"
 #: The reference that plays every order of the paper's pokes and keeps the best per object.
@@ -76,6 +82,13 @@ class EvaluationConfig:
         workers: Processes that run episodes in parallel (1: in this process). The results
             do not depend on it.
         oracle_noise: The ``oracle`` source's noise (unused by other sources).
+        sensor_band: The ``learned`` source's sensors: None for the default pad on both sides,
+            else (low, high) the band each grasp's sensor pair is drawn in
+            (:meth:`tacgraph_gym.tactile.sensors.SensorVariation.draw_pair`, seeded by the
+            grasp, so every policy of a grasp sees the same pair); the source is given the
+            pair's rest images, as a robot calibrates its own sensors.
+        marker_field: What the ``learned`` source's marker models read: ``"renderer"`` (the
+            true field) or ``"tracked"`` (tracked from the images, three streamed a poke).
         check_files: Check that mesh files and trained models exist and load (False: a
             config read back from a results file that another machine made).
 
@@ -96,6 +109,8 @@ class EvaluationConfig:
     seed: int = 0
     workers: int = 2
     oracle_noise: OracleNoiseConfig = field(default_factory=OracleNoiseConfig)
+    sensor_band: tuple[float, float] | None = None
+    marker_field: str = "renderer"
     check_files: InitVar[bool] = True
 
     def __post_init__(self, check_files: bool):
@@ -127,6 +142,20 @@ class EvaluationConfig:
         check_int("seed", self.seed, 0)
         if not isinstance(self.oracle_noise, OracleNoiseConfig):
             raise ValueError("oracle_noise must be an OracleNoiseConfig")
+        if self.sensor_band is not None:
+            low, high = _as_numbers("sensor_band", self.sensor_band)
+            if not 0 <= low <= high:
+                raise ValueError(f"sensor_band must be (low, high), 0 <= low <= high, got "
+                                 f"{self.sensor_band}")  # fmt: skip
+            _set(self, "sensor_band", (float(low), float(high)))
+        check_choice("marker_field", self.marker_field, MARKER_FIELDS)
+        if self.tactile != "learned" and (
+            self.sensor_band is not None or self.marker_field != "renderer"
+        ):
+            raise ValueError(
+                "sensor_band and marker_field describe the learned source's sensors; use them "
+                "with tactile='learned' (the oracle's noise is oracle_noise)"
+            )
 
     @classmethod
     def from_json(cls, data: Any) -> EvaluationConfig:
@@ -149,15 +178,38 @@ class EvaluationConfig:
         except TypeError as error:
             raise ValueError(f"not an evaluation config: {error}") from error
 
-    def world_config(self, object_spec: str, regime: str, clearance_mm: float = 3.0) -> WorldConfig:
-        """The world for one object, regime and fixture clearance (mm)."""
+    def world_config(
+        self,
+        object_spec: str,
+        regime: str,
+        clearance_mm: float = 3.0,
+        sensors: SensorPair | None = None,
+    ) -> WorldConfig:
+        """The world for one object, regime and fixture clearance (mm).
+
+        ``sensors`` (:meth:`sensors`) see it; None: the default pads.
+        """
         from tacgraph_gym.sim.world import WorldConfig  # loads PyBullet: only when a world is
 
-        return WorldConfig(
+        world = WorldConfig(
             object=object_spec,
             vision=regime == "vision+tactile",
             env=EnvironmentConfig(clearance_m=1e-3 * clearance_mm),
+            pad_stream_frames=STREAM_FRAMES if self.marker_field == "tracked" else 1,
         )
+        if sensors is None:
+            return world
+        return dataclasses.replace(
+            world, pad=sensors.left, right_pad=sensors.right, grasp=sensors.grasp()
+        )
+
+    def sensors(self, seed: int) -> SensorPair | None:
+        """The sensor pair that sees grasp ``seed`` (None: the default pads)."""
+        if self.sensor_band is None:
+            return None
+        from tacgraph_gym.tactile.sensors import SensorVariation
+
+        return SensorVariation().draw_pair(np.random.default_rng([seed, 24]), band=self.sensor_band)
 
     @property
     def protocol(self) -> tuple[int, float]:

@@ -65,6 +65,7 @@ from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.scene_figure import annotate_scene
 from tacgraph_gym.sim.world import TactileWorld
+from tacgraph_gym.tactile.sensors import SensorPair
 from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
 
 __all__ = ["EvaluationConfig", "episode_rngs", "policy_rng", "run_evaluation"]
@@ -137,6 +138,20 @@ def _run_task(
     return [_play(config, estimator_specs, task, task.budgets[0], None, extras)]
 
 
+def _tactile_source(config: EvaluationConfig, sensors: SensorPair | None) -> TactileSource:
+    """The run's tactile source, told the episode's sensors where they are not the default."""
+    if config.tactile == "oracle":
+        return make_tactile_source("oracle", config=config.oracle_noise)
+    if config.tactile == "learned" and (sensors is not None or config.marker_field != "renderer"):
+        from tacgraph_gym.tactile.learned import LearnedSourceConfig
+
+        learned = LearnedSourceConfig(marker_field=config.marker_field)
+        if sensors is not None:
+            learned = dataclasses.replace(learned, pad=sensors.left, right_pad=sensors.right)
+        return make_tactile_source("learned", config=learned)
+    return make_tactile_source(config.tactile)
+
+
 def _play(
     config: EvaluationConfig,
     estimator_specs: dict[str, EstimatorSpec],
@@ -168,10 +183,10 @@ def _play(
     sensor_rng, estimator_rng = episode_rngs(
         task.seed, label, task.estimator, task.regime, config.tactile, task.policy
     )
-    kwargs = {"config": config.oracle_noise} if config.tactile == "oracle" else {}
-    source: TactileSource = make_tactile_source(config.tactile, **kwargs)
+    sensors = config.sensors(task.seed)
+    source = _tactile_source(config, sensors)
     estimator: Estimator = estimator_specs[task.estimator].build(task.estimator)
-    world_config = config.world_config(task.object_spec, task.regime, task.clearance_mm)
+    world_config = config.world_config(task.object_spec, task.regime, task.clearance_mm, sensors)
     with TactileWorld(world_config) as world:
         episode = EpisodeRunner(world, source, estimator)
         policy = None

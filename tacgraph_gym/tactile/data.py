@@ -83,7 +83,16 @@ from tacgraph_gym.tactile.sensors import TRAINING_BAND, SensorPair, SensorVariat
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import TactileWorld
 
-__all__ = ["KINDS", "TactileDataConfig", "make_shard", "make_tactile_data", "pad_geometry"]
+__all__ = [
+    "KINDS",
+    "SENSORS",
+    "TactileDataConfig",
+    "make_shard",
+    "make_tactile_data",
+    "pad_geometry",
+    "pad_trackers",
+    "shard_sensors",
+]
 
 #: Sample kinds, by their code in ``kind``.
 KINDS = ("rest", "poke", "delta")
@@ -190,7 +199,7 @@ class _Collector:
         self.rows: list[dict[str, np.ndarray | bool]] = []
         self.trackers: tuple[MarkerTracker, MarkerTracker] | None = None
         if config.marker_field == "tracked":
-            self.trackers = _trackers(sensors)
+            self.trackers = pad_trackers(sensors)
 
     def world(self, name: str) -> TactileWorld:
         """The open world of object ``name``, opened on first use."""
@@ -352,7 +361,7 @@ def _slide_to_end(
     return slid
 
 
-def _trackers(sensors: SensorPair) -> tuple[MarkerTracker, MarkerTracker]:
+def pad_trackers(sensors: SensorPair) -> tuple[MarkerTracker, MarkerTracker]:
     """One tracker per pad, on the markers of its sensor's rest image."""
     renderer = PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), sensors.left, sensors.right)
     trackers = []

@@ -140,8 +140,13 @@ def _gray(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
     return rgb.astype(np.float32).mean(axis=2)
 
 
-def detect_markers(rgb: np.ndarray, config: MarkerTrackerConfig | None = None) -> np.ndarray:
+def detect_markers(
+    rgb: np.ndarray, config: MarkerTrackerConfig | None = None, keep_edge: bool = False
+) -> np.ndarray:
     """The dark dots of an (H, W, 3) pad image: (N, 2) sub-pixel centres (u, v), px.
+
+    ``keep_edge`` keeps the blobs that the image's edge cuts (their centres are biased
+    inward by up to about a radius).
 
     Raises:
         ValueError: For an array that is not an (H, W, 3) image of finite levels.
@@ -173,9 +178,10 @@ def detect_markers(rgb: np.ndarray, config: MarkerTrackerConfig | None = None) -
         areas <= config.max_area_fraction * dot_area
     )
     # A blob cut by the image's edge is part of a dot whose centre it would misplace.
-    edge = np.zeros_like(mask)
-    edge[[0, -1], :] = edge[:, [0, -1]] = True
-    keep[np.unique(labels[edge & mask]) - 1] = False
+    if not keep_edge:
+        edge = np.zeros_like(mask)
+        edge[[0, -1], :] = edge[:, [0, -1]] = True
+        keep[np.unique(labels[edge & mask]) - 1] = False
     if not keep.any():
         return np.zeros((0, 2))
     centres = ndimage.center_of_mass(darkness, labels, index[keep])
@@ -198,7 +204,8 @@ def rest_markers(
             rows; the message says what was found.
     """
     rows, cols = (int(n) for n in grid)
-    found = detect_markers(rest_rgb, config)
+    # A dot the edge cuts still belongs to the grid (a sensor whose print sits off centre).
+    found = detect_markers(rest_rgb, config, keep_edge=True)
     if len(found) != rows * cols:
         raise MarkerTrackingError(
             f"the rest image shows {len(found)} marker dots where a {rows} x {cols} grid has "

@@ -15,6 +15,8 @@ from policies.bench import BenchConfig
 from policies.cli import CONFIG_OF, build_parser, main
 from policies.distributed.scaling import ScalingConfig
 from policies.evaluation.config import EvaluationConfig
+from policies.evaluation.markers import MarkerEvalConfig
+from policies.evaluation.robustness import RobustnessConfig
 from policies.evaluation.tactile import TactileEvalConfig
 from policies.soak import SoakConfig
 from policies.train import TrainConfig
@@ -59,6 +61,7 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     (models,) = result["tactile_models"]  # the shipped learned models, on the cylinder
     assert models["frames"] == 4  # a grasp and the paper's three pokes
     assert 0 < models["predict_ms_median"] <= models["predict_ms_p95"]
+    assert 0 < models["tracked_ms_median"] <= models["tracked_ms_p95"]  # tracking included
     out = capsys.readouterr().out
     assert "poke ms" in out and "| cylinder " in out
     markdown = page.read_text()
@@ -96,6 +99,8 @@ DEFAULTS = {
     "eval-tactile": ([], TactileEvalConfig),
     "soak": ([], SoakConfig),
     "scaling": ([], ScalingConfig),
+    "robustness": ([], RobustnessConfig),
+    "track-markers": ([], MarkerEvalConfig),
 }
 
 
