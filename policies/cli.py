@@ -25,6 +25,7 @@ import tacgraph_gym
 from estimation.validate import check_output_dir, check_output_file
 
 if TYPE_CHECKING:
+    from estimation.tactile.calibration import CalibrationConfig
     from estimation.tactile.training import TactileTrainConfig
     from policies.bench import BenchConfig
     from policies.distributed.scaling import ScalingConfig
@@ -431,6 +432,29 @@ def _scaling(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibration_config(args: argparse.Namespace) -> CalibrationConfig:
+    from estimation.tactile.calibration import CalibrationConfig
+
+    return CalibrationConfig(
+        presses=args.fit_presses,
+        held_out_fraction=args.held_out,
+        epochs=args.epochs,
+        lr_scale=args.lr_scale,
+        seed=args.seed,
+    )
+
+
+def _calibrate_tactile(args: argparse.Namespace) -> int:
+    from estimation.tactile.calibration import calibrate_tactile
+
+    config = _calibration_config(args)
+    weights = None if args.weights is None else Path(args.weights)
+    report = calibrate_tactile(Path(args.presses), Path(args.out), weights, config)
+    print(json.dumps(report, indent=1))
+    print(f"wrote the calibrated models and calibration.json to {args.out}")
+    return 0
+
+
 def _robustness_config(args: argparse.Namespace) -> RobustnessConfig:
     from policies.evaluation.robustness import RobustnessConfig
 
@@ -535,6 +559,7 @@ CONFIG_OF = {
     "scaling": _scaling_config,
     "track-markers": _track_markers_config,
     "robustness": _robustness_config,
+    "calibrate-tactile": _calibration_config,
 }
 
 
@@ -1014,9 +1039,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     data.add_argument(
         "--sensors",
-        choices=("nominal", "varied"),
+        choices=("nominal", "varied", "one"),
         default=data_defaults.sensors,
-        help="every shard seen by the default pad, or by its own randomly drawn sensor pair",
+        help="every shard seen by the default pad, by its own randomly drawn sensor pair, or "
+        "by one pair drawn from --seed (a user's own sensor)",
     )
     data.add_argument(
         "--sensor-band",
@@ -1183,6 +1209,46 @@ def build_parser() -> argparse.ArgumentParser:
     scaling.add_argument("--markdown", default=None, help="also write the page here")
     scaling.add_argument("--quiet", action="store_true", help="no progress bars")
     scaling.set_defaults(func=_scaling)
+
+    from estimation.tactile.calibration import CalibrationConfig
+
+    calibration_defaults = CalibrationConfig()
+    calibrate = command(
+        "calibrate-tactile",
+        help="fine-tune the tactile models to one sensor from a few dozen presses, and score "
+        "them on held-out presses",
+        description="Splits the presses (make-tactile-data shards from one sensor) by grasp, "
+        "fine-tunes the three models on at most --fit-presses of them and reports the "
+        "held-out errors before and after. See estimation/tactile/calibration.py.",
+    )
+    calibrate.add_argument("--presses", required=True, help="folder of the sensor's presses")
+    calibrate.add_argument("--out", required=True, help="folder for the calibrated models")
+    calibrate.add_argument(
+        "--weights", default=None, help="models to start from (default: the shipped ones)"
+    )
+    calibrate.add_argument(
+        "--fit-presses",
+        type=int,
+        default=calibration_defaults.presses,
+        help="the most presses fitted on",
+    )
+    calibrate.add_argument(
+        "--held-out",
+        type=float,
+        default=calibration_defaults.held_out_fraction,
+        help="share of the grasps held out for the report",
+    )
+    calibrate.add_argument(
+        "--epochs", type=int, default=calibration_defaults.epochs, help="passes per model"
+    )
+    calibrate.add_argument(
+        "--lr-scale",
+        type=float,
+        default=calibration_defaults.lr_scale,
+        help="fine-tuning rate as a fraction of the training rate",
+    )
+    calibrate.add_argument("--seed", type=int, default=calibration_defaults.seed, help="split seed")
+    calibrate.set_defaults(func=_calibrate_tactile)
 
     robustness = command(
         "robustness",

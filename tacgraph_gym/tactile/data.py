@@ -96,8 +96,8 @@ __all__ = [
 
 #: Sample kinds, by their code in ``kind``.
 KINDS = ("rest", "poke", "delta")
-#: Who sees the data: the default pad, or a sensor pair drawn per shard.
-SENSORS = ("nominal", "varied")
+#: Who sees the data: the default pad, a sensor pair drawn per shard, or one drawn pair.
+SENSORS = ("nominal", "varied", "one")
 _FIELDS = SAMPLE_FIELDS
 
 
@@ -124,7 +124,9 @@ class TactileDataConfig:
             the images; see the module docstring).
         stream_frames: Images per poke and per delta motion that the tracker follows, the
             last included (``WorldConfig.pad_stream_frames``); used with ``"tracked"``.
-        sensors: ``"nominal"`` (every shard sees the default pad) or ``"varied"``.
+        sensors: ``"nominal"`` (every shard sees the default pad), ``"varied"`` (each shard
+            its own drawn pair) or ``"one"`` (one pair drawn from ``seed`` sees every shard: a
+            user's own sensor, e.g. the presses ``tacgraph calibrate-tactile`` fits).
         sensor_band: The variation's band (``SensorVariation.draw``) with ``"varied"``.
         variation: How far sensors spread with ``"varied"``.
     """
@@ -376,6 +378,10 @@ def shard_sensors(config: TactileDataConfig, index: int) -> SensorPair:
     """The sensors that see shard ``index``: the default pad, or a pair drawn for it."""
     if config.sensors == "nominal":
         return SensorPair(GelPadConfig(), GelPadConfig(), 1.0)
+    if config.sensors == "one":
+        return config.variation.draw_pair(
+            np.random.default_rng([config.seed, 24]), band=config.sensor_band
+        )
     rng = np.random.default_rng([config.seed, index, 24])
     return config.variation.draw_pair(rng, band=config.sensor_band)
 

@@ -10,6 +10,7 @@ import pytest
 from PIL import Image
 
 import tacgraph_gym
+from estimation.tactile.calibration import CalibrationConfig
 from estimation.tactile.training import TactileTrainConfig
 from policies.bench import BenchConfig
 from policies.cli import CONFIG_OF, build_parser, main
@@ -101,6 +102,7 @@ DEFAULTS = {
     "scaling": ([], ScalingConfig),
     "robustness": ([], RobustnessConfig),
     "track-markers": ([], MarkerEvalConfig),
+    "calibrate-tactile": (["--presses", "p", "--out", "o"], CalibrationConfig),
 }
 
 
