@@ -128,7 +128,8 @@ class PegInsertionConfig:
         tactile: A name from :data:`tacgraph_gym.tactile.source.TACTILE_SOURCES`; default
             ``learned`` where the trained models are present (they ship), else ``oracle``.
         tactile_kwargs: Passed to the tactile source, e.g. ``{"config": OracleNoiseConfig()}``
-            (copied).
+            (copied). With ``{"config": LearnedSourceConfig(marker_field="tracked")}`` the
+            world streams at least three pad images a poke for the marker tracker.
         vision: Add the external camera's cloud at t = 0 (the paper's vision+tactile regime).
         max_pokes: Pokes per episode (the budget); the poke that reaches it also inserts (0:
             the first step inserts).
@@ -219,7 +220,12 @@ class PegInsertionConfig:
         """The world of this env, holding ``object_spec`` (default: ``object``)."""
         env = dataclasses.replace(self.world.env, clearance_m=1e-3 * self.clearance_mm)
         held = self.object if object_spec is None else object_spec
-        return dataclasses.replace(self.world, object=held, vision=bool(self.vision), env=env)
+        world = dataclasses.replace(self.world, object=held, vision=bool(self.vision), env=env)
+        source = self.tactile_kwargs.get("config")
+        if getattr(source, "marker_field", None) == "tracked" and world.pad_stream_frames < 3:
+            # The tracker follows a poke's shear through the images the pads stream.
+            world = dataclasses.replace(world, pad_stream_frames=3)
+        return world
 
 
 @dataclass

@@ -194,33 +194,74 @@ def rest_markers(
 ) -> np.ndarray:
     """The markers of a sensor's rest image, in grid order: (rows * cols, 2) (u, v) px.
 
+    Where the print sits so far off centre that some dots lie off the image, the regular grid
+    is fitted to the dots found (an affine map from grid index to pixel) and the missing
+    markers are placed where it puts them; the tracker then finds them lost until they move
+    into view.
+
     Args:
         rest_rgb: (H, W, 3) image with nothing touching the gel.
         grid: (rows, cols) of the printed marker grid.
         config: The detector's settings.
 
     Raises:
-        MarkerTrackingError: If the image does not show exactly rows * cols dots in that many
-            rows; the message says what was found.
+        MarkerTrackingError: If the dots do not form such a grid (fewer than half of them
+            found, or two on one grid place); the message says what was found.
     """
     rows, cols = (int(n) for n in grid)
     # A dot the edge cuts still belongs to the grid (a sensor whose print sits off centre).
     found = detect_markers(rest_rgb, config, keep_edge=True)
-    if len(found) != rows * cols:
+    count = rows * cols
+    if len(found) < max(4, (count + 1) // 2):
         raise MarkerTrackingError(
             f"the rest image shows {len(found)} marker dots where a {rows} x {cols} grid has "
-            f"{rows * cols}; take it with nothing touching the gel, or check the grid and "
+            f"{count}; take it with nothing touching the gel, or check the grid and "
             "MarkerTrackerConfig.dot_radius_px"
         )
-    by_row = found[np.argsort(found[:, 1], kind="stable")].reshape(rows, cols, 2)
-    # Each row's dots must lie above the next row's (a tilted grid still sorts this way).
-    if rows > 1 and not (by_row[:-1, :, 1].max(axis=1) < by_row[1:, :, 1].min(axis=1)).all():
+    height, width = np.shape(rest_rgb)[:2]
+    centre = np.array([width / 2 - 0.5, height / 2 - 0.5])
+    # Grid indices (column, row) relative to the dot nearest the image centre, refined by an
+    # affine fit of index to pixel.
+    distance = np.linalg.norm(found[:, None] - found[None], axis=2)
+    np.fill_diagonal(distance, np.inf)
+    pitch = float(np.median(distance.min(axis=1)))
+    anchor = found[np.argmin(np.linalg.norm(found - centre, axis=1))]
+    index = np.rint((found - anchor) / pitch)
+    for _ in range(3):
+        design = np.column_stack([index, np.ones(len(index))])
+        affine, *_ = np.linalg.lstsq(design, found, rcond=None)  # [c, r, 1] @ affine = (u, v)
+        index = np.rint((found - affine[2]) @ np.linalg.inv(affine[:2]))
+    low, high = index.min(axis=0), index.max(axis=0)
+    if (high - low + 1 > [cols, rows]).any():
         raise MarkerTrackingError(
-            f"the rest image's {len(found)} dots do not fall into {rows} rows of {cols}; is the "
-            "camera rolled by more than the grid's slope allows, or the grid another?"
+            f"the rest image's {len(found)} dots span {int(high[0] - low[0] + 1)} columns and "
+            f"{int(high[1] - low[1] + 1)} rows, more than the {rows} x {cols} grid"
         )
-    ordered = np.take_along_axis(by_row, np.argsort(by_row[:, :, :1], axis=1), axis=1)
-    return ordered.reshape(rows * cols, 2)
+    # Of the grid's placements over the dots found, the one that leaves the fewest missing
+    # markers where a dot would have been seen (centre in the image), then the one centred
+    # best in the image.
+    best = None
+    for c0 in range(int(high[0]) - cols + 1, int(low[0]) + 1):
+        for r0 in range(int(high[1]) - rows + 1, int(low[1]) + 1):
+            cc, rr = np.meshgrid(np.arange(cols) + c0, np.arange(rows) + r0)
+            places = np.column_stack([cc.ravel(), rr.ravel(), np.ones(count)]) @ affine
+            slot = ((index[:, 1] - r0) * cols + (index[:, 0] - c0)).astype(int)
+            missing = np.setdiff1d(np.arange(count), slot)
+            seen = places[missing]
+            visible = (seen >= 0) & (seen <= [width - 1, height - 1])
+            middle = places.mean(axis=0)
+            score = (int(visible.all(axis=1).sum()), float(np.linalg.norm(middle - centre)))
+            if best is None or score < best[0]:
+                best = (score, places, slot)
+    assert best is not None
+    _, places, slot = best
+    if len(np.unique(slot)) < len(slot):
+        raise MarkerTrackingError(
+            "two of the rest image's dots fall on one place of the grid; is the grid another "
+            f"than {rows} x {cols}, or the camera rolled?"
+        )
+    places[slot] = found
+    return places
 
 
 def _grid_neighbours(grid: tuple[int, int]) -> list[np.ndarray]:

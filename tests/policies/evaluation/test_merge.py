@@ -69,6 +69,11 @@ def _tactile(data):
     data["config"]["tactile"] = "learned"
 
 
+def _sensors(data):
+    data["config"]["tactile"] = "learned"
+    data["config"]["sensor_band"] = [0.0, 1.0]
+
+
 def _version(data):
     data["stamp"]["version"] = "0.1.0"
 
@@ -87,11 +92,12 @@ def _figure(data):
     ("edit", "message"),
     [
         (_tactile, r"configurations disagree: tactile: 'oracle' in a, 'learned' in b"),
+        (_sensors, r"sensor_band: None in a, \(0\.0, 1\.0\) in b"),
         (_version, r"tacgraph-gym version: 0\.2\.0 in a, 0\.1\.0 in b|version: .* in a, 0\.1\.0"),
         (_seed, r"seeds leave a gap: 1–4 are in none of them \(they cover 0, 5\)"),
         (_figure, r"a and b disagree on the episode object=cylinder.*seed=0 \(final_add_mm"),
     ],
-    ids=["tactile", "version", "seed-gap", "different-figures"],
+    ids=["tactile", "sensors", "version", "seed-gap", "different-figures"],
 )
 def test_runs_that_disagree_are_refused_with_the_difference(runs, edit, message):
     ours = load_result(runs / "seed0.json")

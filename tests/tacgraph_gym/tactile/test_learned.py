@@ -97,3 +97,27 @@ def test_a_bad_marker_field_is_refused():
 
     with pytest.raises(ValueError, match="marker_field"):
         LearnedSourceConfig(marker_field="truth")
+
+
+def test_the_env_streams_pad_images_for_a_tracked_source():
+    import gymnasium as gym
+
+    import tacgraph_gym  # noqa: F401  (registers the envs)
+    from estimation.tacgraph.config import TacGraphConfig
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig
+
+    env = gym.make(
+        "TacGraph/PegInsertion-v0",
+        object="cylinder",
+        tactile="learned",
+        tactile_kwargs={"config": LearnedSourceConfig(marker_field="tracked")},
+        estimator_kwargs={"config": TacGraphConfig(particles=2)},
+    )
+    try:
+        assert env.unwrapped.config.world_config().pad_stream_frames == 3
+        env.reset(seed=0)
+        poke = np.array([0.0, 0.0, 0.0, 0.0, -1.0], dtype=np.float32)  # a poke, not a commit
+        observation, reward, *_ = env.step(poke)
+        assert np.isfinite(reward) and env.observation_space.contains(observation)
+    finally:
+        env.close()

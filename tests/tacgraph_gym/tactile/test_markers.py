@@ -64,10 +64,21 @@ def test_the_rest_grid_comes_back_in_grid_order():
     np.testing.assert_allclose(rest, _rest_grid(), atol=0.2)
 
 
-def test_a_rest_image_with_a_missing_dot_is_refused_with_the_count():
+def test_dots_missing_from_the_rest_image_are_placed_on_the_fitted_grid():
     rng = np.random.default_rng(2)
-    with pytest.raises(MarkerTrackingError, match="62 marker dots where a 7 x 9 grid has 63"):
-        rest_markers(_image(_rest_grid()[1:], rng), GRID)
+    truth = _rest_grid() + [0.0, 12.0]  # the print sits 12 px low: its last row is off
+    visible = truth[:, 1] < 119.0
+    truth_seen = truth[visible]
+    truth_seen = np.delete(truth_seen, 30, axis=0)  # and one dot in the middle is unprinted
+    rest = rest_markers(_image(truth_seen, rng), GRID)
+    assert rest.shape == (63, 2)
+    np.testing.assert_allclose(rest, truth, atol=0.3)
+
+
+def test_a_rest_image_with_too_few_dots_is_refused_with_the_count():
+    rng = np.random.default_rng(2)
+    with pytest.raises(MarkerTrackingError, match="20 marker dots where a 7 x 9 grid has 63"):
+        rest_markers(_image(_rest_grid()[:20], rng), GRID)
 
 
 def test_a_shear_of_a_whole_pitch_is_followed_through_a_stream():
