@@ -381,6 +381,8 @@ def _tactile_eval_config(args: argparse.Namespace) -> TactileEvalConfig:
         seed=args.seed,
         threads=args.threads,
         weights=args.weights,
+        marker_field=args.marker_field,
+        sensor_band=None if args.sensor_band is None else _pair(args.sensor_band, "--sensor-band"),
     )
 
 
@@ -1149,6 +1151,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--weights",
         default=eval_defaults.weights,
         help="folder of model files (default: the shipped weights)",
+    )
+    eval_tactile.add_argument(
+        "--marker-field",
+        choices=("renderer", "tracked"),
+        default=eval_defaults.marker_field,
+        help="the renderer's true marker fields, or fields tracked from the images",
+    )
+    eval_tactile.add_argument(
+        "--sensor-band",
+        default=None,
+        help="LOW,HIGH: each grasp's sensors drawn in this band of the sensor variation "
+        "(1,1.5: held-out sensors); default: the nominal pad",
     )
     eval_tactile.add_argument("--json", default=None, help="also write the results here")
     eval_tactile.add_argument("--quiet", action="store_true", help="no progress bar")

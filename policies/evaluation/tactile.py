@@ -27,6 +27,7 @@ Each metric is reported per object and over all objects, beside :data:`GOALS`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -35,7 +36,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from estimation.tactile.inputs import pool_depth
-from estimation.validate import check_positive_int
+from estimation.validate import check_choice, check_positive_int
+from tacgraph_gym.tactile.markers import MARKER_FIELDS
 
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import Frame
@@ -66,6 +68,11 @@ class TactileEvalConfig:
             from ``numpy.random.default_rng([seed, i])``.
         threads: torch CPU threads while timing (1: the one-core budget).
         weights: Folder of model files, or None for the shipped weights.
+        marker_field: ``"renderer"`` (the true marker fields) or ``"tracked"`` (tracked from
+            the images, three streamed a poke); the timing includes the tracking.
+        sensor_band: None for the default pad, else (low, high) the band each grasp's sensor
+            pair is drawn in (``SensorVariation.draw_pair``, seeded by the grasp); the source
+            gets that pair's rest images.
 
     Raises:
         ValueError: For no objects, or a count that is not a positive integer.
@@ -76,12 +83,18 @@ class TactileEvalConfig:
     seed: int = 1_000_000
     threads: int = 1
     weights: str | None = None
+    marker_field: str = "renderer"
+    sensor_band: tuple[float, float] | None = None
 
     def __post_init__(self):
         if not self.objects:
             raise ValueError("--objects must name at least one object")
         check_positive_int("grasps", self.grasps)
         check_positive_int("threads", self.threads)
+        check_choice("--marker-field", self.marker_field, MARKER_FIELDS)
+        if self.sensor_band is not None and not 0 <= self.sensor_band[0] <= self.sensor_band[1]:
+            raise ValueError(f"--sensor-band must be LOW,HIGH with 0 <= LOW <= HIGH, got "
+                             f"{self.sensor_band}")  # fmt: skip
 
 
 class _Tally:
@@ -198,8 +211,12 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
 
     from tacgraph_gym.sim.world import TactileWorld, WorldConfig
     from tacgraph_gym.tactile.learned import LearnedSourceConfig, LearnedTactileSource
+    from tacgraph_gym.tactile.sensors import SensorVariation
 
-    source = LearnedTactileSource(LearnedSourceConfig(weights=config.weights))
+    nominal = LearnedTactileSource(
+        LearnedSourceConfig(weights=config.weights, marker_field=config.marker_field)
+    )
+    stream = 3 if config.marker_field == "tracked" else 1
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     per_object, total = {}, _Tally()
@@ -207,12 +224,24 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
         bar = tqdm(total=len(config.objects) * config.grasps, unit="grasp", disable=not progress)
         for name in config.objects:
             tally = _Tally()
-            with TactileWorld(WorldConfig(object=name)) as world:
-                for i in range(config.grasps):
+            for i in range(config.grasps):
+                source, world_config = nominal, WorldConfig(object=name, pad_stream_frames=stream)
+                if config.sensor_band is not None:
+                    pair = SensorVariation().draw_pair(
+                        np.random.default_rng([config.seed + i, 24]), band=config.sensor_band
+                    )
+                    learned = dataclasses.replace(
+                        nominal.config, pad=pair.left, right_pad=pair.right
+                    )
+                    source = LearnedTactileSource(learned, nominal.models)
+                    world_config = dataclasses.replace(
+                        world_config, pad=pair.left, right_pad=pair.right, grasp=pair.grasp()
+                    )
+                with TactileWorld(world_config) as world:
                     rng = np.random.default_rng([config.seed, i])
                     for frame in _frames(world, config.seed + i, rng):
                         _score(source, world, frame, tally, rng)
-                    bar.update()
+                bar.update()
             per_object[str(name)] = tally.summary()
             total.merge(tally)
         bar.close()
@@ -237,6 +266,8 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
             "random_pokes": RANDOM_POKES,
             "threads": config.threads,
             "weights": config.weights or "shipped",
+            "marker_field": config.marker_field,
+            "sensor_band": None if config.sensor_band is None else list(config.sensor_band),
         },
         "objects": per_object,
         "all": overall,
