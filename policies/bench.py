@@ -263,7 +263,9 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
     assert isinstance(source, LearnedTactileSource)  # it has predict()
     tracked = LearnedTactileSource(LearnedSourceConfig(marker_field="tracked"), source.models)
     frames = []
-    with _world(name, pad_stream_frames=3) as world:
+    from tacgraph_gym.tactile.markers import STREAM_FRAMES
+
+    with _world(name, pad_stream_frames=STREAM_FRAMES) as world:
         for seed in range(repeats):
             frames.append(world.reset(seed=seed))
             frames += [world.poke(poke) for poke in PAPER_POKES]

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import tacgraph_gym
 from estimation.validate import check_output_dir, check_output_file
+from tacgraph_gym.tactile.markers import MARKER_FIELDS
 
 if TYPE_CHECKING:
     from estimation.tactile.calibration import CalibrationConfig
@@ -668,7 +669,7 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--marker-field",
-        choices=("renderer", "tracked"),
+        choices=MARKER_FIELDS,
         default=defaults.marker_field,
         help="what the learned source's marker models read: the renderer's true field, or "
         "the field tracked from the images",
@@ -1028,7 +1029,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     data.add_argument(
         "--marker-field",
-        choices=("renderer", "tracked"),
+        choices=MARKER_FIELDS,
         default=data_defaults.marker_field,
         help="what the marker models read: the renderer's true field, or the field tracked "
         "from the images",
@@ -1037,7 +1038,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stream-frames",
         type=int,
         default=data_defaults.stream_frames,
-        help="images the tracker follows per poke and delta motion (with --marker-field tracked)",
+        help="images the tracker follows per poke and delta motion (only with --marker-field "
+        "tracked)",
     )
     data.add_argument(
         "--sensors",
@@ -1050,7 +1052,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--sensor-band",
         default=_joined(data_defaults.sensor_band),
         help="LOW,HIGH: the fraction of each sensor parameter's spread a draw moves (0,1: the "
-        "training range; 1,1.5: held-out sensors just outside it)",
+        "training range; 1,1.5: held-out sensors just outside it); not used with --sensors "
+        "nominal",
     )
     data.add_argument(
         "--workers",
@@ -1154,7 +1157,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     eval_tactile.add_argument(
         "--marker-field",
-        choices=("renderer", "tracked"),
+        choices=MARKER_FIELDS,
         default=eval_defaults.marker_field,
         help="the renderer's true marker fields, or fields tracked from the images",
     )

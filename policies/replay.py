@@ -20,6 +20,7 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,11 +34,38 @@ from policies.stamp import Stamp
 from tacgraph_gym.envs.recording import Recording, read_recording
 from tacgraph_gym.envs.scoring import EpisodeStep, StepScorer
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
+from tacgraph_gym.tactile.source import TactileSource
 
 __all__ = ["REPLAY_TACTILE", "replay", "replay_episode"]
 
 #: Where a replay's tactile inputs come from.
 REPLAY_TACTILE = ("recorded", "learned")
+
+
+def _sensor_fields(recording: Recording) -> dict[str, Any]:
+    """The recorded run's learned-source sensors: its ``sensor_band`` and ``marker_field``.
+
+    Empty for a run on the default pads and the renderer's markers, or a recording without a
+    run config (one written by hand).
+    """
+    config = recording.config or {}
+    fields: dict[str, Any] = {}
+    if config.get("sensor_band") is not None:
+        fields["sensor_band"] = tuple(float(b) for b in config["sensor_band"])
+    if config.get("marker_field", "renderer") != "renderer":
+        fields["marker_field"] = str(config["marker_field"])
+    return fields
+
+
+def _learned_source(recording: Recording) -> TactileSource:
+    """The learned source the recorded run's sensors call for (the same pair of the grasp)."""
+    config = EvaluationConfig(
+        objects=(str(recording.episode["object"]),),
+        tactile="learned",
+        check_files=False,
+        **_sensor_fields(recording),
+    )
+    return config.tactile_source(config.sensors(int(recording.episode["seed"])))
 
 
 def replay_episode(recording: Recording, estimator: str, tactile: str) -> EpisodeResult:
@@ -57,9 +85,7 @@ def replay_episode(recording: Recording, estimator: str, tactile: str) -> Episod
     )  # fmt: skip
     source = None
     if tactile == "learned":
-        from tacgraph_gym.tactile.source import make_tactile_source
-
-        source = make_tactile_source("learned")
+        source = _learned_source(recording)
     scene = Scene(recording.object_mesh, recording.environment_mesh)
     scorer = StepScorer(recording.object_mesh)
     model = ESTIMATORS[estimator].build(estimator)
@@ -167,12 +193,13 @@ def _config(
 
     noise = (recordings[0].config or {}).get("oracle_noise")
     oracle_noise = OracleNoiseConfig(**noise) if isinstance(noise, dict) else OracleNoiseConfig()
+    source_name = names[0]["tactile"] if tactile == "recorded" else tactile
     try:
         return EvaluationConfig(
             objects=unique("object"),
             estimators=tuple(estimators),
             regimes=unique("regime"),
-            tactile=names[0]["tactile"] if tactile == "recorded" else tactile,
+            tactile=source_name,
             policies=unique("policy"),
             budgets=tuple(int(b) for b in unique("budget")),
             clearances_mm=tuple(float(c) for c in unique("clearance_mm")),
@@ -180,6 +207,7 @@ def _config(
             seed=seeds[0],
             workers=1,
             oracle_noise=oracle_noise,
+            **(_sensor_fields(recordings[0]) if source_name == "learned" else {}),
             check_files=False,
         )
     except (TypeError, ValueError) as error:

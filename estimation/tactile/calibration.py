@@ -119,7 +119,8 @@ def _split(groups: np.ndarray, config: CalibrationConfig) -> tuple[np.ndarray, n
     unique = rng.permutation(np.unique(groups))
     if len(unique) < 2:
         raise ValueError("calibration needs presses from at least two grasps (one is held out)")
-    held = unique[: max(1, int(round(config.held_out_fraction * len(unique))))]
+    held_count = min(max(1, int(round(config.held_out_fraction * len(unique)))), len(unique) - 1)
+    held = unique[:held_count]
     held_rows = np.flatnonzero(np.isin(groups, held))
     fit_rows = np.flatnonzero(~np.isin(groups, held))[: config.presses]
     return fit_rows, held_rows

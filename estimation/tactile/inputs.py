@@ -159,7 +159,9 @@ def depth_inputs(rgb_pooled: np.ndarray, background_pooled: np.ndarray) -> np.nd
 
     Args:
         rgb_pooled: (..., h, w, 3) uint8 pooled tactile images.
-        background_pooled: (h, w, 3) uint8 pooled no-contact image.
+        background_pooled: (h, w, 3) uint8 pooled no-contact image, or any array that
+            broadcasts against ``rgb_pooled`` ((2, h, w, 3): each pad's own; (N, 2, h, w, 3):
+            each sample's sensors).
 
     Returns:
         Channels 0-2: the image minus the no-contact image in units of :data:`DEPTH_SCALE`

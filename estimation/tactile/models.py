@@ -282,7 +282,12 @@ class TactileModels:
         """
         pool = self.geometry.pool
         expected = (*self.geometry.resolution_px, 3)
-        backgrounds = (background_rgb,) if np.ndim(background_rgb) == 3 else tuple(background_rgb)
+        if isinstance(background_rgb, tuple | list):
+            backgrounds = tuple(background_rgb)
+            if len(backgrounds) != 2:
+                raise ValueError(f"give one no-contact image or two, got {len(backgrounds)}")
+        else:
+            backgrounds = (background_rgb,)
         for image in (*rgb, *backgrounds):
             if np.shape(image) != expected:
                 raise ValueError(
@@ -291,7 +296,7 @@ class TactileModels:
                 )
         depth_m, in_hand, wrench = self.predict_batch(
             pool_rgb(np.stack(rgb), pool)[None],
-            pool_rgb(np.asarray(background_rgb), pool),
+            pool_rgb(np.stack(backgrounds) if len(backgrounds) == 2 else backgrounds[0], pool),
             np.stack(marker_shift_px)[None],
             np.array([gap_m]),
         )

@@ -8,15 +8,13 @@ from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
-import numpy as np
-
 from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int, check_positive
 from policies.scripted import POLICIES, make_policy
 from tacgraph_gym.sim.environment import EnvironmentConfig
 from tacgraph_gym.sim.objects import INSERTION_OBJECTS, OBJECT_NAMES
 from tacgraph_gym.sim.procedural import is_peg_name, peg_names
-from tacgraph_gym.tactile.markers import MARKER_FIELDS
+from tacgraph_gym.tactile.markers import MARKER_FIELDS, STREAM_FRAMES
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TACTILE_SOURCES, default_tactile_source
 
@@ -32,11 +30,10 @@ __all__ = [
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import WorldConfig
     from tacgraph_gym.tactile.sensors import SensorPair
+    from tacgraph_gym.tactile.source import TactileSource
 
 T = TypeVar("T")
 
-#: Images a poke streams where the learned source tracks its markers.
-STREAM_FRAMES = 3
 #: The reference policy that picks each poke knowing its outcome (the ceiling).
 HINDSIGHT = "hindsight"
 #: The reference that plays every order of the paper's pokes and keeps the best per object.
@@ -203,13 +200,31 @@ class EvaluationConfig:
             world, pad=sensors.left, right_pad=sensors.right, grasp=sensors.grasp()
         )
 
+    def tactile_source(self, sensors: SensorPair | None = None) -> TactileSource:
+        """The run's tactile source, told an episode's sensors where they are not the default.
+
+        ``sensors`` is :meth:`sensors` of the episode's seed. Imports no simulator.
+        """
+        from tacgraph_gym.tactile.source import make_tactile_source
+
+        if self.tactile == "oracle":
+            return make_tactile_source("oracle", config=self.oracle_noise)
+        if self.tactile == "learned" and (sensors is not None or self.marker_field != "renderer"):
+            from tacgraph_gym.tactile.learned import LearnedSourceConfig
+
+            learned = LearnedSourceConfig(marker_field=self.marker_field)
+            if sensors is not None:
+                learned = dataclasses.replace(learned, pad=sensors.left, right_pad=sensors.right)
+            return make_tactile_source("learned", config=learned)
+        return make_tactile_source(self.tactile)
+
     def sensors(self, seed: int) -> SensorPair | None:
         """The sensor pair that sees grasp ``seed`` (None: the default pads)."""
         if self.sensor_band is None:
             return None
-        from tacgraph_gym.tactile.sensors import SensorVariation
+        from tacgraph_gym.tactile.sensors import SensorVariation, sensor_rng
 
-        return SensorVariation().draw_pair(np.random.default_rng([seed, 24]), band=self.sensor_band)
+        return SensorVariation().draw_pair(sensor_rng(seed), band=self.sensor_band)
 
     @property
     def protocol(self) -> tuple[int, float]:

@@ -28,6 +28,7 @@ import numpy as np
 
 from estimation.config_checks import check_fields
 from policies.markdown import section
+from tacgraph_gym.tactile.markers import STREAM_FRAMES
 
 __all__ = ["CONDITIONS", "MarkerEvalConfig", "evaluate_markers", "markers_markdown"]
 
@@ -63,7 +64,7 @@ class MarkerEvalConfig:
     )
     grasps: int = 5
     seed: int = 5000
-    stream_frames: int = 3
+    stream_frames: int = STREAM_FRAMES
     conditions: tuple[str, ...] = ("nominal", "held-out", "twice")
 
     def __post_init__(self) -> None:
@@ -71,9 +72,9 @@ class MarkerEvalConfig:
         if not self.objects:
             raise ValueError("--objects must name at least one object")
         unknown = [name for name in self.conditions if name not in CONDITIONS]
-        if unknown or not self.conditions:
+        if unknown or not self.conditions or len(set(self.conditions)) < len(self.conditions):
             raise ValueError(
-                f"--conditions takes some of {', '.join(CONDITIONS)}, got "
+                f"--conditions takes some of {', '.join(CONDITIONS)}, each once, got "
                 f"{', '.join(self.conditions) or 'none'}"
             )
 
@@ -84,7 +85,7 @@ def _pad_rows(config: MarkerEvalConfig, condition: str, name: str) -> list[dict[
     from tacgraph_gym.sim.world import TactileWorld, WorldConfig
     from tacgraph_gym.tactile.data import pad_trackers
     from tacgraph_gym.tactile.pad import GelPadConfig
-    from tacgraph_gym.tactile.sensors import SensorPair, SensorVariation
+    from tacgraph_gym.tactile.sensors import SensorPair, SensorVariation, sensor_rng
 
     rows = []
     band = CONDITIONS[condition]
@@ -92,7 +93,7 @@ def _pad_rows(config: MarkerEvalConfig, condition: str, name: str) -> list[dict[
         if band is None:
             pair = SensorPair(GelPadConfig(), GelPadConfig(), 1.0)
         else:
-            pair = SensorVariation().draw_pair(np.random.default_rng([seed, 24]), band=band)
+            pair = SensorVariation().draw_pair(sensor_rng(seed), band=band)
         world_config = WorldConfig(
             object=name,
             pad=pair.left,

@@ -65,8 +65,6 @@ from tacgraph_gym.sim.insertion import InsertionResult
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.sim.scene_figure import annotate_scene
 from tacgraph_gym.sim.world import TactileWorld
-from tacgraph_gym.tactile.sensors import SensorPair
-from tacgraph_gym.tactile.source import TactileSource, make_tactile_source
 
 __all__ = ["EvaluationConfig", "episode_rngs", "policy_rng", "run_evaluation"]
 
@@ -138,20 +136,6 @@ def _run_task(
     return [_play(config, estimator_specs, task, task.budgets[0], None, extras)]
 
 
-def _tactile_source(config: EvaluationConfig, sensors: SensorPair | None) -> TactileSource:
-    """The run's tactile source, told the episode's sensors where they are not the default."""
-    if config.tactile == "oracle":
-        return make_tactile_source("oracle", config=config.oracle_noise)
-    if config.tactile == "learned" and (sensors is not None or config.marker_field != "renderer"):
-        from tacgraph_gym.tactile.learned import LearnedSourceConfig
-
-        learned = LearnedSourceConfig(marker_field=config.marker_field)
-        if sensors is not None:
-            learned = dataclasses.replace(learned, pad=sensors.left, right_pad=sensors.right)
-        return make_tactile_source("learned", config=learned)
-    return make_tactile_source(config.tactile)
-
-
 def _play(
     config: EvaluationConfig,
     estimator_specs: dict[str, EstimatorSpec],
@@ -184,7 +168,7 @@ def _play(
         task.seed, label, task.estimator, task.regime, config.tactile, task.policy
     )
     sensors = config.sensors(task.seed)
-    source = _tactile_source(config, sensors)
+    source = config.tactile_source(sensors)
     estimator: Estimator = estimator_specs[task.estimator].build(task.estimator)
     world_config = config.world_config(task.object_spec, task.regime, task.clearance_mm, sensors)
     with TactileWorld(world_config) as world:

@@ -37,7 +37,7 @@ import numpy as np
 
 from estimation.tactile.inputs import pool_depth
 from estimation.validate import check_choice, check_positive_int
-from tacgraph_gym.tactile.markers import MARKER_FIELDS
+from tacgraph_gym.tactile.markers import MARKER_FIELDS, STREAM_FRAMES
 
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import Frame
@@ -211,12 +211,12 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
 
     from tacgraph_gym.sim.world import TactileWorld, WorldConfig
     from tacgraph_gym.tactile.learned import LearnedSourceConfig, LearnedTactileSource
-    from tacgraph_gym.tactile.sensors import SensorVariation
+    from tacgraph_gym.tactile.sensors import SensorVariation, sensor_rng
 
     nominal = LearnedTactileSource(
         LearnedSourceConfig(weights=config.weights, marker_field=config.marker_field)
     )
-    stream = 3 if config.marker_field == "tracked" else 1
+    stream = STREAM_FRAMES if config.marker_field == "tracked" else 1
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     per_object, total = {}, _Tally()
@@ -224,24 +224,35 @@ def evaluate_tactile(config: TactileEvalConfig, progress: bool = True) -> dict:
         bar = tqdm(total=len(config.objects) * config.grasps, unit="grasp", disable=not progress)
         for name in config.objects:
             tally = _Tally()
-            for i in range(config.grasps):
-                source, world_config = nominal, WorldConfig(object=name, pad_stream_frames=stream)
-                if config.sensor_band is not None:
-                    pair = SensorVariation().draw_pair(
-                        np.random.default_rng([config.seed + i, 24]), band=config.sensor_band
-                    )
-                    learned = dataclasses.replace(
-                        nominal.config, pad=pair.left, right_pad=pair.right
-                    )
-                    source = LearnedTactileSource(learned, nominal.models)
-                    world_config = dataclasses.replace(
-                        world_config, pad=pair.left, right_pad=pair.right, grasp=pair.grasp()
-                    )
-                with TactileWorld(world_config) as world:
-                    rng = np.random.default_rng([config.seed, i])
-                    for frame in _frames(world, config.seed + i, rng):
-                        _score(source, world, frame, tally, rng)
-                bar.update()
+            nominal_world = WorldConfig(object=name, pad_stream_frames=stream)
+            # One world an object on the nominal pads; one a grasp where each has its sensors.
+            shared = TactileWorld(nominal_world) if config.sensor_band is None else None
+            try:
+                for i in range(config.grasps):
+                    source, world = nominal, shared
+                    if world is None:
+                        assert config.sensor_band is not None
+                        pair = SensorVariation().draw_pair(
+                            sensor_rng(config.seed + i), band=config.sensor_band
+                        )
+                        learned = dataclasses.replace(
+                            nominal.config, pad=pair.left, right_pad=pair.right
+                        )
+                        source = LearnedTactileSource(learned, nominal.models)
+                        world = TactileWorld(dataclasses.replace(
+                            nominal_world, pad=pair.left, right_pad=pair.right, grasp=pair.grasp()
+                        ))  # fmt: skip
+                    try:
+                        rng = np.random.default_rng([config.seed, i])
+                        for frame in _frames(world, config.seed + i, rng):
+                            _score(source, world, frame, tally, rng)
+                    finally:
+                        if world is not shared:
+                            world.close()
+                    bar.update()
+            finally:
+                if shared is not None:
+                    shared.close()
             per_object[str(name)] = tally.summary()
             total.merge(tally)
         bar.close()

@@ -63,6 +63,8 @@ from tacgraph_gym.sim.pokes import (
 from tacgraph_gym.sim.procedural import peg_names
 from tacgraph_gym.sim.scene_figure import annotate_scene
 from tacgraph_gym.sim.world import TactileWorld, WorldConfig
+from tacgraph_gym.tactile.markers import STREAM_FRAMES
+from tacgraph_gym.tactile.pad import GelPadConfig
 from tacgraph_gym.tactile.source import (
     TACTILE_SOURCES,
     default_tactile_source,
@@ -222,10 +224,41 @@ class PegInsertionConfig:
         held = self.object if object_spec is None else object_spec
         world = dataclasses.replace(self.world, object=held, vision=bool(self.vision), env=env)
         source = self.tactile_kwargs.get("config")
-        if getattr(source, "marker_field", None) == "tracked" and world.pad_stream_frames < 3:
+        if (
+            getattr(source, "marker_field", None) == "tracked"
+            and world.pad_stream_frames < STREAM_FRAMES
+        ):
             # The tracker follows a poke's shear through the images the pads stream.
-            world = dataclasses.replace(world, pad_stream_frames=3)
+            world = dataclasses.replace(world, pad_stream_frames=STREAM_FRAMES)
         return world
+
+
+def _with_world_pads(config: PegInsertionConfig) -> dict[str, Any]:
+    """The tactile source's kwargs, the learned source told the world's own sensors.
+
+    A learned source left at the default pads is given the world's (their rest images), as a
+    robot calibrates its own sensors; one given other pads than the world's is refused.
+
+    Raises:
+        ValueError: For a learned source whose pads differ from the world's.
+    """
+    kwargs = dict(config.tactile_kwargs)
+    world = config.world
+    if config.tactile != "learned" or (world.pad == GelPadConfig() and world.right_pad is None):
+        return kwargs
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig
+
+    learned = kwargs.get("config", LearnedSourceConfig())
+    pads = (world.pad, world.right_pad or world.pad)
+    if learned.pads == pads:
+        return kwargs
+    if learned.pad != GelPadConfig() or learned.right_pad is not None:
+        raise ValueError(
+            "the learned source's pads differ from the world's: give LearnedSourceConfig("
+            "pad=world.pad, right_pad=world.right_pad), or leave them at their defaults"
+        )
+    kwargs["config"] = dataclasses.replace(learned, pad=world.pad, right_pad=world.right_pad)
+    return kwargs
 
 
 @dataclass
@@ -423,7 +456,7 @@ class PegInsertionEnv(gym.Env):
         try:
             cfg = self.config
             estimator = make_estimator(cfg.estimator, **cfg.estimator_kwargs)
-            source = make_tactile_source(cfg.tactile, **cfg.tactile_kwargs)
+            source = make_tactile_source(cfg.tactile, **_with_world_pads(cfg))
             self._runner = EpisodeRunner(self._world, source, estimator)
         except BaseException:
             self._world.close()

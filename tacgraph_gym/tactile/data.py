@@ -73,12 +73,13 @@ from tacgraph_gym.sim.objects import TRAIN_OBJECTS
 from tacgraph_gym.sim.pokes import Poke
 from tacgraph_gym.tactile.markers import (
     MARKER_FIELDS,
+    STREAM_FRAMES,
     MarkerTracker,
     MarkerTrackerConfig,
     rest_markers,
 )
 from tacgraph_gym.tactile.pad import GelPadConfig, PadReading, PadRenderer, with_pad_stream
-from tacgraph_gym.tactile.sensors import TRAINING_BAND, SensorPair, SensorVariation
+from tacgraph_gym.tactile.sensors import TRAINING_BAND, SensorPair, SensorVariation, sensor_rng
 
 if TYPE_CHECKING:
     from tacgraph_gym.sim.world import TactileWorld
@@ -142,7 +143,7 @@ class TactileDataConfig:
     force_range_n: tuple[float, float] = (0.5, 5.0)
     end_in_pad_probability: float = 0.0
     marker_field: str = "renderer"
-    stream_frames: int = 3
+    stream_frames: int = STREAM_FRAMES
     sensors: str = "nominal"
     sensor_band: tuple[float, float] = TRAINING_BAND
     variation: SensorVariation = SensorVariation()
@@ -379,10 +380,8 @@ def shard_sensors(config: TactileDataConfig, index: int) -> SensorPair:
     if config.sensors == "nominal":
         return SensorPair(GelPadConfig(), GelPadConfig(), 1.0)
     if config.sensors == "one":
-        return config.variation.draw_pair(
-            np.random.default_rng([config.seed, 24]), band=config.sensor_band
-        )
-    rng = np.random.default_rng([config.seed, index, 24])
+        return config.variation.draw_pair(sensor_rng(config.seed), band=config.sensor_band)
+    rng = np.random.default_rng([config.seed, index, 24])  # (the shipped data's draws)
     return config.variation.draw_pair(rng, band=config.sensor_band)
 
 

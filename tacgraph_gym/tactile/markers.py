@@ -39,13 +39,12 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy import ndimage
-from scipy.optimize import linear_sum_assignment
 
 from estimation.config_checks import check_fields
 
 __all__ = [
     "MARKER_FIELDS",
+    "STREAM_FRAMES",
     "MarkerTracker",
     "MarkerTrackerConfig",
     "MarkerTrackingError",
@@ -56,6 +55,8 @@ __all__ = [
 
 #: Where a marker field comes from: the renderer's truth, or tracked from the images.
 MARKER_FIELDS = ("renderer", "tracked")
+#: Images a poke streams (the observed one included) wherever the markers are tracked.
+STREAM_FRAMES = 3
 
 _NO_MATCH = 1e6  # the assignment's cost of a pair outside the gate
 
@@ -101,6 +102,11 @@ class MarkerTrackerConfig:
             non_negative=("min_area_fraction",),
             fractions=("min_contrast",),
         )
+        if not self.min_area_fraction < self.max_area_fraction:
+            raise ValueError(
+                f"MarkerTrackerConfig.min_area_fraction ({self.min_area_fraction}) must be below "
+                f"max_area_fraction ({self.max_area_fraction})"
+            )
 
     @classmethod
     def for_pad(cls, dot_radius_px: float, **overrides: float) -> MarkerTrackerConfig:
@@ -151,6 +157,8 @@ def detect_markers(
     Raises:
         ValueError: For an array that is not an (H, W, 3) image of finite levels.
     """
+    from scipy import ndimage  # here: the constants above import with no scipy
+
     config = config or MarkerTrackerConfig()
     gray = _gray(rgb)
     # The background without the dots: a grey closing fills each dot in before smoothing.
@@ -309,8 +317,20 @@ class MarkerTracker:
         self.reset()
 
     def reset(self, shift_px: np.ndarray | None = None) -> None:
-        """Starts a new stream from the rest grid, or from a known field (M, 2) px."""
-        self.shift_px = np.zeros_like(self.rest_px) if shift_px is None else np.array(shift_px)
+        """Starts a new stream from the rest grid, or from a known field (M, 2) px.
+
+        Raises:
+            ValueError: For a field that is not (M, 2) finite px (the tracker is unchanged).
+        """
+        if shift_px is None:
+            shift = np.zeros_like(self.rest_px)
+        else:
+            shift = np.array(shift_px, dtype=float)
+            if shift.shape != self.rest_px.shape or not np.isfinite(shift).all():
+                raise ValueError(
+                    f"shift_px must be {self.rest_px.shape} finite px, got shape {shift.shape}"
+                )
+        self.shift_px = shift
         self._velocity_px = np.zeros_like(self.rest_px)
 
     def update(self, rgb: np.ndarray) -> TrackedMarkers:
@@ -319,6 +339,8 @@ class MarkerTracker:
         Raises:
             ValueError: For an array that is not an (H, W, 3) image (the tracker is unchanged).
         """
+        from scipy.optimize import linear_sum_assignment
+
         detected = detect_markers(rgb, self.config)
         predicted = self.shift_px + self._velocity_px
         found = np.zeros(len(self.rest_px), bool)

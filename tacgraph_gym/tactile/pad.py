@@ -109,8 +109,9 @@ class GelPadConfig:
         focus_blur_px: Standard deviation of the defocus blur of the whole image, px.
         shot_noise: Photon noise: each level's variance grows by this much per level of
             signal (so noise std = sqrt(image_noise_std^2 + shot_noise * level)).
-        frame_rate_hz: Frames the camera delivers a second (what a stream of frames during a
-            poke is timed by).
+        frame_rate_hz: Frames the camera delivers a second (the sensor's datasheet figure;
+            the renderer renders what it is asked, and a poke's stream has
+            ``WorldConfig.pad_stream_frames`` images).
     """
 
     size_m: tuple[float, float] = (0.018, 0.024)

@@ -25,11 +25,18 @@ from estimation.validate import check_generator
 from tacgraph_gym.sim.grasp_spring import ElasticGraspConfig
 from tacgraph_gym.tactile.pad import GelPadConfig
 
-__all__ = ["HELD_OUT_BAND", "TRAINING_BAND", "SensorPair", "SensorVariation"]
+__all__ = ["HELD_OUT_BAND", "TRAINING_BAND", "SensorPair", "SensorVariation", "sensor_rng"]
 
 #: The band of the training sensors, and of the held-out ones just outside it.
 TRAINING_BAND = (0.0, 1.0)
 HELD_OUT_BAND = (1.0, 1.5)
+# Tags the sensors' own stream, apart from every other [seed, ...] generator of the project.
+_SENSOR_STREAM = 0x5E4502
+
+
+def sensor_rng(seed: int) -> np.random.Generator:
+    """The generator that draws the sensor pair of grasp (or data set) ``seed``."""
+    return np.random.default_rng([int(seed), _SENSOR_STREAM])
 
 
 def _triple(values: np.ndarray) -> tuple[float, float, float]:
@@ -123,8 +130,8 @@ class SensorVariation:
         """
         check_generator("rng", rng)
         low, high = (float(b) for b in band)
-        if not 0.0 <= low <= high:
-            raise ValueError(f"band must be (low, high) with 0 <= low <= high, got {band}")
+        if not (0.0 <= low <= high and np.isfinite(high)):
+            raise ValueError(f"band must be finite (low, high) with 0 <= low <= high, got {band}")
         nominal = nominal or GelPadConfig()
 
         def move(spread: float, size: int | tuple[int, int] | None = None) -> np.ndarray:

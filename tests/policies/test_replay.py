@@ -209,3 +209,28 @@ def test_a_pads_streamed_images_survive_the_recording(recorded, tmp_path):
     assert len(again.left.stream_rgb) == 2 and again.right.stream_rgb == ()
     for a, b in zip(again.left.stream_rgb, stream, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_a_run_on_drawn_sensors_with_tracked_markers_replays_bit_for_bit(tmp_path):
+    """The replay's learned source is the run's: the grasp's own sensor pair, its markers
+    tracked from the recorded images and their streams, no simulator."""
+    folder = tmp_path / "rec"
+    argv = [*RUN, "learned", "--marker-field", "tracked", "--sensor-band", "0,1",
+            "--record", str(folder), "--json", str(tmp_path / "loop.json")]  # fmt: skip
+    assert main(argv) == 0
+    files = sorted(folder.glob("*.h5"))
+    assert read_recording(files[0]).steps[1].frame.left.stream_rgb  # the streams were kept
+    code = (
+        "import sys; from policies.cli import main; code = main(sys.argv[1:]); "
+        "assert 'pybullet' not in sys.modules, 'pybullet was imported'; sys.exit(code)"
+    )
+    out = tmp_path / "replay.json"
+    done = subprocess.run(
+        [sys.executable, "-c", code, "replay", *map(str, files), "--tactile", "learned",
+         "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert _episodes(out) == _episodes(tmp_path / "loop.json")
+    config = json.loads(out.read_text())["config"]
+    assert config["sensor_band"] == [0.0, 1.0] and config["marker_field"] == "tracked"

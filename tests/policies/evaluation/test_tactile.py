@@ -36,8 +36,11 @@ def test_eval_tactile_on_tracked_markers_and_held_out_sensors(tmp_path):
     the errors stay those of working models (the tracked field is the renderer's to a
     fraction of a pixel)."""
     rows = {}
-    for name, extra in (("renderer", []), ("tracked", ["--marker-field", "tracked"]),
-                        ("held-out", ["--marker-field", "tracked", "--sensor-band", "1,1.5"])):
+    for name, extra in (
+        ("renderer", []),
+        ("tracked", ["--marker-field", "tracked"]),
+        ("held-out", ["--marker-field", "tracked", "--sensor-band", "1,1.5"]),
+    ):
         path = tmp_path / f"{name}.json"
         argv = ["eval-tactile", "--objects", "wrench", "--grasps", "1", "--json", str(path)]
         assert main([*argv, *extra, "--quiet"]) == 0

@@ -121,3 +121,19 @@ def test_the_env_streams_pad_images_for_a_tracked_source():
         assert np.isfinite(reward) and env.observation_space.contains(observation)
     finally:
         env.close()
+
+
+def test_the_env_gives_a_learned_source_the_worlds_own_sensors():
+    from tacgraph_gym.envs.peg_insertion import PegInsertionConfig, _with_world_pads
+    from tacgraph_gym.tactile.learned import LearnedSourceConfig
+    from tacgraph_gym.tactile.sensors import SensorVariation
+
+    pair = SensorVariation().draw_pair(np.random.default_rng(0))
+    world = WorldConfig(pad=pair.left, right_pad=pair.right)
+    kwargs = _with_world_pads(PegInsertionConfig(tactile="learned", world=world))
+    assert kwargs["config"].pads == (pair.left, pair.right)
+    other = LearnedSourceConfig(pad=pair.right)
+    with pytest.raises(ValueError, match="pads differ from the world's"):
+        _with_world_pads(
+            PegInsertionConfig(tactile="learned", world=world, tactile_kwargs={"config": other})
+        )
