@@ -146,6 +146,28 @@ def _gray(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
     return rgb.astype(np.float32).mean(axis=2)
 
 
+def _disk_rectangles(half: int) -> list[tuple[int, int]]:
+    """The (rows, cols) sizes of the centred rectangles whose union is the disk of radius
+    ``half + 0.5`` px on the pixel grid (the closing's footprint)."""
+    offsets = np.arange(half + 1)
+    widths = np.floor(np.sqrt(np.clip((half + 0.5) ** 2 - offsets**2, 0.0, None))).astype(int)
+    return sorted({(2 * int(dy) + 1, 2 * int(widths[dy]) + 1) for dy in offsets
+                   if dy == half or widths[dy] != widths[dy + 1]})  # fmt: skip
+
+
+def _disk_closing(gray: np.ndarray, half: int) -> np.ndarray:
+    """``ndimage.grey_closing`` with a disk footprint, exactly, several times faster.
+
+    A dilation (erosion) by a union of footprints is the maximum (minimum) of the
+    dilations (erosions) by each, and each centred rectangle's is separable.
+    """
+    from scipy import ndimage
+
+    rectangles = _disk_rectangles(half)
+    dilated = np.max([ndimage.maximum_filter(gray, size, mode="nearest") for size in rectangles], 0)
+    return np.min([ndimage.minimum_filter(dilated, size, mode="nearest") for size in rectangles], 0)
+
+
 def detect_markers(
     rgb: np.ndarray, config: MarkerTrackerConfig | None = None, keep_edge: bool = False
 ) -> np.ndarray:
@@ -163,17 +185,14 @@ def detect_markers(
     gray = _gray(rgb)
     # The background without the dots: a grey closing fills each dot in before smoothing.
     # A disk just wider than a dot: wider dark features (a contact's shading) stay.
-    half = int(np.ceil(config.dot_radius_px + 1.0))
-    offsets = np.arange(-half, half + 1)
-    disk = np.hypot(*np.meshgrid(offsets, offsets)) <= half + 0.5
     background = ndimage.gaussian_filter(
-        ndimage.grey_closing(gray, footprint=disk, mode="nearest"),
+        _disk_closing(gray, int(np.ceil(config.dot_radius_px + 1.0))),
         config.background_sigma_px / 3,
         mode="nearest",
     )
     darkness = np.clip(background - gray, 0.0, None)
     # The dots' colour: the darkest levels of the image (dots cover most of the gel's light).
-    floor = float(np.percentile(gray, 0.5))
+    floor = float(np.percentile(gray, 0.5, method="linear"))
     depth = np.maximum(background - floor, config.min_darkness)
     mask = (darkness > config.min_darkness) & (darkness > config.min_contrast * depth)
     labels, count = ndimage.label(mask)
