@@ -147,8 +147,10 @@ def _gray(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
 
 
 def _disk_rectangles(half: int) -> list[tuple[int, int]]:
-    """The (rows, cols) sizes of the centred rectangles whose union is the disk of radius
-    ``half + 0.5`` px on the pixel grid (the closing's footprint)."""
+    """The (rows, cols) sizes of centred rectangles whose union is the closing's disk.
+
+    The disk has radius ``half + 0.5`` px on the pixel grid.
+    """
     offsets = np.arange(half + 1)
     widths = np.floor(np.sqrt(np.clip((half + 0.5) ** 2 - offsets**2, 0.0, None))).astype(int)
     return sorted({(2 * int(dy) + 1, 2 * int(widths[dy]) + 1) for dy in offsets
