@@ -11,10 +11,12 @@ one``).
 The presses are split by grasp into the ones fitted on (at most ``presses``) and the ones
 held out. The three models are fine-tuned from their weights on the fitted presses, the
 depth model first (it sees the sensor's own rest image), then the displacement and wrench
-models on the fine-tuned depth model's depths, for ``epochs`` passes at a fraction of the
-training rates, with the targets' normalisation kept. The held-out presses are scored
-before and after, and the calibrated weights written where the ``learned`` source reads them
-(``LearnedSourceConfig(weights=...)``).
+models on the fine-tuned depth model's depths, at a fraction of the training rates, with the
+targets' normalisation kept. A share of the fitted grasps (``check_fraction``) is kept aside
+to check each pass: every model keeps the weights of its best pass on them, its starting
+weights included, so a sensor the models already fit is not made worse by a few dozen
+presses. The held-out presses are scored before and after, and the calibrated weights written
+where the ``learned`` source reads them (``LearnedSourceConfig(weights=...)``).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from estimation.config_checks import check_fields
 from estimation.tactile import WEIGHT_FILES, WEIGHTS_DIR
 from estimation.tactile.inputs import depth_at_markers, marker_inputs
 from estimation.tactile.models import TactileModels, load_model, save_model
+from estimation.tactile.networks import MarkerNet
 from estimation.tactile.training import (
     _DEPTH_LR,
     _MARKER_LR,
@@ -56,7 +59,8 @@ class CalibrationConfig:
     Attributes:
         presses: The most presses (samples) fitted on; the rest are held out.
         held_out_fraction: Share of the grasps held out (at least one).
-        epochs: Passes over the fitted presses, per model.
+        check_fraction: Share of the fitted grasps that check each pass (at least one).
+        epochs: The most passes over the fitted presses, per model.
         lr_scale: The fine-tuning rate as a fraction of the training rate.
         batch_size: Presses per step.
         seed: Seeds the split and the shuffling.
@@ -64,6 +68,7 @@ class CalibrationConfig:
 
     presses: int = 50
     held_out_fraction: float = 0.5
+    check_fraction: float = 0.25
     epochs: int = 40
     lr_scale: float = 0.3
     batch_size: int = 8
@@ -73,7 +78,7 @@ class CalibrationConfig:
         check_fields(
             self,
             positive=("presses", "epochs", "lr_scale", "batch_size"),
-            fractions=("held_out_fraction",),
+            fractions=("held_out_fraction", "check_fraction"),
             non_negative=("seed",),
         )
 
@@ -113,33 +118,77 @@ def press_errors(
     return errors
 
 
-def _split(groups: np.ndarray, config: CalibrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(fit rows, held-out rows): whole grasps held out, at most ``presses`` fitted."""
-    rng = np.random.default_rng([config.seed, 7])
+def _grasp_split(
+    groups: np.ndarray, fraction: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(rows kept, rows set aside): ``fraction`` of the grasps aside, at least one each way."""
     unique = rng.permutation(np.unique(groups))
-    if len(unique) < 2:
-        raise ValueError("calibration needs presses from at least two grasps (one is held out)")
-    held_count = min(max(1, int(round(config.held_out_fraction * len(unique)))), len(unique) - 1)
-    held = unique[:held_count]
-    held_rows = np.flatnonzero(np.isin(groups, held))
-    fit_rows = np.flatnonzero(~np.isin(groups, held))[: config.presses]
-    return fit_rows, held_rows
+    aside = unique[: min(max(1, int(round(fraction * len(unique)))), len(unique) - 1)]
+    return np.flatnonzero(~np.isin(groups, aside)), np.flatnonzero(np.isin(groups, aside))
+
+
+def _split(
+    groups: np.ndarray, config: CalibrationConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(train rows, check rows, held-out rows), each of whole grasps.
+
+    At most ``presses`` are fitted, train and check together.
+    """
+    rng = np.random.default_rng([config.seed, 7])
+    if len(np.unique(groups)) < 3:
+        raise ValueError(
+            "calibration needs presses from at least three grasps (one to fit, one to check "
+            "the fit, one held out for the report)"
+        )
+    fit, held = _grasp_split(groups, config.held_out_fraction, rng)
+    if len(np.unique(groups[fit])) < 2:  # the split left one grasp to fit: hold out one
+        fit, held = _grasp_split(groups, 1.0 / len(np.unique(groups)), rng)
+    fit = fit[: config.presses]
+    train, check = _grasp_split(groups[fit], config.check_fraction, rng)
+    return fit[train], fit[check], held
 
 
 def _fine_tune(
-    model: nn.Module, steps: Any, lr: float, config: CalibrationConfig, count: int, seed: int
-) -> None:
-    """``config.epochs`` passes of ``steps(batch_rows) -> loss`` over ``count`` presses."""
+    model: nn.Module,
+    steps: Any,
+    check: Any,
+    lr: float,
+    config: CalibrationConfig,
+    count: int,
+    seed: int,
+) -> int:
+    """Up to ``config.epochs`` passes of ``steps(batch_rows) -> loss`` over ``count`` presses.
+
+    The weights with the lowest ``check()`` loss are kept, the starting ones included.
+
+    Returns:
+        The passes the kept weights had (0: the starting weights).
+    """
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     generator = torch.Generator().manual_seed(seed)
-    model.train()
-    for _ in range(config.epochs):
+
+    def checked() -> float:
+        model.eval()
+        with torch.no_grad():
+            return float(check())
+
+    def state() -> dict[str, torch.Tensor]:
+        return {key: value.detach().clone() for key, value in model.state_dict().items()}
+
+    best_loss, best_epoch, best_state = checked(), 0, state()
+    for epoch in range(1, config.epochs + 1):
+        model.train()
         for batch in torch.randperm(count, generator=generator).split(config.batch_size):
             loss = steps(batch)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
+        check_loss = checked()
+        if check_loss < best_loss:
+            best_loss, best_epoch, best_state = check_loss, epoch, state()
+    model.load_state_dict(best_state)
     model.eval()
+    return best_epoch
 
 
 def calibrate_tactile(
@@ -176,32 +225,51 @@ def calibrate_tactile(
             f"the presses in {presses} come from {len(data['background'])} sensors (rest "
             "images); calibrate one sensor at a time"
         )
-    fit, held = _split(data["group"], config)
+    fit, check, held = _split(data["group"], config)
     models = TactileModels.load(weights)
     before = press_errors(models, data, held)
     seed = int(np.random.default_rng([config.seed, 8]).integers(2**62))
     torch.manual_seed(seed)
 
     background = (data["background"], data["background_index"])
-    fit_t = torch.from_numpy(fit)
+    fit_t, check_t = torch.from_numpy(fit), torch.from_numpy(check)
 
     def depth_step(batch: torch.Tensor) -> torch.Tensor:
         x, y = _depth_batch(data["rgb"], data["depth_mm"], background, fit_t[batch])
         return _depth_loss(models.depth(x), y)
 
-    _fine_tune(models.depth, depth_step, config.lr_scale * _DEPTH_LR, config, len(fit), seed)
-    _, grid, globals_ = _marker_inputs(models, data, fit)
-    for kind, model in (("displacement", models.displacement), ("wrench", models.wrench)):
-        normal = (
-            torch.from_numpy(_targets(data, kind)[fit]) - model.target_mean
-        ) / model.target_std
+    def depth_check() -> torch.Tensor:
+        x, y = _depth_batch(data["rgb"], data["depth_mm"], background, check_t)
+        return _depth_loss(models.depth(x), y)
 
-        def marker_step(batch: torch.Tensor, model=model, normal=normal) -> torch.Tensor:
+    depth_lr = config.lr_scale * _DEPTH_LR
+    passes = {
+        "depth": _fine_tune(models.depth, depth_step, depth_check, depth_lr, config, len(fit), seed)
+    }
+    rows = np.concatenate([fit, check])
+    _, grid, globals_ = _marker_inputs(models, data, rows)
+    train, checking = torch.arange(len(fit)), torch.arange(len(fit), len(rows))
+    for kind, model in (("displacement", models.displacement), ("wrench", models.wrench)):
+        target = torch.from_numpy(_targets(data, kind)[rows])
+        normal = (target - model.target_mean) / model.target_std
+
+        def marker_loss(
+            batch: torch.Tensor, model: MarkerNet = model, normal: torch.Tensor = normal
+        ) -> torch.Tensor:
             return nn.functional.mse_loss(
                 model.normalised(grid[batch], globals_[batch]), normal[batch]
             )
 
-        _fine_tune(model, marker_step, config.lr_scale * _MARKER_LR, config, len(fit), seed + 1)
+        def marker_step(batch: torch.Tensor, loss: Any = marker_loss) -> torch.Tensor:
+            return loss(train[batch])
+
+        def marker_check(loss: Any = marker_loss) -> torch.Tensor:
+            return loss(checking)
+
+        marker_lr = config.lr_scale * _MARKER_LR
+        passes[kind] = _fine_tune(
+            model, marker_step, marker_check, marker_lr, config, len(fit), seed + 1
+        )
     after = press_errors(models, data, held)
 
     out.mkdir(parents=True, exist_ok=True)
@@ -217,8 +285,10 @@ def calibrate_tactile(
     report = {
         "weights": str(weights),
         "presses": str(presses),
-        "fitted": int(len(fit)),
+        "fitted": int(len(fit) + len(check)),
+        "checked": int(len(check)),
         "held_out": int(len(held)),
+        "passes_kept": passes,
         "config": asdict(config),
         "before": before,
         "after": after,

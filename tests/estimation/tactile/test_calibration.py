@@ -41,13 +41,15 @@ def test_calibration_fine_tunes_scores_held_out_presses_and_writes_loadable_mode
     presses, tmp_path
 ):
     out = tmp_path / "calibrated"
-    config = CalibrationConfig(presses=6, epochs=2, held_out_fraction=0.5)
+    config = CalibrationConfig(presses=8, epochs=2, held_out_fraction=0.34)
     report = calibrate_tactile(presses, out, config=config)
-    assert 0 < report["fitted"] <= 6 and report["held_out"] > 0
+    assert 0 < report["checked"] < report["fitted"] <= 8 and report["held_out"] > 0
+    assert set(report["passes_kept"]) == {"depth", "displacement", "wrench"}
     for errors in (report["before"], report["after"]):
         assert set(errors) >= {"depth_contact_mae_mm", "translation_mae_mm", "force_mae_n"}
         assert all(math.isfinite(value) for value in errors.values())
-    assert report["before"] != report["after"]  # the models moved
+    if any(report["passes_kept"].values()):
+        assert report["before"] != report["after"]  # the models moved
     assert json.loads((out / "calibration.json").read_text()) == report
     calibrated, shipped = TactileModels.load(out), TactileModels.load(WEIGHTS_DIR)
     assert calibrated.contact_threshold_n == shipped.contact_threshold_n
@@ -55,7 +57,29 @@ def test_calibration_fine_tunes_scores_held_out_presses_and_writes_loadable_mode
         not np.array_equal(a.detach().numpy(), b.detach().numpy())
         for a, b in zip(calibrated.depth.parameters(), shipped.depth.parameters(), strict=True)
     )
-    assert changed
+    assert changed == (report["passes_kept"]["depth"] > 0)
+
+
+def test_a_fit_that_never_helps_keeps_the_starting_weights():
+    """Passes are kept only where the check grasps improve: a zero rate changes nothing."""
+    import torch
+
+    from estimation.tactile.calibration import _fine_tune
+
+    model = torch.nn.Linear(3, 1)
+    before = [p.detach().clone() for p in model.parameters()]
+    x = torch.randn(8, 3)
+    kept = _fine_tune(
+        model,
+        lambda batch: model(x[batch]).pow(2).mean(),
+        lambda: model(x).pow(2).mean() + 1.0,
+        0.0,
+        CalibrationConfig(epochs=3),
+        8,
+        0,
+    )
+    assert kept == 0
+    assert all(torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
 
 
 def test_calibration_refuses_the_weights_folder_and_mixed_sensors(presses, tmp_path):
