@@ -92,8 +92,15 @@ def no_contact_image(pad: GelPadConfig | None = None) -> np.ndarray:
     The image depends on the sensor only, not on any object: a small box stands in for the
     object the renderer needs. ``pad`` defaults to ``GelPadConfig()``.
     """
-    pad = GelPadConfig() if pad is None else pad
-    return PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), pad).background_rgb("left")
+    return _no_contact_image(GelPadConfig() if pad is None else pad).copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _no_contact_image(pad: GelPadConfig) -> np.ndarray:
+    """:func:`no_contact_image`, rendered once per sensor in a process (read-only)."""
+    image = PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), pad).background_rgb("left")
+    image.flags.writeable = False
+    return image
 
 
 @functools.lru_cache(maxsize=4)
@@ -135,7 +142,7 @@ class LearnedTactileSource:
             models = _load(folder.resolve())
         self.models = models
         left, right = config.pads
-        self._backgrounds = (no_contact_image(left), no_contact_image(right))
+        self._backgrounds = (_no_contact_image(left), _no_contact_image(right))
         self._trackers: tuple[MarkerTracker, ...] = ()
         if config.marker_field == "tracked":
             trackers = []
