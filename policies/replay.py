@@ -58,14 +58,19 @@ def _sensor_fields(recording: Recording) -> dict[str, Any]:
 
 
 def _learned_source(recording: Recording) -> TactileSource:
-    """The learned source the recorded run's sensors call for (the same pair of the grasp)."""
+    """The learned source the recorded run's sensors call for.
+
+    That is the grasp's own pair, with the recorded rest images where the recording has them
+    (a robot's log).
+    """
     config = EvaluationConfig(
         objects=(str(recording.episode["object"]),),
         tactile="learned",
         check_files=False,
         **_sensor_fields(recording),
     )
-    return config.tactile_source(config.sensors(int(recording.episode["seed"])))
+    seed = int(recording.episode["seed"])
+    return config.tactile_source(config.sensors(seed), recording.rest_rgb)
 
 
 def replay_episode(recording: Recording, estimator: str, tactile: str) -> EpisodeResult:

@@ -8,6 +8,8 @@ from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
+
 from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice, check_int, check_positive
 from policies.scripted import POLICIES, make_policy
@@ -200,22 +202,29 @@ class EvaluationConfig:
             world, pad=sensors.left, right_pad=sensors.right, grasp=sensors.grasp()
         )
 
-    def tactile_source(self, sensors: SensorPair | None = None) -> TactileSource:
+    def tactile_source(
+        self,
+        sensors: SensorPair | None = None,
+        rest_rgb: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> TactileSource:
         """The run's tactile source, told an episode's sensors where they are not the default.
 
-        ``sensors`` is :meth:`sensors` of the episode's seed. Imports no simulator.
+        ``sensors`` is :meth:`sensors` of the episode's seed; ``rest_rgb`` the two pads' own
+        rest images where they are known (a recording's), for the learned source. Imports no
+        simulator.
         """
         from tacgraph_gym.tactile.source import make_tactile_source
 
         if self.tactile == "oracle":
             return make_tactile_source("oracle", config=self.oracle_noise)
-        if self.tactile == "learned" and (sensors is not None or self.marker_field != "renderer"):
+        own = sensors is not None or rest_rgb is not None or self.marker_field != "renderer"
+        if self.tactile == "learned" and own:
             from tacgraph_gym.tactile.learned import LearnedSourceConfig
 
             learned = LearnedSourceConfig(marker_field=self.marker_field)
             if sensors is not None:
                 learned = dataclasses.replace(learned, pad=sensors.left, right_pad=sensors.right)
-            return make_tactile_source("learned", config=learned)
+            return make_tactile_source("learned", config=learned, rest_rgb=rest_rgb)
         return make_tactile_source(self.tactile)
 
     def sensors(self, seed: int) -> SensorPair | None:

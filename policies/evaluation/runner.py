@@ -43,6 +43,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from PIL import Image
 from tqdm import tqdm
@@ -297,8 +298,17 @@ def _record(
         insertion=insertion,
         provenance=dict(extras.provenance),
         config=_jsonable(dataclasses.asdict(config)),
+        rest_rgb=_rest_images(world),
     )
     write_recording(Path(extras.record_dir) / recording_name(task, label, budget), recording)
+
+
+def _rest_images(world: TactileWorld) -> tuple[Any, Any]:
+    """The world's two pads' rest images (what a robot records of its sensors)."""
+    from tacgraph_gym.tactile.learned import no_contact_image
+
+    pad = world.config.pad
+    return no_contact_image(pad), no_contact_image(world.config.right_pad or pad)
 
 
 def task_key(task: _Task) -> str:

@@ -24,6 +24,9 @@ written in it with h5py alone, and reading a file executes nothing. SI units; po
     points_gripper     (N, 3) m, the contact pixels on the object (optional: likewise)
     stream_rgb         (S, H, W, 3) uint8, the images streamed before rgb during the poke
                        (optional: only from a world with pad_stream_frames > 1)
+/sensors/left, /sensors/right
+  rest_rgb             (H, W, 3) uint8, the pad's rest image, nothing touching (optional:
+                       what the learned models subtract and the marker tracker starts from)
   poke                 attrs: tilt_rad, azimuth_rad, target_xy_m, force_threshold_n,
                               travel_limit_m (t > 0)
   truth                gripper_T_object_rest, world_T_object, in_hand_T, grasp_wrench (6,),
@@ -94,6 +97,8 @@ class Recording:
         insertion: The insertion's outcome, or None.
         provenance: ``version``, ``commit``, ``date``, ``machine``, ``command`` (text).
         config: The run's config, JSON-ready.
+        rest_rgb: The (left, right) pads' (H, W, 3) uint8 rest images (nothing touching), as
+            a robot takes them of its sensors; None where not recorded.
     """
 
     episode: dict[str, Any]
@@ -103,6 +108,7 @@ class Recording:
     insertion: InsertionResult | None = None
     provenance: dict[str, str] | None = None
     config: dict[str, Any] | None = None
+    rest_rgb: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def write_recording(path: str | os.PathLike, recording: Recording) -> Path:
@@ -143,6 +149,9 @@ def _write_file(h5py: Any, partial: Path, recording: Recording) -> None:
             group["faces"] = np.asarray(mesh.faces, np.int64)
         for index, step in enumerate(recording.steps):
             _write_step(file.create_group(f"steps/{index:03d}"), step)
+        if recording.rest_rgb is not None:
+            for side, image in zip(("left", "right"), recording.rest_rgb, strict=True):
+                file[f"sensors/{side}/rest_rgb"] = np.asarray(image, np.uint8)
         if recording.insertion is not None:
             group = file.create_group("insertion")
             group.attrs["success"] = bool(recording.insertion.success)
@@ -254,9 +263,19 @@ def read_recording(path: str | os.PathLike) -> Recording:
                 if key in file.attrs
             }
             config = json.loads(file.attrs.get("config", "{}"))
+            rest_rgb = None
+            if "sensors" in file:
+                left, right = (np.asarray(file[f"sensors/{side}/rest_rgb"], np.uint8)
+                               for side in ("left", "right"))  # fmt: skip
+                if left.ndim != 3 or left.shape[2] != 3 or left.shape != right.shape:
+                    raise ValueError(
+                        f"its sensors' rest images must be two (H, W, 3) images, got "
+                        f"{left.shape} and {right.shape}"
+                    )
+                rest_rgb = (left, right)
     except (OSError, KeyError, ValueError, TypeError, json.JSONDecodeError) as error:
         raise ValueError(f"{path} is not a readable recording: {error}") from error
-    return Recording(episode, meshes[0], meshes[1], steps, insertion, provenance, config)
+    return Recording(episode, meshes[0], meshes[1], steps, insertion, provenance, config, rest_rgb)
 
 
 def _get(group: Any, name: str) -> np.ndarray | None:

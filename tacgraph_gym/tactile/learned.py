@@ -120,6 +120,8 @@ class LearnedTactileSource:
         config: Which weights, how many points, the pads.
         models: Already loaded models (then ``config.weights`` is ignored), e.g. to share
             one copy between sources.
+        rest_rgb: The (left, right) sensors' own (H, W, 3) uint8 rest images, e.g. a real
+            sensor's or a recording's; None: rendered from ``config``'s pads.
 
     Raises:
         TypeError: If ``config`` is not a :class:`LearnedSourceConfig`.
@@ -133,6 +135,7 @@ class LearnedTactileSource:
         self,
         config: LearnedSourceConfig = LearnedSourceConfig(),
         models: TactileModels | None = None,
+        rest_rgb: tuple[np.ndarray, np.ndarray] | None = None,
     ):
         if not isinstance(config, LearnedSourceConfig):
             raise TypeError(f"config must be a LearnedSourceConfig, got {type(config).__name__}")
@@ -142,7 +145,14 @@ class LearnedTactileSource:
             models = _load(folder.resolve())
         self.models = models
         left, right = config.pads
-        self._backgrounds = (_no_contact_image(left), _no_contact_image(right))
+        if rest_rgb is None:
+            self._backgrounds = (_no_contact_image(left), _no_contact_image(right))
+        else:
+            images = tuple(np.asarray(image) for image in rest_rgb)
+            shape = (*left.resolution_px, 3)
+            if len(images) != 2 or any(i.shape != shape or i.dtype != np.uint8 for i in images):
+                raise ValueError(f"rest_rgb must be two {shape} uint8 images, one a pad")
+            self._backgrounds = (images[0], images[1])
         self._trackers: tuple[MarkerTracker, ...] = ()
         if config.marker_field == "tracked":
             trackers = []

@@ -219,7 +219,10 @@ def test_a_run_on_drawn_sensors_with_tracked_markers_replays_bit_for_bit(tmp_pat
             "--record", str(folder), "--json", str(tmp_path / "loop.json")]  # fmt: skip
     assert main(argv) == 0
     files = sorted(folder.glob("*.h5"))
-    assert read_recording(files[0]).steps[1].frame.left.stream_rgb  # the streams were kept
+    recording = read_recording(files[0])
+    assert recording.steps[1].frame.left.stream_rgb  # the streams were kept
+    left, right = recording.rest_rgb  # and the two drawn sensors' own rest images
+    assert left.shape == (120, 160, 3) and not np.array_equal(left, right)
     code = (
         "import sys; from policies.cli import main; code = main(sys.argv[1:]); "
         "assert 'pybullet' not in sys.modules, 'pybullet was imported'; sys.exit(code)"

@@ -137,3 +137,19 @@ def test_the_env_gives_a_learned_source_the_worlds_own_sensors():
         _with_world_pads(
             PegInsertionConfig(tactile="learned", world=world, tactile_kwargs={"config": other})
         )
+
+
+def test_a_sensors_own_rest_images_are_what_the_depth_model_subtracts(wrench_frames):
+    from tacgraph_gym.tactile.learned import LearnedTactileSource, no_contact_image
+
+    rest = no_contact_image()
+    same = LearnedTactileSource(rest_rgb=(rest, rest))
+    brighter = np.clip(rest.astype(int) + 12, 0, 255).astype(np.uint8)
+    other = LearnedTactileSource(rest_rgb=(brighter, rest))
+    frame = wrench_frames[1]
+    np.testing.assert_array_equal(
+        same.predict(frame).depth_m, LearnedTactileSource().predict(frame).depth_m
+    )
+    assert not np.array_equal(other.predict(frame).depth_m[0], same.predict(frame).depth_m[0])
+    with pytest.raises(ValueError, match="two"):
+        LearnedTactileSource(rest_rgb=(rest[:10], rest))
