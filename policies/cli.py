@@ -202,6 +202,7 @@ def _replay(args: argparse.Namespace) -> int:
         tuple(_split(args.estimators)),
         tactile=args.tactile,
         command=args.command_line,
+        marker_field=args.marker_field,
     )
     _write_evaluation_outputs(result, args)
     for path in outputs:
@@ -882,6 +883,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("recorded", "learned"),
         help="recorded: the loop's tactile inputs; learned: the learned models on the "
         "recorded pad images",
+    )
+    replay.add_argument(
+        "--marker-field",
+        choices=MARKER_FIELDS,
+        default=None,
+        help="with --tactile learned: the recorded marker fields (renderer), or fields tracked "
+        "from the recorded images and streams (tracked); default: what the recorded run used",
     )
     replay.add_argument("--json", default=None, help="write the results here")
     replay.add_argument("--markdown", default=None, help="write the tables here")

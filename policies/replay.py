@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from policies.evaluation.rngs import episode_rngs
 from policies.stamp import Stamp
 from tacgraph_gym.envs.recording import Recording, read_recording
 from tacgraph_gym.envs.scoring import EpisodeStep, StepScorer
+from tacgraph_gym.tactile.markers import MARKER_FIELDS
 from tacgraph_gym.tactile.oracle import OracleNoiseConfig
 from tacgraph_gym.tactile.source import TactileSource
 
@@ -42,22 +44,23 @@ __all__ = ["REPLAY_TACTILE", "replay", "replay_episode"]
 REPLAY_TACTILE = ("recorded", "learned")
 
 
-def _sensor_fields(recording: Recording) -> dict[str, Any]:
+def _sensor_fields(recording: Recording, marker_field: str | None = None) -> dict[str, Any]:
     """The recorded run's learned-source sensors: its ``sensor_band`` and ``marker_field``.
 
     Empty for a run on the default pads and the renderer's markers, or a recording without a
-    run config (one written by hand).
+    run config (one written by hand). ``marker_field`` overrides the run's.
     """
     config = recording.config or {}
     fields: dict[str, Any] = {}
     if config.get("sensor_band") is not None:
         fields["sensor_band"] = tuple(float(b) for b in config["sensor_band"])
-    if config.get("marker_field", "renderer") != "renderer":
-        fields["marker_field"] = str(config["marker_field"])
+    field = marker_field or str(config.get("marker_field", "renderer"))
+    if field != "renderer":
+        fields["marker_field"] = field
     return fields
 
 
-def _learned_source(recording: Recording) -> TactileSource:
+def _learned_source(recording: Recording, marker_field: str | None = None) -> TactileSource:
     """The learned source the recorded run's sensors call for.
 
     That is the grasp's own pair, with the recorded rest images where the recording has them
@@ -67,20 +70,27 @@ def _learned_source(recording: Recording) -> TactileSource:
         objects=(str(recording.episode["object"]),),
         tactile="learned",
         check_files=False,
-        **_sensor_fields(recording),
+        **_sensor_fields(recording, marker_field),
     )
     seed = int(recording.episode["seed"])
     return config.tactile_source(config.sensors(seed), recording.rest_rgb)
 
 
-def replay_episode(recording: Recording, estimator: str, tactile: str) -> EpisodeResult:
+def replay_episode(
+    recording: Recording, estimator: str, tactile: str, marker_field: str | None = None
+) -> EpisodeResult:
     """One recording replayed with ``estimator`` on ``tactile`` inputs (module docstring).
+
+    ``marker_field`` (``"renderer"``: the recorded fields; ``"tracked"``: tracked from the
+    recorded images) overrides the recorded run's, for the learned source.
 
     Raises:
         ValueError: For an unknown estimator or tactile choice.
     """
     check_choice("estimator", estimator, ESTIMATORS)
     check_choice("tactile", tactile, REPLAY_TACTILE)
+    if marker_field is not None:
+        check_choice("marker_field", marker_field, MARKER_FIELDS)
     start = time.perf_counter()
     names = recording.episode
     source_name = names["tactile"] if tactile == "recorded" else tactile
@@ -90,7 +100,7 @@ def replay_episode(recording: Recording, estimator: str, tactile: str) -> Episod
     )  # fmt: skip
     source = None
     if tactile == "learned":
-        source = _learned_source(recording)
+        source = _learned_source(recording, marker_field)
     scene = Scene(recording.object_mesh, recording.environment_mesh)
     scorer = StepScorer(recording.object_mesh)
     model = ESTIMATORS[estimator].build(estimator)
@@ -138,8 +148,12 @@ def replay(
     estimators: Sequence[str],
     tactile: str = "recorded",
     command: str | None = None,
+    marker_field: str | None = None,
 ) -> EvaluationResult:
     """Every recording replayed with every estimator, as one evaluation result.
+
+    ``marker_field`` overrides the recorded runs' for ``tactile="learned"``
+    (:func:`replay_episode`).
 
     The result's config lists the recordings' objects, regimes, policies, budgets, clearances
     and seeds; they must make one seed range (as ``tacgraph report`` requires) and share one
@@ -156,12 +170,28 @@ def replay(
     for name in estimators:
         check_choice("estimator", name, ESTIMATORS)
     check_choice("tactile", tactile, REPLAY_TACTILE)
+    if marker_field is not None:
+        check_choice("marker_field", marker_field, MARKER_FIELDS)
+        if tactile != "learned":
+            raise ValueError("--marker-field chooses the learned models' markers: use it with "
+                             "--tactile learned")  # fmt: skip
     stamp = Stamp.collect(command)
     start = time.perf_counter()
     recordings = [read_recording(Path(path)) for path in files]
-    config = _config(recordings, estimators, tactile)  # every check before any replay
+    config = _config(recordings, estimators, tactile, marker_field)  # checks before replays
+    if config.marker_field == "tracked" and any(
+        not step.frame.left.stream_rgb for r in recordings for step in r.steps[1:]
+    ):
+        warnings.warn(
+            "tracking markers in recordings without the pads' streamed frames: each poke is "
+            "tracked from the rest image alone, which mismatches dots under shears near a "
+            "marker pitch (record with a world of pad_stream_frames >= 3)",
+            stacklevel=2,
+        )
     episodes = [
-        replay_episode(recording, name, tactile) for recording in recordings for name in estimators
+        replay_episode(recording, name, tactile, marker_field)
+        for recording in recordings
+        for name in estimators
     ]
     sources = tuple(
         Stamp(**{key: (r.provenance or {}).get(key, "unknown") for key in _STAMP_KEYS})
@@ -174,7 +204,10 @@ _STAMP_KEYS = ("command", "version", "commit", "date", "machine")
 
 
 def _config(
-    recordings: Sequence[Recording], estimators: Sequence[str], tactile: str
+    recordings: Sequence[Recording],
+    estimators: Sequence[str],
+    tactile: str,
+    marker_field: str | None = None,
 ) -> EvaluationConfig:
     """The replay's config, from the recordings; ValueError where they do not make one run."""
     names = [recording.episode for recording in recordings]
@@ -212,7 +245,7 @@ def _config(
             seed=seeds[0],
             workers=1,
             oracle_noise=oracle_noise,
-            **(_sensor_fields(recordings[0]) if source_name == "learned" else {}),
+            **(_sensor_fields(recordings[0], marker_field) if source_name == "learned" else {}),
             check_files=False,
         )
     except (TypeError, ValueError) as error:

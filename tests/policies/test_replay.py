@@ -237,3 +237,30 @@ def test_a_run_on_drawn_sensors_with_tracked_markers_replays_bit_for_bit(tmp_pat
     assert _episodes(out) == _episodes(tmp_path / "loop.json")
     config = json.loads(out.read_text())["config"]
     assert config["sensor_band"] == [0.0, 1.0] and config["marker_field"] == "tracked"
+    # The same recordings on their recorded marker fields: the override is the result's.
+    renderer = tmp_path / "renderer.json"
+    argv = ["replay", *map(str, files), "--tactile", "learned", "--marker-field", "renderer",
+            "--json", str(renderer)]  # fmt: skip
+    assert main(argv) == 0
+    data = json.loads(renderer.read_text())
+    assert data["config"]["marker_field"] == "renderer" and data["config"]["sensor_band"]
+    assert abs(data["episodes"][0]["final_add_mm"] - _episodes(out)[0]["final_add_mm"]) < 2.0
+
+
+def test_replay_can_track_the_markers_from_the_recorded_images(recorded, tmp_path, capsys):
+    """A log whose marker fields are not to be trusted: the learned models read fields
+    tracked from its images instead, and the result says so."""
+    folder, files = recorded
+    if _episodes(folder / "loop.json")[0]["tactile"] != "learned":
+        pytest.skip("the learned source's runs only")
+    out = tmp_path / "tracked.json"
+    argv = ["replay", *map(str, files), "--tactile", "learned", "--marker-field", "tracked",
+            "--json", str(out)]  # fmt: skip
+    with pytest.warns(UserWarning, match="without the pads' streamed frames"):
+        assert main(argv) == 0  # these recordings have no streams: one frame a poke
+    data = json.loads(out.read_text())
+    assert data["config"]["marker_field"] == "tracked"
+    (episode,) = data["episodes"]
+    assert np.isfinite(episode["final_add_mm"])
+    assert main([*argv[:-4], "--tactile", "recorded", "--marker-field", "tracked"]) == 2
+    assert "use it with --tactile learned" in capsys.readouterr().err
