@@ -247,11 +247,34 @@ def _episode_inputs(name: str, seed: int):
     return world, scene, estimator, source, np.random.default_rng(seed)
 
 
+def _streamed_latency_s(source: Any, frame: Any) -> float:
+    """Seconds from a poke's last image to its prediction, its earlier images tracked before.
+
+    A camera streams a poke's images 40 ms apart (25 Hz), so a live pipeline tracks each as
+    it arrives; what remains after the last is that image's tracking (both pads) and the
+    models.
+    """
+    pads = (frame.left, frame.right)
+    for tracker, pad in zip(source.trackers, pads, strict=True):
+        tracker.reset()
+        for rgb in pad.stream_rgb:
+            tracker.update(rgb)
+    start = time.perf_counter()
+    left, right = (
+        tracker.update(pad.rgb).shift_px for tracker, pad in zip(source.trackers, pads, strict=True)
+    )
+    source.models.predict(
+        (pads[0].rgb, pads[1].rgb), source.rest_rgb, (left, right), frame.gripper_gap_m
+    )
+    return time.perf_counter() - start
+
+
 def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
     """The learned source on one object's frames (a grasp and its paper pokes per repeat).
 
     Medians of the three models on both pads (``predict``), of the same with the markers
-    tracked from the images (three streamed frames a poke) and of the whole ``observe``
+    tracked from the images (three streamed frames a poke), of the latency from a poke's last
+    image to its prediction (:func:`_streamed_latency_s`) and of the whole ``observe``
     (with the point cloud's de-projection); None where the models are not present.
     """
     from tacgraph_gym.tactile.learned import LearnedSourceConfig, LearnedTactileSource
@@ -271,7 +294,7 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
             frames += [world.poke(poke) for poke in PAPER_POKES]
     rng = np.random.default_rng(0)
     source.observe(frames[0], rng)  # the first call loads the models
-    predict_s, tracked_s, observe_s = [], [], []
+    predict_s, tracked_s, latency_s, observe_s = [], [], [], []
     for frame in frames:
         start = time.perf_counter()
         source.predict(frame)
@@ -279,6 +302,7 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
         start = time.perf_counter()
         tracked.predict(frame)
         tracked_s.append(time.perf_counter() - start)
+        latency_s.append(_streamed_latency_s(tracked, frame))
         start = time.perf_counter()
         source.observe(frame, rng)
         observe_s.append(time.perf_counter() - start)
@@ -289,6 +313,7 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
         "predict_ms_p95": 1e3 * float(np.percentile(predict_s, 95)),
         "tracked_ms_median": 1e3 * float(np.median(tracked_s)),
         "tracked_ms_p95": 1e3 * float(np.percentile(tracked_s, 95)),
+        "latency_ms_median": 1e3 * float(np.median(latency_s)),
         "observe_ms_median": 1e3 * float(np.median(observe_s)),
     }
 
@@ -485,11 +510,12 @@ def bench_markdown(result: dict[str, Any]) -> str:
     parts += section("Simulator: grasp, poke, both pads", header, rows)
     if result["tactile_models"]:
         header = ["object", "frames", "predict ms", "predict p95 ms", "tracked ms",
-                  "tracked p95 ms", "observe ms"]  # fmt: skip
+                  "tracked p95 ms", "last-image latency ms", "observe ms"]  # fmt: skip
         rows = [
             [row["object"], str(row["frames"]), f"{row['predict_ms_median']:.1f}",
              f"{row['predict_ms_p95']:.1f}", f"{row['tracked_ms_median']:.1f}",
-             f"{row['tracked_ms_p95']:.1f}", f"{row['observe_ms_median']:.1f}"]
+             f"{row['tracked_ms_p95']:.1f}", f"{row.get('latency_ms_median', float('nan')):.1f}",
+             f"{row['observe_ms_median']:.1f}"]
             for row in result["tactile_models"]
         ]  # fmt: skip
         parts += section("Learned tactile models, both pads", header, rows)

@@ -141,8 +141,16 @@ def pool_rgb(rgb: np.ndarray, pool: int) -> np.ndarray:
     *lead, height, width, _ = rgb.shape
     if height % pool or width % pool:
         raise ValueError(f"image size {(height, width)} is not a multiple of pool {pool}")
-    blocks = rgb.reshape(*lead, height // pool, pool, width // pool, pool, 3)
-    return np.rint(blocks.mean(axis=(-4, -2), dtype=np.float32)).astype(np.uint8)
+    if pool > 16:  # a block's sum would overflow 16 bits
+        blocks = rgb.reshape(*lead, height // pool, pool, width // pool, pool, 3)
+        return np.rint(blocks.mean(axis=(-4, -2), dtype=np.float32)).astype(np.uint8)
+    # The blocks' exact integer sums, then one float32 division: the float32 mean's values,
+    # several times faster than a reduction over the strided block axes.
+    total = np.zeros((*lead, height // pool, width // pool, 3), np.uint16)
+    for row in range(pool):
+        for col in range(pool):
+            total += rgb[..., row::pool, col::pool, :]
+    return np.rint(total.astype(np.float32) / np.float32(pool * pool)).astype(np.uint8)
 
 
 def pool_depth(depth_m: np.ndarray, pool: int) -> np.ndarray:

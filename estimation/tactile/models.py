@@ -15,6 +15,7 @@ grasp wrench ``w_t`` and the contact flag ``b_t``. This module holds
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,6 +182,27 @@ class TactileModels:
     wrench: MarkerNet
     geometry: PadGeometry = field(default_factory=PadGeometry)
     contact_threshold_n: float = CONTACT_THRESHOLD_N
+    _frozen_depth: tuple[tuple[tuple[int, int], ...], torch.jit.ScriptModule] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
+
+    def _inference_depth(self) -> nn.Module:
+        """The depth model, traced and frozen for inference where it is in eval mode.
+
+        A frozen graph runs the same convolutions (to 1e-6 mm) about a third faster on one
+        core. It is rebuilt whenever the weights change (a fine-tuning step, a new state dict).
+        """
+        if self.depth.training:
+            return self.depth
+        weights = tuple((p.data_ptr(), p._version) for p in self.depth.parameters())
+        if self._frozen_depth is None or self._frozen_depth[0] != weights:
+            h, w = self.geometry.pooled_px
+            example = torch.zeros(2, 6, h, w).contiguous(memory_format=torch.channels_last)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the tracer's notes on shapes as constants
+                frozen = torch.jit.freeze(torch.jit.trace(self.depth, example))
+            self._frozen_depth = (weights, frozen)
+        return self._frozen_depth[1]
 
     @classmethod
     def load(cls, folder: Path = WEIGHTS_DIR) -> TactileModels:
@@ -248,7 +270,10 @@ class TactileModels:
         h, w = self.geometry.pooled_px
         count = rgb_pooled.shape[0]
         inputs = depth_inputs(rgb_pooled, background_pooled).reshape(count * 2, -1, h, w)
-        depth_mm = self.depth(torch.from_numpy(np.ascontiguousarray(inputs))).clamp_min(0.0).numpy()
+        # Channels last: oneDNN's faster convolutions on one core (the same values to 1e-6 mm).
+        images = torch.from_numpy(np.ascontiguousarray(inputs))
+        depth_mm = self._inference_depth()(images.contiguous(memory_format=torch.channels_last))
+        depth_mm = depth_mm.clamp_min(0.0).contiguous().numpy()
         depth_mm = depth_mm.reshape(count, 2, *depth_mm.shape[1:])
         grid, globals_ = marker_inputs(
             marker_shift_px,

@@ -162,6 +162,16 @@ class LearnedTactileSource:
                 trackers.append(MarkerTracker(rest, pad.marker_grid, settings))
             self._trackers = tuple(trackers)
 
+    @property
+    def rest_rgb(self) -> tuple[np.ndarray, np.ndarray]:
+        """The (left, right) (H, W, 3) uint8 rest images the models and trackers use."""
+        return self._backgrounds
+
+    @property
+    def trackers(self) -> tuple[MarkerTracker, ...]:
+        """The (left, right) pads' marker trackers; empty for the renderer's fields."""
+        return self._trackers
+
     def marker_fields(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
         """The (left, right) (M, 2) px marker fields the models read for ``frame``."""
         pads = (frame.left, frame.right)

@@ -5,11 +5,12 @@ moved since the sensor's rest image) is measured from the images alone:
 
 1. **Detection** (:func:`detect_markers`): a dot is a blob of darkness against the gel's own
    light. The background is the image with its dots filled in (a grey closing) and smoothed
-   (``scipy.ndimage``). A pixel counts if it lies both ``min_darkness`` levels below the
-   background and ``min_contrast`` of the way from the background down to the dots' colour
-   (the image's darkest level), so dots are found under bright LED stripes and in dark,
-   vignetted corners alike. Each blob of plausible area that the image's edge does not cut
-   gives its darkness-weighted centroid (sub-pixel).
+   (OpenCV's ``morphologyEx`` and ``GaussianBlur``, as ``scipy.ndimage`` defines them). A
+   pixel counts if it lies both ``min_darkness`` levels below the background and
+   ``min_contrast`` of the way from the background down to the dots' colour (the image's
+   darkest level), so dots are found under bright LED stripes and in dark, vignetted corners
+   alike. Each blob (OpenCV's ``connectedComponents``) of plausible area that the image's
+   edge does not cut gives its darkness-weighted centroid (sub-pixel).
 2. **The rest grid** (:func:`rest_markers`): the dots of the sensor's rest image (nothing
    touching), sorted into the printed grid, row by row. Everything downstream (the models'
    marker inputs) is in this order.
@@ -138,36 +139,32 @@ class TrackedMarkers(NamedTuple):
 
 
 def _gray(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
+    """The mean of an image's three channels, float32 levels (exactly ``rgb.mean(axis=2)``)."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 3 or rgb.shape[1] < 3:
         raise ValueError(f"{name} must be an (H, W, 3) image, got shape {rgb.shape}")
     if not np.issubdtype(rgb.dtype, np.number) or not np.isfinite(rgb).all():
         raise ValueError(f"{name} must hold finite numbers (uint8 levels 0-255)")
+    if rgb.dtype == np.uint8:  # an exact integer sum, then one rounding: as the float mean
+        total = rgb[..., 0].astype(np.uint16) + rgb[..., 1] + rgb[..., 2]
+        return total.astype(np.float32) / np.float32(3.0)
     return rgb.astype(np.float32).mean(axis=2)
 
 
-def _disk_rectangles(half: int) -> list[tuple[int, int]]:
-    """The (rows, cols) sizes of centred rectangles whose union is the closing's disk.
-
-    The disk has radius ``half + 0.5`` px on the pixel grid.
-    """
-    offsets = np.arange(half + 1)
-    widths = np.floor(np.sqrt(np.clip((half + 0.5) ** 2 - offsets**2, 0.0, None))).astype(int)
-    return sorted({(2 * int(dy) + 1, 2 * int(widths[dy]) + 1) for dy in offsets
-                   if dy == half or widths[dy] != widths[dy + 1]})  # fmt: skip
+def _disk(half: int) -> np.ndarray:
+    """A (2 half + 1)-square uint8 footprint of the disk of radius ``half + 0.5`` px."""
+    offsets = np.arange(-half, half + 1)
+    return ((offsets[:, None] ** 2 + offsets[None] ** 2) <= (half + 0.5) ** 2).astype(np.uint8)
 
 
-def _disk_closing(gray: np.ndarray, half: int) -> np.ndarray:
-    """``ndimage.grey_closing`` with a disk footprint, exactly, several times faster.
-
-    A dilation (erosion) by a union of footprints is the maximum (minimum) of the
-    dilations (erosions) by each, and each centred rectangle's is separable.
-    """
-    from scipy import ndimage
-
-    rectangles = _disk_rectangles(half)
-    dilated = np.max([ndimage.maximum_filter(gray, size, mode="nearest") for size in rectangles], 0)
-    return np.min([ndimage.minimum_filter(dilated, size, mode="nearest") for size in rectangles], 0)
+def _percentile(values: np.ndarray, percent: float) -> float:
+    """``np.percentile(values, percent)`` (linear), by a partial sort of two elements."""
+    flat = values.ravel()
+    position = percent / 100.0 * (flat.size - 1)
+    low = int(np.floor(position))
+    high = min(low + 1, flat.size - 1)
+    below, above = np.partition(flat, (low, high))[[low, high]].astype(float)
+    return float(below + (position - low) * (above - below))
 
 
 def detect_markers(
@@ -181,41 +178,51 @@ def detect_markers(
     Raises:
         ValueError: For an array that is not an (H, W, 3) image of finite levels.
     """
-    from scipy import ndimage  # here: the constants above import with no scipy
+    import cv2  # here: the constants above import without OpenCV
 
     config = config or MarkerTrackerConfig()
     gray = _gray(rgb)
     # The background without the dots: a grey closing fills each dot in before smoothing.
-    # A disk just wider than a dot: wider dark features (a contact's shading) stay.
-    background = ndimage.gaussian_filter(
-        _disk_closing(gray, int(np.ceil(config.dot_radius_px + 1.0))),
-        config.background_sigma_px / 3,
-        mode="nearest",
+    # A disk just wider than a dot: wider dark features (a contact's shading) stay. The
+    # borders repeat the edge's pixels (as ``scipy.ndimage``'s "nearest").
+    closed = cv2.morphologyEx(
+        gray,
+        cv2.MORPH_CLOSE,
+        _disk(int(np.ceil(config.dot_radius_px + 1.0))),
+        borderType=cv2.BORDER_REPLICATE,
     )
+    sigma = config.background_sigma_px / 3
+    size = 2 * int(4.0 * sigma + 0.5) + 1  # four sigmas each side
+    background = cv2.GaussianBlur(closed, (size, size), sigma, borderType=cv2.BORDER_REPLICATE)
     darkness = np.clip(background - gray, 0.0, None)
     # The dots' colour: the darkest levels of the image (dots cover most of the gel's light).
-    floor = float(np.percentile(gray, 0.5, method="linear"))
+    floor = _percentile(gray, 0.5)
     depth = np.maximum(background - floor, config.min_darkness)
     mask = (darkness > config.min_darkness) & (darkness > config.min_contrast * depth)
-    labels, count = ndimage.label(mask)
-    if count == 0:
+    count, labels = cv2.connectedComponents(mask.view(np.uint8), connectivity=4)
+    if count <= 1:  # the background alone
         return np.zeros((0, 2))
-    index = np.arange(1, count + 1)
-    areas = ndimage.sum_labels(mask, labels, index)
+    # Each blob's area and darkness-weighted centroid, over the blobs' pixels only (label 0
+    # is the background).
+    pixels = np.flatnonzero(mask)
+    label = labels.ravel()[pixels]
+    weight = darkness.ravel()[pixels].astype(float)
+    rows, cols = np.divmod(pixels, mask.shape[1])
+    areas = np.bincount(label, minlength=count)[1:]
     dot_area = np.pi * config.dot_radius_px**2
     keep = (areas >= config.min_area_fraction * dot_area) & (
         areas <= config.max_area_fraction * dot_area
     )
     # A blob cut by the image's edge is part of a dot whose centre it would misplace.
     if not keep_edge:
-        edge = np.zeros_like(mask)
-        edge[[0, -1], :] = edge[:, [0, -1]] = True
-        keep[np.unique(labels[edge & mask]) - 1] = False
+        edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+        keep[np.unique(edge[edge > 0]) - 1] = False
     if not keep.any():
         return np.zeros((0, 2))
-    centres = ndimage.center_of_mass(darkness, labels, index[keep])
-    rows_cols = np.asarray(centres, float).reshape(-1, 2)
-    return rows_cols[:, ::-1].copy()  # (row, col) -> (u, v)
+    total = np.bincount(label, weight, count)[1:]
+    u = np.bincount(label, weight * cols, count)[1:] / total
+    v = np.bincount(label, weight * rows, count)[1:] / total
+    return np.column_stack([u, v])[keep]
 
 
 def rest_markers(
@@ -293,16 +300,37 @@ def rest_markers(
     return places
 
 
-def _grid_neighbours(grid: tuple[int, int]) -> list[np.ndarray]:
-    """Each marker's (up to 8) neighbours on the grid, as index arrays."""
+def _grid_neighbours(grid: tuple[int, int]) -> np.ndarray:
+    """Each marker's (up to 8) neighbours on the grid: (M, 8) indices, -1 past the last."""
     rows, cols = grid
     index = np.arange(rows * cols).reshape(rows, cols)
-    neighbours = []
+    neighbours = np.full((rows * cols, 8), -1)
     for r in range(rows):
         for c in range(cols):
             block = index[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2].ravel()
-            neighbours.append(block[block != index[r, c]])
+            block = block[block != index[r, c]]
+            neighbours[index[r, c], : len(block)] = block
     return neighbours
+
+
+def _found_neighbour_median(
+    change: np.ndarray, found: np.ndarray, neighbours: np.ndarray
+) -> np.ndarray:
+    """The median (L, 2) change of each row of ``neighbours``' found markers (0 for none).
+
+    Args:
+        change: (M, 2) every marker's change, px.
+        found: (M,) which markers were found.
+        neighbours: (L, 8) marker indices, -1 for no marker.
+    """
+    valid = (neighbours >= 0) & found[neighbours]
+    values = np.where(valid[..., None], change[neighbours], np.inf)
+    values.sort(axis=1)  # the found ones first, in order
+    count = valid.sum(axis=1)
+    rows = np.arange(len(neighbours))
+    low, high = (np.maximum(count - 1, 0) // 2), count // 2
+    median = (values[rows, low] + values[rows, np.minimum(high, 7)]) / 2  # as np.median
+    return np.where(count[:, None] > 0, median, 0.0)
 
 
 class MarkerTracker:
@@ -368,17 +396,17 @@ class MarkerTracker:
         shift = predicted.copy()
         if len(detected):
             where = self.rest_px + predicted
-            distance = np.linalg.norm(where[:, None, :] - detected[None, :, :], axis=2)
+            offset = where[:, None, :] - detected[None, :, :]
+            distance = np.hypot(offset[..., 0], offset[..., 1])
             cost = np.where(distance <= self.config.gate_px, distance, _NO_MATCH)
             rows, cols = linear_sum_assignment(cost)
             good = cost[rows, cols] < _NO_MATCH
             found[rows[good]] = True
             shift[rows[good]] = detected[cols[good]] - self.rest_px[rows[good]]
         change = shift - predicted
-        for marker in np.flatnonzero(~found):
-            near = self._neighbours[marker][found[self._neighbours[marker]]]
-            if len(near):
-                shift[marker] += np.median(change[near], axis=0)
+        lost = np.flatnonzero(~found)
+        if len(lost):
+            shift[lost] += _found_neighbour_median(change, found, self._neighbours[lost])
         self._velocity_px = shift - self.shift_px
         self.shift_px = shift
         return TrackedMarkers(shift.copy(), found, detected)

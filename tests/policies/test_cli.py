@@ -63,6 +63,7 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     assert models["frames"] == 4  # a grasp and the paper's three pokes
     assert 0 < models["predict_ms_median"] <= models["predict_ms_p95"]
     assert 0 < models["tracked_ms_median"] <= models["tracked_ms_p95"]  # tracking included
+    assert 0 < models["latency_ms_median"]  # the last image's tracking and the models
     out = capsys.readouterr().out
     assert "poke ms" in out and "| cylinder " in out
     markdown = page.read_text()

@@ -13,6 +13,43 @@ from estimation.tactile.networks import DepthUNet, DepthUNetConfig
 from tacgraph_gym.tactile.learned import LearnedTactileSource
 
 
+def test_pooling_is_the_float_mean_rounded():
+    from estimation.tactile.inputs import pool_rgb
+
+    rng = np.random.default_rng(2)
+    for pool, shape in [(2, (3, 2, 12, 16, 3)), (3, (9, 6, 3)), (20, (40, 20, 3))]:
+        rgb = rng.integers(0, 256, shape, dtype=np.uint8)
+        *lead, h, w, _ = shape
+        blocks = rgb.reshape(*lead, h // pool, pool, w // pool, pool, 3)
+        expected = np.rint(blocks.mean(axis=(-4, -2), dtype=np.float32)).astype(np.uint8)
+        np.testing.assert_array_equal(pool_rgb(rgb, pool), expected)
+
+
+def test_the_frozen_depth_model_follows_its_weights():
+    """Inference runs a traced copy of the depth model; a weight update must reach it."""
+    models = TactileModels.load()
+    h, w = models.geometry.pooled_px
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (2, 2, h, w, 3), dtype=np.uint8)
+    background = rng.integers(0, 256, (2, h, w, 3), dtype=np.uint8)
+    fields, gap = np.zeros((2, 2, 63, 2)), np.full(2, 0.03)
+    from estimation.tactile.inputs import depth_inputs
+
+    inputs = torch.from_numpy(depth_inputs(rgb, background).reshape(4, -1, h, w).copy())
+
+    def eager_mm() -> np.ndarray:
+        with torch.inference_mode():
+            return models.depth(inputs).clamp_min(0.0).numpy().reshape(2, 2, h // 2, w // 2)
+
+    before_m = models.predict_batch(rgb, background, fields, gap)[0]
+    np.testing.assert_allclose(1e3 * before_m, eager_mm(), atol=1e-5)
+    with torch.no_grad():
+        models.depth.head.bias.add_(0.5)  # in place, as an optimiser's step
+    depth_m = models.predict_batch(rgb, background, fields, gap)[0]
+    np.testing.assert_allclose(1e3 * depth_m, eager_mm(), atol=1e-5)
+    assert np.mean(depth_m - before_m) > 1e-4  # deeper everywhere, by the new bias
+
+
 @pytest.fixture(scope="module")
 def shipped():
     yield LearnedTactileSource()

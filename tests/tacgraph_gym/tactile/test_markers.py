@@ -58,6 +58,52 @@ def test_dots_are_found_to_a_tenth_of_a_pixel_in_the_median():
     assert np.median(distance) < 0.1 and distance.max() < 0.25
 
 
+def test_the_closing_background_and_centroids_are_scipys_to_a_micro_pixel():
+    """OpenCV does the detector's image work; scipy.ndimage's definitions are the reference."""
+    from scipy import ndimage
+
+    from tacgraph_gym.tactile.markers import _disk
+
+    rng = np.random.default_rng(4)
+    image = _image(_rest_grid() + rng.uniform(-3, 3, (63, 2)), rng)
+    config = MarkerTrackerConfig()
+    gray = image.astype(np.float32).mean(axis=2)
+    half = int(np.ceil(config.dot_radius_px + 1.0))
+    closed = ndimage.grey_closing(gray, footprint=_disk(half).astype(bool), mode="nearest")
+    background = ndimage.gaussian_filter(closed, config.background_sigma_px / 3, mode="nearest")
+    darkness = np.clip(background - gray, 0.0, None)
+    depth = np.maximum(background - np.percentile(gray, 0.5), config.min_darkness)
+    mask = (darkness > config.min_darkness) & (darkness > config.min_contrast * depth)
+    labels, count = ndimage.label(mask)
+    index = np.arange(1, count + 1)
+    areas = ndimage.sum_labels(mask, labels, index)
+    dot_area = np.pi * config.dot_radius_px**2
+    keep = (areas >= config.min_area_fraction * dot_area) & (areas <= 1.3 * dot_area)
+    edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    keep[np.unique(edge[edge > 0]) - 1] = False
+    expected = np.asarray(ndimage.center_of_mass(darkness, labels, index[keep]))[:, ::-1]
+    found = detect_markers(image, config)
+    assert found.shape == expected.shape and len(found) > 50
+    np.testing.assert_allclose(found, expected, atol=1e-5)
+
+
+def test_lost_markers_move_by_their_found_neighbours_median():
+    from tacgraph_gym.tactile.markers import _found_neighbour_median, _grid_neighbours
+
+    rng = np.random.default_rng(5)
+    neighbours = _grid_neighbours(GRID)
+    assert (neighbours[0] >= 0).sum() == 3 and (neighbours[10] >= 0).sum() == 8
+    change = rng.normal(size=(63, 2))
+    found = rng.random(63) < 0.5
+    found[neighbours[20][neighbours[20] >= 0]] = False  # one marker with no found neighbour
+    median = _found_neighbour_median(change, found, neighbours)
+    for marker in range(63):
+        near = neighbours[marker][neighbours[marker] >= 0]
+        near = near[found[near]]
+        expected = np.median(change[near], axis=0) if len(near) else np.zeros(2)
+        np.testing.assert_array_equal(median[marker], expected)
+
+
 def test_the_rest_grid_comes_back_in_grid_order():
     rng = np.random.default_rng(1)
     rest = rest_markers(_image(_rest_grid(), rng), GRID)
