@@ -97,6 +97,8 @@ __all__ = [
 
 #: Sample kinds, by their code in ``kind``.
 KINDS = ("rest", "poke", "delta")
+#: Seeds a shard's stream of streamed-image noise with ``[seed, index, STREAM_NOISE_TAG]``.
+STREAM_NOISE_TAG = 3
 #: Who sees the data: the default pad, a sensor pair drawn per shard, or one drawn pair.
 SENSORS = ("nominal", "varied", "one")
 _FIELDS = SAMPLE_FIELDS
@@ -193,10 +195,19 @@ def pad_geometry(pad: GelPadConfig | None = None, pool: int = 2) -> PadGeometry:
 class _Collector:
     """The open worlds (one per object) and the per-sample arrays of one shard."""
 
-    def __init__(self, config: TactileDataConfig, geometry: PadGeometry, sensors: SensorPair):
+    def __init__(
+        self,
+        config: TactileDataConfig,
+        geometry: PadGeometry,
+        sensors: SensorPair,
+        stream_rng: np.random.Generator | None = None,
+    ):
         self.config = config
         self.geometry = geometry
         self.sensors = sensors
+        # The delta motions' streamed images draw their noise from a stream of their own, so
+        # a shard's samples are the same whatever ``stream_frames`` is.
+        self.stream_rng = stream_rng or np.random.default_rng()
         self.worlds: dict[str, TactileWorld] = {}
         self.renderers: dict[str, PadRenderer] = {}
         self.rows: list[dict[str, np.ndarray | bool]] = []
@@ -328,7 +339,7 @@ class _Collector:
                     gripper_T_rest,
                     rest.gripper_gap_m,
                     cfg.stream_frames,
-                    rng,
+                    self.stream_rng,
                 )
             still = (np.zeros(3), np.zeros(3))
             state = spring.state(
@@ -419,7 +430,9 @@ def make_shard(config: TactileDataConfig, index: int) -> bytes:
     """
     geometry = pad_geometry()
     sensors = shard_sensors(config, index)
-    collector = _Collector(config, geometry, sensors)
+    collector = _Collector(
+        config, geometry, sensors, np.random.default_rng([config.seed, index, STREAM_NOISE_TAG])
+    )
     try:
         rng = np.random.default_rng([config.seed, index])
         group = index * 10_000

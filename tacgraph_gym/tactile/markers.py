@@ -233,7 +233,8 @@ def rest_markers(
     Where the print sits so far off centre that some dots lie off the image, the regular grid
     is fitted to the dots found (an affine map from grid index to pixel) and the missing
     markers are placed where it puts them; the tracker then finds them lost until they move
-    into view.
+    into view. A dot that the image's edge cuts is placed by the same fit (its blob's
+    centroid lies inward of its centre).
 
     Args:
         rest_rgb: (H, W, 3) image with nothing touching the gel.
@@ -288,15 +289,27 @@ def rest_markers(
             middle = places.mean(axis=0)
             score = (int(visible.all(axis=1).sum()), float(np.linalg.norm(middle - centre)))
             if best is None or score < best[0]:
-                best = (score, places, slot)
+                best = (score, places, slot, (c0, r0))
     assert best is not None
-    _, places, slot = best
+    _, places, slot, (c0, r0) = best
     if len(np.unique(slot)) < len(slot):
         raise MarkerTrackingError(
             "two of the rest image's dots fall on one place of the grid; is the grid another "
             f"than {rows} x {cols}, or the camera rolled?"
         )
-    places[slot] = found
+    # A dot the image's edge cuts has its centroid pulled inward: it keeps its place on the
+    # grid fitted to the whole dots instead (the tracker finds it lost until it moves into
+    # view).
+    whole = detect_markers(rest_rgb, config)
+    cut = np.ones(len(found), bool)
+    if len(whole):
+        cut = np.linalg.norm(found[:, None] - whole[None], axis=2).min(axis=1) > 1e-6
+    if cut.any() and (~cut).sum() >= 3:
+        design = np.column_stack([index[~cut], np.ones(int((~cut).sum()))])
+        affine, *_ = np.linalg.lstsq(design, found[~cut], rcond=None)
+        cc, rr = np.meshgrid(np.arange(cols) + c0, np.arange(rows) + r0)
+        places = np.column_stack([cc.ravel(), rr.ravel(), np.ones(count)]) @ affine
+    places[slot[~cut]] = found[~cut]
     return places
 
 

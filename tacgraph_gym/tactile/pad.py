@@ -512,6 +512,14 @@ class PadRenderer:
             depth_m.astype(np.float32), self._blur_sigma_px, mode="nearest", truncate=3.0
         )
         slope_y, slope_x = np.gradient(height, *self._pitch_m.astype(np.float32))
+        if self.config.camera_roll_rad != 0.0:
+            # The pixels' axes are the camera's; the LEDs' offsets are in the gel's. A gradient
+            # turns with the positions (p_gel = R p_cam, so grad_gel = R grad_cam).
+            rotation = self._camera_R.astype(np.float32)
+            slope_x, slope_y = (
+                rotation[0, 0] * slope_x + rotation[0, 1] * slope_y,
+                rotation[1, 0] * slope_x + rotation[1, 1] * slope_y,
+            )
         # Relative to the flat membrane, so the background is exactly the no-contact image.
         gain = np.maximum(self._incidence(height, slope_x, slope_y), 0.0) / self._flat_shade
         return self._ambient_field + (self._led_field * gain) @ self._led_rgb

@@ -162,6 +162,28 @@ def test_tracked_markers_on_varied_sensors_train_and_keep_the_truth_beside(tmp_p
     assert summary["samples"] == 6
 
 
+def test_streamed_images_do_not_change_a_shards_samples(tmp_path):
+    """The delta motions' streams draw their own noise: one or three frames, the same data."""
+    from dataclasses import replace
+
+    config = TactileDataConfig(
+        objects=("cylinder",),
+        samples=3,
+        shard_size=3,
+        pokes_per_grasp=0,
+        deltas_per_grasp=2,
+        marker_field="tracked",
+    )
+    shards = {}
+    for frames in (1, 3):
+        folder = tmp_path / f"frames{frames}"
+        make_tactile_data(replace(config, stream_frames=frames), folder, progress=False)
+        with np.load(folder / "shard_00000.npz") as shard:
+            shards[frames] = {name: shard[name] for name in ("rgb", "in_hand", "marker_truth_px")}
+    for name, values in shards[1].items():
+        np.testing.assert_array_equal(values, shards[3][name], err_msg=name)
+
+
 def test_data_options_are_checked():
     with pytest.raises(ValueError, match="--marker-field"):
         TactileDataConfig(marker_field="optical")

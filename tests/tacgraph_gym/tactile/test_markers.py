@@ -121,6 +121,20 @@ def test_dots_missing_from_the_rest_image_are_placed_on_the_fitted_grid():
     np.testing.assert_allclose(rest, truth, atol=0.3)
 
 
+def test_dots_the_edge_cuts_at_rest_take_their_place_on_the_grid():
+    rng = np.random.default_rng(6)
+    truth = _rest_grid() + [0.0, 7.5]  # the last row's discs reach past the image's edge
+    last_row = slice(54, 63)
+    assert (truth[last_row, 1] + 2.7 > 119.0).all() and (truth[last_row, 1] < 119.0).all()
+    image = _image(truth, rng)
+    centroids = detect_markers(image, keep_edge=True)
+    cut = centroids[centroids[:, 1] > 110]
+    assert len(cut) == 9 and np.median(truth[last_row, 1]) - np.median(cut[:, 1]) > 0.3
+    rest = rest_markers(image, GRID)
+    np.testing.assert_allclose(rest, truth, atol=0.3)
+    np.testing.assert_allclose(rest[last_row], truth[last_row], atol=0.15)
+
+
 def test_a_rest_image_with_too_few_dots_is_refused_with_the_count():
     rng = np.random.default_rng(2)
     with pytest.raises(MarkerTrackingError, match="20 marker dots where a 7 x 9 grid has 63"):

@@ -277,3 +277,23 @@ def test_bad_side_gap_rng_config_and_mesh_raise(box_renderer):
         GelPadConfig(resolution_px=(0, 160))
     with pytest.raises(ValueError, match="mesh"):
         PadRenderer(trimesh.Trimesh())
+
+
+def test_a_rolled_camera_shades_a_slope_by_the_gels_axes():
+    """A ramp along the gel's x is lit as one, whichever way the camera's pixels run."""
+    config = GelPadConfig(camera_roll_rad=0.2)
+    renderer = PadRenderer(trimesh.creation.box((0.02, 0.02, 0.04)), config)
+    height, width = config.resolution_px
+    gel_x = renderer._pad_ray_origins[: height * width, 0].reshape(height, width)
+    slope = 0.2
+    depth_m = slope * (gel_x - gel_x.min())
+    image = renderer._shade(depth_m)
+    from scipy import ndimage
+
+    height_m = ndimage.gaussian_filter(
+        depth_m.astype(np.float32), renderer._blur_sigma_px, mode="nearest", truncate=3.0
+    )
+    gain = np.maximum(renderer._incidence(height_m, slope, 0.0), 0.0) / renderer._flat_shade
+    expected = renderer._ambient_field + (renderer._led_field * gain) @ renderer._led_rgb
+    inner = (slice(10, -10), slice(10, -10))  # the blur bends the ramp at the border
+    np.testing.assert_allclose(image[inner], expected[inner], atol=0.05)
