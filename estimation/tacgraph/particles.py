@@ -27,6 +27,7 @@ from estimation.factors.residuals import huber_residual
 from estimation.geometry.sdf import SdfConfig, SignedDistanceField, signed_distance_field
 from estimation.geometry.se3 import invert_pose, make_pose, transform_points
 from estimation.interface import Observation, Scene
+from estimation.tacgraph.icp_kernel import icp_normal_equations as fused_icp
 from estimation.validate import check_int
 
 
@@ -135,7 +136,8 @@ def icp_refine_many(
         bounded: Off the object's grid, use the SDF's cheap upper bound
             (:meth:`~estimation.geometry.sdf.SignedDistanceField.evaluate_bounded`), not the exact
             distance: such points are 10 mm or more from the object, deep in the Huber
-            loss's linear part.
+            loss's linear part. On a grid SDF this path runs as one compiled kernel
+            (:mod:`estimation.tacgraph.icp_kernel`), the same costs and steps to rounding.
         prune_after: After this many steps only the ``prune_keep`` lowest-cost candidates
             go on; the others keep the pose and cost they reached. Not given, all go on. A
             few steps already sort the candidates: the best at the end are among the best
@@ -169,8 +171,24 @@ def icp_refine_many(
         residual = value.reshape(len(batch), n_points)
         return residual, None if jac is None else jac.reshape(len(batch), n_points, 6)
 
-    residual, _ = evaluate(poses, jacobian=False)
-    costs = np.mean(residual**2, axis=1)
+    def cost_and_system(batch: np.ndarray, jacobian: bool):
+        # The (B,) costs, and the (B, 6, 6) Gauss-Newton matrices and (B, 6) gradients.
+        if fused is not None:
+            cost = np.empty(len(batch))
+            size = len(batch) if jacobian else 0
+            hessian, gradient = np.empty((size, 6, 6)), np.empty((size, 6))
+            fused_icp(fused, batch, points, huber_m, jacobian, cost, hessian, gradient)
+            return cost, hessian, gradient
+        residual, jac = evaluate(batch, jacobian)
+        cost = np.mean(residual**2, axis=1)
+        if not jacobian:
+            return cost, None, None
+        jac_t = jac.transpose(0, 2, 1)
+        return cost, jac_t @ jac, (jac_t @ residual[..., None])[..., 0]
+
+    # The bounded lookup of a grid SDF runs fused with the rest, compiled (icp_kernel).
+    fused = tuple(object_sdf.kernel_arrays()) if bounded and _has_grid(object_sdf) else None
+    costs, _, _ = cost_and_system(np.ascontiguousarray(poses), jacobian=False)
     active = np.arange(count)
     for iteration in range(iterations):
         if prune_keep is not None and iteration == prune_after and len(active) > prune_keep:
@@ -178,23 +196,25 @@ def icp_refine_many(
             active = active[np.isin(active, best)]
         if len(active) == 0:
             break
-        residual, jac = evaluate(poses[active], jacobian=True)
-        jac_t = jac.transpose(0, 2, 1)
-        hessian = jac_t @ jac
+        _, hessian, gradient = cost_and_system(poses[active], jacobian=True)
+        assert hessian is not None and gradient is not None
         lam = damping * np.trace(hessian, axis1=1, axis2=2) / 6 + 1e-12
-        gradient = (jac_t @ residual[..., None])[..., 0]
         step = np.linalg.solve(hessian + lam[:, None, None] * np.eye(6), -gradient[..., None])[
             ..., 0
         ]
         candidates = poses[active] @ _exp_many(step)
-        new_residual, _ = evaluate(candidates, jacobian=False)
-        new_costs = np.mean(new_residual**2, axis=1)
+        new_costs, _, _ = cost_and_system(candidates, jacobian=False)
         better = new_costs < costs[active]
         poses[active[better]] = candidates[better]
         costs[active[better]] = new_costs[better]
         keep = better & (np.linalg.norm(step, axis=1) >= 1e-7)
         active = active[keep]
     return poses, costs
+
+
+def _has_grid(object_sdf: SignedDistanceField) -> bool:
+    """Whether the SDF is a grid (whose bounded lookup the fused kernel inlines)."""
+    return isinstance(object_sdf, SignedDistanceField)
 
 
 def _exp_many(xi: np.ndarray) -> np.ndarray:

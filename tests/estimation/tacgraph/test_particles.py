@@ -104,6 +104,40 @@ def test_bounded_icp_fits_as_often_from_far_starts(wrench):
     assert found[0] >= 10 and found[1] >= found[0] - 2, found
 
 
+def test_the_fused_bounded_icp_is_the_numpy_one(wrench, monkeypatch):
+    """The compiled kernel accumulates the same costs and systems as the numpy arrays do."""
+    import estimation.tacgraph.particles as particles
+    from estimation.factors.kernels import geometric_consistency_jacobian
+    from estimation.factors.residuals import huber_residual
+    from estimation.tacgraph.icp_kernel import icp_normal_equations
+
+    mesh, sdf = wrench
+    points = _cloud(mesh, TRUTH)
+    starts = _starts_about_truth(4, 40, 0.05, 0.02)  # some points off the grid
+    count = len(starts)
+    cost, hessian, gradient = np.empty(count), np.empty((count, 6, 6)), np.empty((count, 6))
+    grid = tuple(sdf.kernel_arrays())
+    icp_normal_equations(grid, starts, points, 1.5e-3, True, cost, hessian, gradient)
+    object_p = ((points[None] - starts[:, None, :3, 3]) @ starts[:, :3, :3]).reshape(-1, 3)
+    value, sdf_gradient = sdf.evaluate_bounded(np.ascontiguousarray(object_p))
+    jacobian = geometric_consistency_jacobian(sdf_gradient, object_p)
+    value, jacobian = huber_residual(value, jacobian, 1.5e-3)
+    residual, jacobian = value.reshape(count, -1), jacobian.reshape(count, -1, 6)
+    np.testing.assert_allclose(cost, np.mean(residual**2, axis=1), rtol=1e-10)
+    jac_t = jacobian.transpose(0, 2, 1)
+    np.testing.assert_allclose(hessian, jac_t @ jacobian, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gradient, (jac_t @ residual[..., None])[..., 0], atol=1e-12)
+    costs_only = np.empty(count)
+    icp_normal_equations(grid, starts, points, 1.5e-3, False, costs_only, hessian[:0], gradient[:0])
+    np.testing.assert_array_equal(costs_only, cost)
+    # And the whole refinement, against the numpy path.
+    fused_poses, fused_costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, True, 4, 10)
+    monkeypatch.setattr(particles, "_has_grid", lambda sdf: False)
+    poses, costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, True, 4, 10)
+    np.testing.assert_allclose(fused_poses, poses, atol=1e-10)
+    np.testing.assert_allclose(fused_costs, costs, rtol=1e-8)
+
+
 @pytest.mark.parametrize(
     ("name", "seed", "within_m"),
     [
