@@ -99,6 +99,7 @@ def _evaluation_config(args: argparse.Namespace) -> EvaluationConfig:
         workers=args.workers,
         sensor_band=None if args.sensor_band is None else _pair(args.sensor_band, "--sensor-band"),
         marker_field=args.marker_field,
+        simulate_return=args.simulate_return,
     )
 
 
@@ -188,6 +189,29 @@ def _report(args: argparse.Namespace) -> int:
     runs = [(str(path), load_result(path)) for path in inputs]
     result = merge_results(runs, Stamp.collect(args.command_line))
     _write_evaluation_outputs(result, args)
+    for path in outputs:
+        print(f"wrote {path}")
+    return 0
+
+
+def _agreement(args: argparse.Namespace) -> int:
+    from policies.evaluation.agreement import agreement_markdown, compare_runs
+    from policies.evaluation.merge import load_result
+    from policies.stamp import Stamp
+
+    outputs = _prepare_outputs(args.json, args.markdown)
+    inputs = [Path(args.full), Path(args.fast)]
+    clash = sorted({path.resolve() for path in inputs} & {path.resolve() for path in outputs})
+    if clash:
+        raise ValueError(f"an output would overwrite an input: {', '.join(map(str, clash))}")
+    stamp = Stamp.collect(args.command_line)
+    result = compare_runs(load_result(inputs[0]), load_result(inputs[1]))
+    report = agreement_markdown(result, stamp.markdown())
+    print(report)
+    if args.json:
+        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
+    if args.markdown:
+        _write_atomically(args.markdown, report)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -695,6 +719,12 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         help="the fixture's total clearance, mm (e.g. 3,2,1)",
     )
     parser.add_argument(
+        "--simulate-return",
+        action="store_true",
+        help="simulate each poke's move back and the object's return to rest (the full "
+        "path; by default the object is placed at rest: tacgraph agreement compares them)",
+    )
+    parser.add_argument(
         "--episodes", type=int, default=defaults.episodes, help="grasps per object and regime"
     )
     parser.add_argument(
@@ -865,6 +895,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a PNG of insertion success and final ADD against budget and clearance",
     )
     report.set_defaults(func=_report)
+
+    agreement = command(
+        "agreement",
+        help="a faster path against the full one: insertion outcomes and estimates of the "
+        "same grasps, episode by episode",
+        description="Pairs the episodes of two results files of tacgraph evaluate --json "
+        "that ran the same grasps and settings but the path (e.g. one with --simulate-return) "
+        "and reports how often the insertion outcome, the pokes and the final estimate agree, "
+        "and each path's time. See policies/evaluation/agreement.py.",
+    )
+    agreement.add_argument("full", metavar="FULL", help="results JSON of the full path")
+    agreement.add_argument("fast", metavar="FAST", help="results JSON of the faster path")
+    agreement.add_argument("--json", default=None, help="also write the figures here")
+    agreement.add_argument("--markdown", default=None, help="also write the page here")
+    agreement.set_defaults(func=_agreement)
 
     replay = command(
         "replay",

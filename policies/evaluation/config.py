@@ -88,6 +88,9 @@ class EvaluationConfig:
             pair's rest images, as a robot calibrates its own sensors.
         marker_field: What the ``learned`` source's marker models read: ``"renderer"`` (the
             true field) or ``"tracked"`` (tracked from the images, three streamed a poke).
+        simulate_return: Simulate each poke's move back and the object's return to rest
+            (:class:`~tacgraph_gym.sim.world.MotionConfig`); False places it at rest, the
+            faster path (``tacgraph agreement`` compares the two).
         check_files: Check that mesh files and trained models exist and load (False: a
             config read back from a results file that another machine made).
 
@@ -110,6 +113,7 @@ class EvaluationConfig:
     oracle_noise: OracleNoiseConfig = field(default_factory=OracleNoiseConfig)
     sensor_band: tuple[float, float] | None = None
     marker_field: str = "renderer"
+    simulate_return: bool = False
     check_files: InitVar[bool] = True
 
     def __post_init__(self, check_files: bool):
@@ -170,6 +174,8 @@ class EvaluationConfig:
         if unknown:
             raise ValueError(f"unknown evaluation config fields: {', '.join(unknown)}")
         fields = dict(data)
+        # A file from before the field existed ran the simulated return, the only path then.
+        fields.setdefault("simulate_return", True)
         try:
             if "oracle_noise" in fields:
                 fields["oracle_noise"] = OracleNoiseConfig(**fields["oracle_noise"])
@@ -188,13 +194,14 @@ class EvaluationConfig:
 
         ``sensors`` (:meth:`sensors`) see it; None: the default pads.
         """
-        from tacgraph_gym.sim.world import WorldConfig  # loads PyBullet: only when a world is
+        from tacgraph_gym.sim.world import MotionConfig, WorldConfig  # loads PyBullet
 
         world = WorldConfig(
             object=object_spec,
             vision=regime == "vision+tactile",
             env=EnvironmentConfig(clearance_m=1e-3 * clearance_mm),
             pad_stream_frames=STREAM_FRAMES if self.marker_field == "tracked" else 1,
+            motion=MotionConfig(simulate_return=self.simulate_return),
         )
         if sensors is None:
             return world

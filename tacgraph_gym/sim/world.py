@@ -66,6 +66,11 @@ class MotionConfig:
         settle_speed_m_s: The object is settled when its speed is below this ...
         settle_angular_rad_s: ... and its angular speed below this.
         max_settle_steps: Upper bound on settling steps.
+        simulate_return: Simulate the gripper's move back after a poke's observation and the
+            object's return to rest in the grasp (about half a poke's simulator steps).
+            False: the object is placed at rest in the grasp back at the poke's start pose,
+            where the simulated return ends (within 1 µm and 10 µrad): the poke's start pose
+            is clear of the environment and the spring returns the object to rest.
     """
 
     home_clearance_m: float = 0.04
@@ -76,6 +81,7 @@ class MotionConfig:
     settle_speed_m_s: float = 1e-4
     settle_angular_rad_s: float = 1e-3
     max_settle_steps: int = 1500
+    simulate_return: bool = False
 
     def __post_init__(self) -> None:
         check_fields(
@@ -255,7 +261,8 @@ class TactileWorld:
         The gripper starts at ``poke.start_pose`` (its approach axis through the target,
         well back from it), moves along its approach axis until the grasp force reaches the
         threshold (or the travel limit), waits for the object to settle, observes, backs off
-        out of contact and lets the object return to rest. The free-space part of the
+        out of contact and lets the object return to rest (simulated with
+        ``MotionConfig.simulate_return``, else placed there). The free-space part of the
         approach is done in one move to just short of the first contact (found by casting
         the object's and the environment's vertices at each other along the approach); that
         is what a slow approach through free space would reach, in a fraction of the steps.
@@ -289,9 +296,12 @@ class TactileWorld:
         )
         self._settle()
         frame = self._observe(poke=poke, travel_m=skip + guarded, vision=None)
-        self._move_to(world_T_gripper[:3, 3], motion.fast_speed_m_s)
-        self._settle(until_rest=True)
-        self._teleport(self._home_T)
+        if motion.simulate_return:
+            self._move_to(world_T_gripper[:3, 3], motion.fast_speed_m_s)
+            self._settle(until_rest=True)
+            self._teleport(self._home_T)
+        else:
+            self._teleport(self._home_T, in_hand_T=np.eye(4))
         return frame
 
     def _skip_free_space(
