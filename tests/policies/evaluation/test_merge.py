@@ -122,3 +122,30 @@ def test_report_refuses_files_that_are_not_results_and_inputs_as_outputs(runs, t
     seed0 = str(runs / "seed0.json")
     assert main(["report", seed0, "--json", seed0]) == 2
     assert "would overwrite an input" in capsys.readouterr().err
+
+
+def test_agreement_pairs_a_fast_run_with_the_full_one(runs, tmp_path, capsys):
+    """The same grasps with the simulated return and without: outcomes and estimates agree."""
+    full = tmp_path / "full.json"
+    flags = ["--policies", "scripted,random", "--episodes", "2", "--seed", "0"]
+    assert main(["evaluate", *TINY, *flags, "--simulate-return", "--json", str(full)]) == 0
+    assert load_result(full).config.simulate_return
+    page = tmp_path / "agreement.md"
+    capsys.readouterr()
+    assert main(["agreement", str(full), str(runs / "whole.json"), "--markdown", str(page)]) == 0
+    text = page.read_text()
+    assert "| all " in text and "Episodes paired: 4 (unpaired: 0)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| all "))
+    assert "100.0%" in row.split("|")[3]  # the insertion outcomes agree
+    with pytest.raises(ValueError, match="seed"):
+        from policies.evaluation.agreement import compare_runs
+
+        compare_runs(load_result(full), load_result(runs / "seed1_scripted.json"))
+    assert main(["report", str(full), str(runs / "whole.json")]) == 2  # paths not merged
+    assert "simulate_return" in capsys.readouterr().err
+    # A file from before the fast path ran the simulated return.
+    from policies.evaluation.config import EvaluationConfig
+
+    old = json.loads((runs / "whole.json").read_text())["config"]
+    del old["simulate_return"]
+    assert EvaluationConfig.from_json(old).simulate_return

@@ -93,6 +93,27 @@ def test_object_returns_to_rest_when_contact_is_removed(episodes):
             assert np.rad2deg(rotation_angle_rad(truth.in_hand_T)) < 0.05
 
 
+def test_a_placed_return_ends_where_the_simulated_one_does():
+    """MotionConfig.simulate_return: the fast path skips the steps, not the state they reach."""
+    from tacgraph_gym.sim.world import MotionConfig
+
+    ends = {}
+    for simulate in (True, False):
+        config = WorldConfig(object="wrench", motion=MotionConfig(simulate_return=simulate))
+        with TactileWorld(config) as world:
+            world.reset(seed=3)
+            frames = [world.poke(poke) for poke in PAPER_POKES[:2]]
+            ends[simulate] = (world.current_truth(), frames)
+    (full, full_frames), (fast, fast_frames) = ends[True], ends[False]
+    np.testing.assert_allclose(fast.in_hand_T, np.eye(4), atol=1e-12)
+    assert np.linalg.norm(full.in_hand_T[:3, 3]) < 1e-6
+    np.testing.assert_allclose(fast.world_T_object, full.world_T_object, atol=2e-6)
+    # The first poke's frame is the same; the second starts from a rest 1 µm apart.
+    np.testing.assert_array_equal(fast_frames[0].left.rgb, full_frames[0].left.rgb)
+    shift = np.abs(fast_frames[1].truth.in_hand_T - full_frames[1].truth.in_hand_T).max()
+    assert shift < 1e-4
+
+
 def test_grasp_wrench_is_the_contact_force_at_the_contact_point(episodes):
     """At equilibrium the pads carry the contact force at the contact point: [R^T f, p x R^T f],
     force within 5 %, torque within 5 % of the contact's moment scale |f| |p| (a point force
