@@ -186,9 +186,12 @@ def icp_refine_many(
         jac_t = jac.transpose(0, 2, 1)
         return cost, jac_t @ jac, (jac_t @ residual[..., None])[..., 0]
 
-    # The bounded lookup of a grid SDF runs fused with the rest, compiled (icp_kernel).
+    # The bounded lookup of a grid SDF runs fused with the rest, compiled (icp_kernel). The
+    # kernel gives a pose's system with its cost for little more than the cost alone, so it
+    # is computed with every trial's: the poses that go on (each a trial that was taken)
+    # then need no pass of their own.
     fused = tuple(object_sdf.kernel_arrays()) if bounded and _has_grid(object_sdf) else None
-    costs, _, _ = cost_and_system(np.ascontiguousarray(poses), jacobian=False)
+    costs, hessians, gradients = cost_and_system(np.ascontiguousarray(poses), fused is not None)
     active = np.arange(count)
     for iteration in range(iterations):
         if prune_keep is not None and iteration == prune_after and len(active) > prune_keep:
@@ -196,17 +199,26 @@ def icp_refine_many(
             active = active[np.isin(active, best)]
         if len(active) == 0:
             break
-        _, hessian, gradient = cost_and_system(poses[active], jacobian=True)
+        if fused is not None:
+            assert hessians is not None and gradients is not None
+            hessian, gradient = hessians[active], gradients[active]
+        else:
+            _, hessian, gradient = cost_and_system(poses[active], jacobian=True)
         assert hessian is not None and gradient is not None
         lam = damping * np.trace(hessian, axis1=1, axis2=2) / 6 + 1e-12
         step = np.linalg.solve(hessian + lam[:, None, None] * np.eye(6), -gradient[..., None])[
             ..., 0
         ]
         candidates = poses[active] @ _exp_many(step)
-        new_costs, _, _ = cost_and_system(candidates, jacobian=False)
+        new_costs, new_hessians, new_gradients = cost_and_system(candidates, fused is not None)
         better = new_costs < costs[active]
         poses[active[better]] = candidates[better]
         costs[active[better]] = new_costs[better]
+        if fused is not None:
+            assert hessians is not None and gradients is not None
+            assert new_hessians is not None and new_gradients is not None
+            hessians[active[better]] = new_hessians[better]
+            gradients[active[better]] = new_gradients[better]
         keep = better & (np.linalg.norm(step, axis=1) >= 1e-7)
         active = active[keep]
     return poses, costs
