@@ -334,8 +334,8 @@ def initial_rest_poses(
     tips = np.linspace(*config.tip_range_m, config.offsets)
     for direction in directions:
         base = _closing_frame(direction)
-        for angle in angles:
-            spin = Rotation.from_rotvec(angle * direction).as_matrix()
+        spins = Rotation.from_rotvec(angles[:, None] * direction[None]).as_matrix()
+        for spin in spins:
             object_R_gripper = spin @ base
             gripper_R_object = object_R_gripper.T
             rotated = vertices @ gripper_R_object.T
@@ -446,11 +446,24 @@ def _distinct_matches(
     matches = _width_mismatch_m(directions, vertices, width) <= config.width_tolerance_m
     chosen = [] if chosen is None else list(chosen)
     unmatched: list[np.ndarray] = []
+    cos_5 = np.cos(np.deg2rad(5.0))
+    # Each pool also as the rows of an array, for one product a direction. Directions 1°
+    # apart meet the 5° limit exactly, where rounding decides: there the pairs' own dot
+    # products decide, as they always did.
+    rows = {True: np.zeros((len(chosen) + len(directions), 3)), False: np.zeros_like(directions)}
+    for index, direction in enumerate(chosen):
+        rows[True][index] = direction
     for direction, match in zip(directions, matches, strict=True):
         if len(chosen) >= config.directions:
             break
         pool = chosen if match else unmatched
-        if all(np.dot(direction, other) < np.cos(np.deg2rad(5.0)) for other in pool):
+        nearest = float(np.max(rows[bool(match)][: len(pool)] @ direction)) if pool else -1.0
+        if abs(nearest - cos_5) < 1e-9:
+            distinct = all(np.dot(direction, other) < cos_5 for other in pool)
+        else:
+            distinct = nearest < cos_5
+        if distinct:
+            rows[bool(match)][len(pool)] = direction
             pool.append(direction)
     return chosen, unmatched
 
