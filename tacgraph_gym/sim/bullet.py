@@ -300,22 +300,42 @@ class BulletSim:
         """Recomputes contact points without stepping (after bodies were moved by hand)."""
         pb.performCollisionDetection(physicsClientId=self._client)
 
-    def contacts(self, name_a: str, name_b: str) -> ContactSummary:
-        """Summarises the contact points of body A with body B (forces on A)."""
+    def _contact_data(self, name_a: str, name_b: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """The contact points of A with B as (N, 19) rows, and their (N, 3) forces on A, N."""
         points = pb.getContactPoints(
             self._ids[name_a], self._ids[name_b], physicsClientId=self._client
         )
         if not points:
-            return ContactSummary(None, np.zeros(3), np.zeros(3), 0.0, 0)
+            return None
         data = np.array(
             [(*c[5], *c[6], *c[7], c[8], c[9], c[10], *c[11], c[12], *c[13]) for c in points]
         )
-        midpoints = 0.5 * (data[:, 0:3] + data[:, 3:6])
         forces = (
             data[:, 10:11] * data[:, 6:9]
             - data[:, 11:12] * data[:, 12:15]
             - data[:, 15:16] * data[:, 16:19]
         )  # PyBullet reports friction as applied to body B along its friction directions
+        return data, forces
+
+    def contact_force(self, name_a: str, name_b: str) -> tuple[np.ndarray, float]:
+        """The (3,) total force of B on A, N, world frame, and the deepest penetration, m.
+
+        :meth:`contacts`'s ``force_world`` and ``max_penetration_m``, without the rest (a
+        guarded move asks for them at every step).
+        """
+        found = self._contact_data(name_a, name_b)
+        if found is None:
+            return np.zeros(3), 0.0
+        data, forces = found
+        return forces.sum(axis=0), float(max(0.0, -data[:, 9].min()))
+
+    def contacts(self, name_a: str, name_b: str) -> ContactSummary:
+        """Summarises the contact points of body A with body B (forces on A)."""
+        found = self._contact_data(name_a, name_b)
+        if found is None:
+            return ContactSummary(None, np.zeros(3), np.zeros(3), 0.0, 0)
+        data, forces = found
+        midpoints = 0.5 * (data[:, 0:3] + data[:, 3:6])
         normal = np.maximum(data[:, 10], 0.0)
         weights = normal / normal.sum() if normal.sum() > 0 else np.full(len(data), 1 / len(data))
         mean_point = weights @ midpoints
@@ -332,7 +352,7 @@ class BulletSim:
             force_world=force,
             torque_world=np.cross(midpoints, forces).sum(axis=0),
             max_penetration_m=float(max(0.0, -data[:, 9].min())),
-            count=len(points),
+            count=len(data),
         )
 
     def closest_distance(self, name_a: str, name_b: str, max_distance_m: float) -> float:

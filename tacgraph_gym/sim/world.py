@@ -391,9 +391,9 @@ class TactileWorld:
 
         def over_force(_state: SpringState) -> bool:
             nonlocal max_force_n
-            contact = self._sim.contacts("object", "fixture")
-            self._note_penetration(contact.max_penetration_m)
-            force = float(np.linalg.norm(contact.force_world))
+            force_world, penetration_m = self._sim.contact_force("object", "fixture")
+            self._note_penetration(penetration_m)
+            force = float(np.linalg.norm(force_world))
             max_force_n = max(max_force_n, force)
             return force > cfg.force_limit_n
 
