@@ -245,6 +245,14 @@ class BulletSim:
         )
         return pose_from_pos_quat(position, quaternion) @ self._inertial_T_body[name]
 
+    def pose_and_center_of_mass(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pose` and :meth:`center_of_mass_world` from one query of the simulator."""
+        position, quaternion = pb.getBasePositionAndOrientation(
+            self._ids[name], physicsClientId=self._client
+        )
+        world_T_body = pose_from_pos_quat(position, quaternion) @ self._inertial_T_body[name]
+        return world_T_body, np.asarray(position)
+
     def set_pose(self, name: str, world_T_body: np.ndarray) -> None:
         """Moves the body to the (4, 4) ``world_T_body`` of its own frame, at rest."""
         position, quaternion = pose_to_pos_quat(world_T_body @ self._body_T_inertial[name])
@@ -283,13 +291,17 @@ class BulletSim:
         pb.applyExternalForce(
             body,
             -1,
-            list(force_world),
-            list(com_world_m),
+            np.asarray(force_world, float).tolist(),
+            np.asarray(com_world_m, float).tolist(),
             pb.WORLD_FRAME,
             physicsClientId=self._client,
         )
         pb.applyExternalTorque(
-            body, -1, list(torque_world), pb.WORLD_FRAME, physicsClientId=self._client
+            body,
+            -1,
+            np.asarray(torque_world, float).tolist(),
+            pb.WORLD_FRAME,
+            physicsClientId=self._client,
         )
 
     def step(self) -> None:

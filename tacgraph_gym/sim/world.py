@@ -582,10 +582,10 @@ class TactileWorld:
     def _spring_state(self) -> tuple[SpringState, np.ndarray]:
         """The spring now, and the object's (3,) centre of mass, m, world frame."""
         sim = self._sim
-        com = sim.center_of_mass_world("object")
+        world_T_object, com = sim.pose_and_center_of_mass("object")
         state = self._spring.state(
             self._world_T_gripper,
-            sim.pose("object"),
+            world_T_object,
             self._check_episode().grasp.gripper_T_object_rest,
             com,
             sim.velocity("object"),
