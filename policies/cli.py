@@ -36,6 +36,7 @@ if TYPE_CHECKING:
     from policies.evaluation.robustness import RobustnessConfig
     from policies.evaluation.tactile import TactileEvalConfig
     from policies.soak import SoakConfig
+    from policies.stamp import Stamp
     from policies.train import TrainConfig
     from tacgraph_gym.tactile.data import TactileDataConfig
 
@@ -194,6 +195,17 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_page(
+    args: argparse.Namespace, stamp: Stamp, result: dict[str, Any], report: str
+) -> None:
+    """Prints a results page, and writes it (``--markdown``) and its figures (``--json``)."""
+    print(report)
+    if args.json:
+        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
+    if args.markdown:
+        _write_atomically(args.markdown, report)
+
+
 def _agreement(args: argparse.Namespace) -> int:
     from policies.evaluation.agreement import agreement_markdown, compare_runs
     from policies.evaluation.merge import load_result
@@ -207,11 +219,7 @@ def _agreement(args: argparse.Namespace) -> int:
     stamp = Stamp.collect(args.command_line)
     result = compare_runs(load_result(inputs[0]), load_result(inputs[1]))
     report = agreement_markdown(result, stamp.markdown())
-    print(report)
-    if args.json:
-        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
-    if args.markdown:
-        _write_atomically(args.markdown, report)
+    _write_page(args, stamp, result, report)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -450,11 +458,7 @@ def _scaling(args: argparse.Namespace) -> int:
     stamp = Stamp.collect(args.command_line)
     result = run_scaling(config, progress=not args.quiet)
     report = scaling_markdown(result, stamp.markdown())
-    print(report)
-    if args.json:
-        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
-    if args.markdown:
-        _write_atomically(args.markdown, report)
+    _write_page(args, stamp, result, report)
     for path in outputs:
         print(f"wrote {path}")
     return 0
@@ -509,11 +513,7 @@ def _robustness(args: argparse.Namespace) -> int:
         config, progress=not args.quiet, command=args.command_line, results_dir=results_dir
     )
     report = robustness_markdown(result, stamp.markdown())
-    print(report)
-    if args.json:
-        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
-    if args.markdown:
-        _write_atomically(args.markdown, report)
+    _write_page(args, stamp, result, report)
     if args.figure:
         Path(args.figure).write_bytes(robustness_figure(result))
     for path in outputs:
@@ -544,11 +544,7 @@ def _track_markers(args: argparse.Namespace) -> int:
     stamp = Stamp.collect(args.command_line)
     result = evaluate_markers(config, progress=not args.quiet)
     report = markers_markdown(result, stamp.markdown())
-    print(report)
-    if args.json:
-        _write_atomically(args.json, json.dumps({"stamp": stamp.to_json(), **result}, indent=1))
-    if args.markdown:
-        _write_atomically(args.markdown, report)
+    _write_page(args, stamp, result, report)
     for path in outputs:
         print(f"wrote {path}")
     return 0

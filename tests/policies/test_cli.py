@@ -117,8 +117,9 @@ def test_every_flag_default_is_its_config_default(command):
 def test_every_subcommand_is_covered_and_its_help_shows_the_defaults(capsys):
     parser = build_parser()
     commands = parser._subparsers._group_actions[0].choices  # argparse keeps them here
-    assert set(commands) == {*DEFAULTS, "render", "report", "replay"}
-    for name in set(commands) - {"report"}:  # report's flags are all outputs, off by default
+    assert set(commands) == {*DEFAULTS, "render", "report", "replay", "agreement"}
+    # report's and agreement's flags are all outputs, off by default
+    for name in set(commands) - {"report", "agreement"}:
         with pytest.raises(SystemExit):
             parser.parse_args([name, "--help"])
         assert "(default:" in capsys.readouterr().out, name
