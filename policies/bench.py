@@ -30,7 +30,9 @@ from tacgraph_gym.sim.objects import OBJECT_NAMES
 from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
 
 if TYPE_CHECKING:
+    from tacgraph_gym.sim.frame import Frame
     from tacgraph_gym.sim.world import TactileWorld
+    from tacgraph_gym.tactile.learned import LearnedTactileSource
 
 __all__ = [
     "TARGETS_MS",
@@ -247,7 +249,7 @@ def _episode_inputs(name: str, seed: int):
     return world, scene, estimator, source, np.random.default_rng(seed)
 
 
-def _streamed_latency_s(source: Any, frame: Any) -> float:
+def _streamed_latency_s(source: LearnedTactileSource, frame: Frame) -> float:
     """Seconds from a poke's last image to its prediction, its earlier images tracked before.
 
     A camera streams a poke's images 40 ms apart (25 Hz), so a live pipeline tracks each as

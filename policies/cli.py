@@ -292,19 +292,31 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
-def _imitate(config: TrainConfig, quiet: bool, backend: Backend) -> int:
+def _imitate(config: TrainConfig, quiet: bool, backend: Backend, target: str) -> int:
     from policies.imitation import TRAINING_OBJECTS, ImitationConfig, train_imitation
 
     objects = TRAINING_OBJECTS if config.object == "training" else (config.object,)
     imitation = ImitationConfig(
-        objects=objects, grasps=config.grasps, seed=config.seed, particles=config.particles
-    )
+        objects=objects, grasps=config.grasps, seed=config.seed, particles=config.particles,
+        target=target,
+    )  # fmt: skip
     summary = train_imitation(imitation, config.out, progress=not quiet, backend=backend)
+    if target == "outcomes":
+        fit = (
+            f"the chosen action inserts from {summary['train_success']:.2f} of their states, "
+            f"{summary['validation_success']:.2f} of held-out grasps' (a random action "
+            f"{summary['random_success']:.2f}, the best in hindsight "
+            f"{summary['hindsight_success']:.2f})"
+        )
+    else:
+        fit = (
+            f"accuracy {summary['train_accuracy']:.2f} on them, "
+            f"{summary['validation_accuracy']:.2f} on held-out grasps"
+        )
     print(
         f"behaviour cloning on {summary['examples']} decisions of {summary['grasps']} grasps "
-        f"(the teacher inserted {summary['teacher_inserted']}): accuracy "
-        f"{summary['train_accuracy']:.2f} on them, {summary['validation_accuracy']:.2f} on "
-        f"held-out grasps; wrote {config.out}/model.zip (a PPO zip: --policies "
+        f"(the teacher inserted {summary['teacher_inserted']}): {fit}; wrote "
+        f"{config.out}/model.zip (a PPO zip: --policies "
         f"ppo:{config.out}/model.zip, or fine-tune with --algo ppo --discrete --init), "
         "demonstrations.npz, config.json, curve.json and learning_curve.png"
     )
@@ -317,7 +329,7 @@ def _train(args: argparse.Namespace) -> int:
     config = _train_config(args)
     backend = _backend(args, config.n_envs)
     if config.algo == "bc":
-        return _imitate(config, quiet=args.quiet, backend=backend)
+        return _imitate(config, quiet=args.quiet, backend=backend, target=args.bc_target)
     run = train(config, resume=args.resume, progress=not args.quiet, backend=backend)
     rows = [
         (run.model_path, "the final model"),
@@ -1035,6 +1047,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=train_defaults.grasps,
         help="bc: demonstration grasps (the hindsight search on each)",
+    )
+    train.add_argument(
+        "--bc-target",
+        choices=("outcomes", "teacher"),
+        default="outcomes",
+        help="bc: fit each action's logit to whether it inserted (outcomes), or the "
+        "teacher's action by cross-entropy (teacher)",
     )
     _add_backend_arguments(train)
     train.add_argument("--quiet", action="store_true", help="no progress bar")

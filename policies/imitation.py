@@ -1,18 +1,26 @@
-"""Behaviour cloning from hindsight demonstrations: where the learned active-touch policy starts.
+"""Imitation of the hindsight search: where the learned active-touch policy starts.
 
 **Demonstrations.** For each grasp of the training objects the hindsight search
 (:func:`policies.evaluation.hindsight.greedy_search`) runs in the discrete env
 (``TacGraph/PegInsertionDiscrete-v0``), trying the seven canonical pokes and keeping, at each
 budget, the sequence whose insertion turns out best (a success, then the lower final ADD).
-Each decision along the best sequence of each budget b becomes an example: the env's
-observation after k pokes, with ``pokes_left`` = b − k, labelled with the next poke's action
-or, where the sequence stops before the budget, with the insert action. The search uses the
-simulator's truth; the policy learns to act without it.
+The search extends one greedy chain of pokes, and at every state along it plays every
+remaining poke once and inserts: so each state, the env's observation after k pokes, comes
+with the outcome of each of the eight actions from there (a poke then the insertion, or the
+insertion now; NaN for the pokes already made). Each budget b gives one example per state
+k < b, with ``pokes_left`` = b − k, labelled with those outcomes and with the teacher's
+action: the next poke of the budget's best sequence, or insert where it stops. The search
+uses the simulator's truth; the policy learns to act without it. Grasp i is drawn from
+``objects[i mod O]`` at ``clearances[(i div O) mod C]``.
 
 **Training.** SB3's ``MultiInputPolicy`` (an actor-critic, so that PPO can fine-tune it:
-``tacgraph train --algo ppo --discrete --init PATH``) fitted by cross-entropy on the labels,
-full-batch Adam, a fifth of the grasps held out for validation. The model is saved as a PPO
-zip, so ``--policies ppo:PATH`` evaluates it.
+``tacgraph train --algo ppo --discrete --init PATH``), full-batch Adam, a fifth of the grasps
+held out for validation. With ``target="outcomes"`` (the default) each action's logit is
+fitted, by binary cross-entropy, to whether that action inserted: the logits become the
+log-odds of success, so the deterministic action (the largest logit) is the one most likely
+to insert given what the policy sees. With ``target="teacher"`` the logits are fitted by
+cross-entropy to the teacher's action. The model is saved as a PPO zip, so ``--policies
+ppo:PATH`` evaluates it.
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ __all__ = [
     "behaviour_cloning",
     "collect_demonstrations",
     "demonstrate",
+    "reference_success",
     "train_imitation",
 ]
 
@@ -53,6 +62,8 @@ COMMIT_ACTION = len(CANONICAL_POKES)
 #: training set (each reset draws one peg), in turn. The paper's test objects and the
 #: procedural test set are never among them.
 TRAINING_OBJECTS = ("cylinder", "rectangle", "quarter_cylinder", "procedural-train")
+#: What the logits are fitted to (:class:`ImitationConfig`).
+TARGETS = ("outcomes", "teacher")
 
 
 @dataclass(frozen=True)
@@ -62,6 +73,8 @@ class ImitationConfig:
     Attributes:
         objects: The env objects the grasps cycle through (names, or a set such as
             ``procedural-train``).
+        clearances: The fixture clearances (mm) the grasps cycle through, each object's
+            grasps in turn (module docstring).
         grasps: Demonstration grasps in all.
         seed: Grasp i is the env's ``reset(seed=seed + i)``; also seeds the network.
         budgets: The budgets demonstrated (the env's ``max_pokes`` is the largest).
@@ -69,12 +82,16 @@ class ImitationConfig:
         epochs: Full-batch Adam steps.
         learning_rate: Adam's step size.
         hidden: Widths of the policy's hidden layers.
+        target: ``outcomes`` (each action's logit fitted to whether it inserted) or
+            ``teacher`` (the teacher's action by cross-entropy).
 
     Raises:
-        ValueError: For a count that is not a positive integer, or no objects or budgets.
+        ValueError: For a count that is not a positive integer, no objects, budgets or
+            clearances, a clearance that is not positive, or an unknown target.
     """
 
     objects: tuple[str, ...] = TRAINING_OBJECTS
+    clearances: tuple[float, ...] = (3.0, 2.0)
     grasps: int = 60
     seed: int = 100_000
     budgets: tuple[int, ...] = (1, 2, 3)
@@ -82,9 +99,10 @@ class ImitationConfig:
     epochs: int = 300
     learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (64, 64)
+    target: str = "outcomes"
 
     def __post_init__(self):
-        for name in ("objects", "budgets", "hidden"):
+        for name in ("objects", "clearances", "budgets", "hidden"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
             if not getattr(self, name):
                 raise ValueError(f"{name}: give at least one")
@@ -94,11 +112,20 @@ class ImitationConfig:
             check_positive_int("budgets and hidden widths", value)
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        if not all(float(c) > 0 for c in self.clearances):
+            raise ValueError(f"clearances must be positive (mm), got {self.clearances}")
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {', '.join(TARGETS)}, got {self.target!r}")
 
     @property
     def max_budget(self) -> int:
         """The env's ``max_pokes``."""
         return max(self.budgets)
+
+    def grasp(self, index: int) -> tuple[str, float]:
+        """Grasp ``index``'s object and clearance (mm)."""
+        count = len(self.objects)
+        return self.objects[index % count], self.clearances[index // count % len(self.clearances)]
 
 
 @dataclass(frozen=True)
@@ -111,6 +138,8 @@ class Demonstrations:
         grasps: (N,) the grasp index each example comes from.
         budgets: (N,) the budget of the demonstration it belongs to.
         inserted: (G,) whether each grasp's best sequence at the largest budget inserted.
+        outcomes: (N, 8) float32, whether each action from this state inserted (1 or 0; NaN
+            for a poke already made, and everywhere in files saved before outcomes were kept).
     """
 
     observations: dict[str, np.ndarray]
@@ -118,12 +147,13 @@ class Demonstrations:
     grasps: np.ndarray
     budgets: np.ndarray
     inserted: np.ndarray
+    outcomes: np.ndarray
 
     def save(self, path: str | Path) -> None:
         """Writes an ``.npz`` (plain arrays: loading it runs no code)."""
         arrays: dict[str, Any] = {f"obs.{key}": value for key, value in self.observations.items()}
         arrays |= {"actions": self.actions, "grasps": self.grasps, "budgets": self.budgets,
-                   "inserted": self.inserted}  # fmt: skip
+                   "inserted": self.inserted, "outcomes": self.outcomes}  # fmt: skip
         np.savez_compressed(path, **arrays)
 
     @classmethod
@@ -131,27 +161,43 @@ class Demonstrations:
         """Reads what :meth:`save` wrote (``allow_pickle=False``)."""
         with np.load(path, allow_pickle=False) as data:
             observations = {k[4:]: data[k] for k in data.files if k.startswith("obs.")}
-            return cls(observations, data["actions"], data["grasps"], data["budgets"],
-                       data["inserted"])  # fmt: skip
+            actions = data["actions"]
+            outcomes = (
+                data["outcomes"]
+                if "outcomes" in data.files
+                else np.full((len(actions), COMMIT_ACTION + 1), np.nan, np.float32)
+            )
+            return cls(observations, actions, data["grasps"], data["budgets"],
+                       data["inserted"], outcomes)  # fmt: skip
 
 
 class _Decision(NamedTuple):
-    """One labelled decision: the observation, the teacher's action, its grasp and budget."""
+    """One labelled decision.
+
+    The observation, the teacher's action, its grasp and budget, and the (8,) outcome of
+    each action from it (NaN where not played).
+    """
 
     observation: dict[str, np.ndarray]
     action: int
     grasp: int
     budget: int
+    outcomes: np.ndarray
 
 
-def _make_env(object_spec: str, config: ImitationConfig):
+def _make_env(object_spec: str, config: ImitationConfig, clearance_mm: float = 3.0):
     """The discrete env as training makes it (:func:`policies.train.env_kwargs`)."""
     import gymnasium as gym
 
     from policies.train import TrainConfig, env_kwargs
 
     kwargs = env_kwargs(TrainConfig(object=object_spec, particles=config.particles))
-    return gym.make("TacGraph/PegInsertionDiscrete-v0", max_pokes=config.max_budget, **kwargs)
+    return gym.make(
+        "TacGraph/PegInsertionDiscrete-v0",
+        max_pokes=config.max_budget,
+        clearance_mm=clearance_mm,
+        **kwargs,
+    )
 
 
 def _play(env, seed: int, actions: Sequence[int]) -> tuple[list[dict], dict]:
@@ -170,33 +216,62 @@ def demonstrate(config: ImitationConfig, grasp: int) -> tuple[list[_Decision], b
     """The hindsight search on grasp ``grasp``, in an env of its own.
 
     Returns:
-        The labelled decisions along every budget's best sequence, and whether the best
-        sequence at the largest budget inserted.
+        The labelled decisions at every state of the greedy chain below each budget, and
+        whether the best sequence at the largest budget inserted.
     """
-    env = _make_env(config.objects[grasp % len(config.objects)], config)
+    object_spec, clearance_mm = config.grasp(grasp)
+    env = _make_env(object_spec, config, clearance_mm)
     seed = config.seed + grasp
+    played: dict[tuple[int, ...], tuple[bool, float]] = {}
     try:
 
         def outcome(actions: tuple[int, ...]) -> tuple[bool, float]:
             _, info = _play(env, seed, actions)
-            return bool(info["is_success"]), -float(info["add_mm"])
+            played[actions] = (bool(info["is_success"]), -float(info["add_mm"]))
+            return played[actions]
 
         found = greedy_search(
             outcome, config.budgets, range(COMMIT_ACTION), key=lambda result: result
         )
-        # Every budget's best sequence is a prefix of the greedy chain: one replay of the
-        # longest gives the observations of them all.
-        longest = max((sequence for sequence, _ in found.values()), key=len)
-        seen, _ = _play(env, seed, longest)
+        chain = _greedy_chain(played, config.max_budget)
+        seen, _ = _play(env, seed, chain)  # the observation at every state of the chain
     finally:
         env.close()
     rows = []
     for budget, (sequence, _) in found.items():
-        assert sequence == longest[: len(sequence)]
-        for k in range(min(len(sequence) + 1, budget)):
+        assert sequence == chain[: len(sequence)]
+        for k in range(min(budget, len(chain) + 1)):
             action = sequence[k] if k < len(sequence) else COMMIT_ACTION
-            rows.append(_Decision(seen[k], action, grasp, budget))
+            prefix = chain[:k]
+            outcomes = np.full(COMMIT_ACTION + 1, np.nan, np.float32)
+            for candidate in range(COMMIT_ACTION):
+                extension = (*prefix, candidate)
+                if extension in played:
+                    outcomes[candidate] = played[extension][0]
+            outcomes[COMMIT_ACTION] = played[prefix][0]
+            rows.append(_Decision(seen[k], action, grasp, budget, outcomes))
     return rows, bool(found[config.max_budget][1][0])
+
+
+def _greedy_chain(
+    played: dict[tuple[int, ...], tuple[bool, float]], max_budget: int
+) -> tuple[int, ...]:
+    """The chain of pokes :func:`greedy_search` extended.
+
+    At each step the best one-poke extension played (the first on a tie), up to
+    ``max_budget`` pokes or the last one played.
+    """
+    chain: tuple[int, ...] = ()
+    while len(chain) < max_budget:
+        extensions = [(*chain, c) for c in range(COMMIT_ACTION) if (*chain, c) in played]
+        if not extensions:
+            break
+        best = extensions[0]
+        for extension in extensions[1:]:
+            if played[extension] > played[best]:
+                best = extension
+        chain = best
+    return chain
 
 
 def collect_demonstrations(
@@ -237,26 +312,39 @@ def collect_demonstrations(
         np.array([row.grasp for row in rows]),
         budgets,
         np.array(inserted),
+        np.stack([row.outcomes for row in rows]).astype(np.float32),
     )
 
 
 def behaviour_cloning(
     demonstrations: Demonstrations, config: ImitationConfig, env: Any
 ) -> tuple[PPO, dict[str, list[float]]]:
-    """Fits a PPO ``MultiInputPolicy`` to the demonstrations by cross-entropy.
+    """Fits a PPO ``MultiInputPolicy`` to the demonstrations (``config.target``).
 
     Args:
         demonstrations: The labelled decisions.
-        config: Epochs, step size, widths and seed.
+        config: The target, epochs, step size, widths and seed.
         env: An env with the demonstrations' spaces (the discrete env).
 
     Returns:
-        The model, and its curve: ``train_accuracy``, ``validation_accuracy`` and
-        ``train_loss`` per epoch (validation: the grasps whose index is 4 mod 5).
+        The model, and its curve per epoch: ``train_loss``; ``train_accuracy`` and
+        ``validation_accuracy``, how often the largest logit is the teacher's action; and
+        ``train_success`` and ``validation_success``, how often the largest logit among the
+        actions played from a state is one that inserted (validation: the grasps whose
+        index is 4 mod 5).
+
+    Raises:
+        ValueError: For ``target="outcomes"`` on demonstrations without outcomes.
     """
     import torch
     from stable_baselines3 import PPO
 
+    played = np.isfinite(demonstrations.outcomes)
+    if config.target == "outcomes" and not played.any():
+        raise ValueError(
+            "these demonstrations keep no outcomes (saved by an older version): collect them "
+            "again, or train with target='teacher'"
+        )
     model = PPO(
         "MultiInputPolicy", env, seed=config.seed, verbose=0, device="cpu",
         policy_kwargs={"net_arch": list(config.hidden)},
@@ -270,33 +358,70 @@ def behaviour_cloning(
         for key, value in demonstrations.observations.items()
     }
     actions = torch.as_tensor(demonstrations.actions, dtype=torch.long)
+    mask = torch.as_tensor(played)
+    outcomes = torch.as_tensor(np.nan_to_num(demonstrations.outcomes), dtype=torch.float32)
     train_index = torch.as_tensor(np.flatnonzero(~held_out))
     valid_index = torch.as_tensor(np.flatnonzero(held_out))
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
-    curve: dict[str, list[float]] = {"train_loss": [], "train_accuracy": [],
-                                     "validation_accuracy": []}  # fmt: skip
+    curve: dict[str, list[float]] = {
+        key: [] for key in ("train_loss", "train_accuracy", "validation_accuracy",
+                            "train_success", "validation_success")
+    }  # fmt: skip
     policy.set_training_mode(True)
 
-    def accuracy(index: torch.Tensor) -> float:
+    def logits_of(index: torch.Tensor) -> torch.Tensor:
+        batch = {key: value[index] for key, value in tensors.items()}
+        return policy.get_distribution(batch).distribution.logits  # type: ignore[union-attr]
+
+    def scores(index: torch.Tensor) -> tuple[float, float]:
         if len(index) == 0:
-            return float("nan")
+            return float("nan"), float("nan")
         with torch.no_grad():
-            batch = {key: value[index] for key, value in tensors.items()}
-            logits = policy.get_distribution(batch).distribution.logits  # type: ignore[union-attr]
-            chosen = logits.argmax(dim=1)
-            return float((chosen == actions[index]).float().mean())
+            logits = logits_of(index)
+            accuracy = float((logits.argmax(dim=1) == actions[index]).float().mean())
+            playable = mask[index]
+            rows = playable.any(dim=1)
+            chosen = logits.masked_fill(~playable, -torch.inf).argmax(dim=1, keepdim=True)
+            won = outcomes[index].gather(1, chosen)[:, 0]
+            success = float(won[rows].mean()) if bool(rows.any()) else float("nan")
+            return accuracy, success
 
     for _ in range(config.epochs):
-        batch = {key: value[train_index] for key, value in tensors.items()}
-        loss = -policy.get_distribution(batch).log_prob(actions[train_index]).mean()
+        logits = logits_of(train_index)
+        if config.target == "outcomes":
+            losses = torch.nn.functional.binary_cross_entropy_with_logits(
+                logits, outcomes[train_index], reduction="none"
+            )
+            loss = losses[mask[train_index]].mean()
+        else:
+            loss = torch.nn.functional.cross_entropy(logits, actions[train_index])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         curve["train_loss"].append(loss.item())
-        curve["train_accuracy"].append(accuracy(train_index))
-        curve["validation_accuracy"].append(accuracy(valid_index))
+        for part, index in (("train", train_index), ("validation", valid_index)):
+            accuracy, success = scores(index)
+            curve[f"{part}_accuracy"].append(accuracy)
+            curve[f"{part}_success"].append(success)
     policy.set_training_mode(False)
     return model, curve
+
+
+def reference_success(demonstrations: Demonstrations) -> dict[str, float]:
+    """How often a random action and the best one in hindsight insert.
+
+    Over the decisions with outcomes: ``random`` is the mean outcome of the actions played
+    from each state, ``hindsight`` whether any of them inserted.
+    """
+    played = np.isfinite(demonstrations.outcomes)
+    rows = played.any(axis=1)
+    if not rows.any():
+        return {"random": float("nan"), "hindsight": float("nan")}
+    outcomes = np.where(played, demonstrations.outcomes, np.nan)[rows]
+    return {
+        "random": float(np.nanmean(np.nanmean(outcomes, axis=1))),
+        "hindsight": float(np.nanmax(outcomes, axis=1).mean()),
+    }
 
 
 def train_imitation(
@@ -339,13 +464,20 @@ def train_imitation(
         env.close()
     model.save(out / "model.zip")
     (out / "curve.json").write_text(json.dumps(curve) + "\n")
-    _plot_curve(curve, out / "learning_curve.png", len(demonstrations.actions))
+    references = reference_success(demonstrations)
+    _plot_curve(curve, out / "learning_curve.png", len(demonstrations.actions), config.target,
+                references)  # fmt: skip
     return {
         "examples": int(len(demonstrations.actions)),
         "grasps": int(config.grasps),
         "teacher_inserted": int(demonstrations.inserted.sum()),
+        "target": config.target,
         "train_accuracy": curve["train_accuracy"][-1],
         "validation_accuracy": curve["validation_accuracy"][-1],
+        "train_success": curve["train_success"][-1],
+        "validation_success": curve["validation_success"][-1],
+        "random_success": references["random"],
+        "hindsight_success": references["hindsight"],
         "model": str(out / "model.zip"),
     }
 
@@ -354,20 +486,37 @@ def _jsonable(config: ImitationConfig) -> dict[str, Any]:
     return json.loads(json.dumps(asdict(config)))
 
 
-def _plot_curve(curve: dict[str, list[float]], path: Path, examples: int) -> None:
+def _plot_curve(
+    curve: dict[str, list[float]],
+    path: Path,
+    examples: int,
+    target: str,
+    references: dict[str, float],
+) -> None:
+    """Accuracy (teacher) or the chosen action's success (outcomes), and the loss, by epoch."""
     from matplotlib.figure import Figure
 
     figure = Figure(figsize=(6, 3.4), constrained_layout=True)
     axis = figure.subplots()
     epochs = np.arange(1, len(curve["train_loss"]) + 1)
-    axis.plot(epochs, curve["train_accuracy"], label="training accuracy")
-    axis.plot(epochs, curve["validation_accuracy"], label="held-out grasps' accuracy")
+    if target == "outcomes":
+        axis.plot(epochs, curve["train_success"], label="training states")
+        axis.plot(epochs, curve["validation_success"], label="held-out grasps' states")
+        for name, style in (("random", "--"), ("hindsight", "-.")):
+            axis.axhline(references[name], color="0.3", linestyle=style, linewidth=0.8,
+                         label=f"{name} action (all states)")  # fmt: skip
+        axis.set_ylabel("the chosen action inserts")
+        title = f"Imitation of the hindsight outcomes: {examples} states"
+    else:
+        axis.plot(epochs, curve["train_accuracy"], label="training accuracy")
+        axis.plot(epochs, curve["validation_accuracy"], label="held-out grasps' accuracy")
+        axis.set_ylabel("teacher's action chosen")
+        title = f"Behaviour cloning from hindsight: {examples} decisions"
     axis.set_ylim(0, 1)
     axis.set_xlabel("epoch (full batch)")
-    axis.set_ylabel("teacher's action chosen")
     loss_axis = axis.twinx()
     loss_axis.plot(epochs, curve["train_loss"], color="0.5", linestyle=":", label="loss")
-    loss_axis.set_ylabel("cross-entropy")
-    axis.legend(loc="center right", fontsize=8)
-    axis.set_title(f"Behaviour cloning from hindsight: {examples} decisions", fontsize=9)
+    loss_axis.set_ylabel("binary cross-entropy" if target == "outcomes" else "cross-entropy")
+    axis.legend(loc="lower right", fontsize=8)
+    axis.set_title(title, fontsize=9)
     figure.savefig(path, dpi=110)

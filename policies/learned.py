@@ -27,8 +27,10 @@ class LearnedPolicy:
     """Acts with a saved SB3 model trained on ``TacGraph/PegInsertion-v0`` or its discrete twin.
 
     A model with ``Discrete(8)`` actions (the discrete env's: a canonical poke, or insert)
-    picks among the canonical pokes; a continuous one is decoded as the env decodes it. It
-    sees ``pokes_left`` of the evaluation's budget, clipped to the env's default ``max_pokes``.
+    picks among the canonical pokes it has not made this episode (each at most once, as the
+    hindsight reference and expected-success choose); a continuous one is decoded as the env
+    decodes it. It sees ``pokes_left`` of the evaluation's budget, clipped to the env's
+    default ``max_pokes``.
 
     Args:
         algo: The SB3 algorithm that saved the model (``ppo``, ``sac``, ...).
@@ -71,11 +73,13 @@ class LearnedPolicy:
         self._space = self._model.observation_space
         self._observation: Observation | None = None
         self._actor = DiscreteActor.of(self._model.policy) if self._discrete else None
+        self._made: list[int] = []
 
     def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
         """Deterministic actions: nothing to draw; the model sees the budget's pokes left."""
         self._observation = None
         self._budget = budget
+        self._made = []
 
     def observe(self, observation: Observation) -> None:
         """The latest tactile observation (the model reads the measured wrench and contact)."""
@@ -97,12 +101,29 @@ class LearnedPolicy:
         observation = estimate_observation(
             estimate, self._observation, pokes_done, self._space, pokes_left
         )
-        if self._actor is not None:
-            index = self._actor.act(observation)
-            return CANONICAL_POKES[index].poke if index < len(CANONICAL_POKES) else None
+        if self._actor is not None or self._discrete:
+            index = self._discrete_action(observation)
+            if index >= len(CANONICAL_POKES):
+                return None
+            self._made.append(index)
+            return CANONICAL_POKES[index].poke
         action, _ = self._model.predict(observation, deterministic=True)
         action = np.clip(np.asarray(action, dtype=float).ravel(), -1.0, 1.0)
         return decode_action(action, self.force_threshold_n)
+
+    def _discrete_action(self, observation: dict[str, np.ndarray]) -> int:
+        """The largest logit's action among insert and the pokes not made yet."""
+        if self._actor is not None:
+            logits = self._actor.logits(observation)
+        else:
+            import torch
+
+            tensors, _ = self._model.policy.obs_to_tensor(observation)
+            with torch.no_grad():
+                distribution = self._model.policy.get_distribution(tensors).distribution
+            logits = distribution.logits.numpy()[0].astype(float)
+        logits[self._made] = -np.inf
+        return int(np.argmax(logits))
 
 
 class DiscreteActor:
@@ -150,6 +171,10 @@ class DiscreteActor:
 
     def act(self, observation: dict[str, np.ndarray]) -> int:
         """The action of the largest logit for one observation (key -> array)."""
+        return int(np.argmax(self.logits(observation)))
+
+    def logits(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """(actions,) the action logits for one observation (key -> array)."""
         x = np.concatenate([np.ravel(observation[key]).astype(np.float64) for key in self.keys])
         for weight, bias, activation in self.layers:
             x = weight @ x + bias
@@ -157,4 +182,4 @@ class DiscreteActor:
                 x = np.tanh(x)
             elif activation == "relu":
                 x = np.maximum(x, 0.0)
-        return int(np.argmax(x))
+        return x

@@ -1,4 +1,4 @@
-"""Behaviour cloning from the hindsight search: the data, the fit, the CLI, the fine-tune."""
+"""Imitation of the hindsight search: the data, the fit, the CLI, the fine-tune."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from policies.imitation import (
     ImitationConfig,
     behaviour_cloning,
     collect_demonstrations,
+    reference_success,
 )
 from policies.scripted import make_policy
 
@@ -37,14 +38,17 @@ def scripted_states():
                 break
     observations = {key: np.stack([row[0][key] for row in rows]) for key in rows[0][0]}
     actions = np.array([row[1] for row in rows])
+    # Outcomes as if only the teacher's action inserted from each state.
+    outcomes = np.zeros((len(rows), COMMIT_ACTION + 1), np.float32)
+    outcomes[np.arange(len(rows)), actions] = 1.0
     yield env, Demonstrations(observations, actions, np.repeat(np.arange(4), 3)[: len(rows)],
-                              np.full(len(rows), 3), np.ones(4, bool))  # fmt: skip
+                              np.full(len(rows), 3), np.ones(4, bool), outcomes)  # fmt: skip
     env.close()
 
 
 def test_cloning_a_fixed_teacher_reproduces_its_choices(scripted_states):
     env, demonstrations = scripted_states
-    config = ImitationConfig(epochs=150, hidden=(32, 32))
+    config = ImitationConfig(epochs=150, hidden=(32, 32), target="teacher")
     model, curve = behaviour_cloning(demonstrations, config, env)
     assert curve["train_accuracy"][-1] == 1.0 and curve["train_loss"][-1] < curve["train_loss"][0]
     for index, action in enumerate(demonstrations.actions):
@@ -52,12 +56,58 @@ def test_cloning_a_fixed_teacher_reproduces_its_choices(scripted_states):
         assert int(model.predict(observation, deterministic=True)[0]) == action
 
 
+def test_fitting_the_outcomes_chooses_the_action_that_inserted(scripted_states):
+    env, demonstrations = scripted_states
+    config = ImitationConfig(epochs=200, hidden=(32, 32), target="outcomes")
+    model, curve = behaviour_cloning(demonstrations, config, env)
+    assert curve["train_success"][-1] == 1.0 and curve["train_loss"][-1] < curve["train_loss"][0]
+    for index, action in enumerate(demonstrations.actions):
+        observation = {key: value[index] for key, value in demonstrations.observations.items()}
+        assert int(model.predict(observation, deterministic=True)[0]) == action
+    # One action of eight inserts from each state: a random one 1/8 of the time.
+    assert reference_success(demonstrations) == {"random": 0.125, "hindsight": 1.0}
+
+
 def test_demonstrations_round_trip_without_pickles(scripted_states, tmp_path):
     _, demonstrations = scripted_states
     demonstrations.save(tmp_path / "demo.npz")
     loaded = Demonstrations.load(tmp_path / "demo.npz")
     np.testing.assert_array_equal(loaded.actions, demonstrations.actions)
+    np.testing.assert_array_equal(loaded.outcomes, demonstrations.outcomes)
     assert set(loaded.observations) == set(demonstrations.observations)
+
+
+def test_demonstrations_without_outcomes_load_but_refuse_the_outcome_target(
+    scripted_states, tmp_path
+):
+    env, demonstrations = scripted_states
+    arrays = {f"obs.{key}": value for key, value in demonstrations.observations.items()}
+    arrays |= {"actions": demonstrations.actions, "grasps": demonstrations.grasps,
+               "budgets": demonstrations.budgets, "inserted": demonstrations.inserted}  # fmt: skip
+    np.savez_compressed(tmp_path / "old.npz", **arrays)  # as saved before outcomes were kept
+    loaded = Demonstrations.load(tmp_path / "old.npz")
+    assert loaded.outcomes.shape == (len(loaded.actions), COMMIT_ACTION + 1)
+    assert np.isnan(loaded.outcomes).all()
+    with pytest.raises(ValueError, match="no outcomes"):
+        behaviour_cloning(loaded, ImitationConfig(epochs=1, target="outcomes"), env)
+    behaviour_cloning(loaded, ImitationConfig(epochs=1, target="teacher"), env)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [("target", "argmax", "target must be one of"), ("clearances", (3.0, 0.0), "positive"),
+     ("clearances", (), "at least one")],
+)  # fmt: skip
+def test_imitation_config_rejects_bad_fields(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        ImitationConfig(**{field: value})
+
+
+def test_grasps_cycle_through_objects_then_clearances():
+    config = ImitationConfig(objects=("cylinder", "wrench"), clearances=(3.0, 2.0))
+    assert [config.grasp(i) for i in range(5)] == [
+        ("cylinder", 3.0), ("wrench", 3.0), ("cylinder", 2.0), ("wrench", 2.0), ("cylinder", 3.0)
+    ]  # fmt: skip
 
 
 def test_the_hindsight_search_labels_each_budgets_decisions():
@@ -67,6 +117,22 @@ def test_the_hindsight_search_labels_each_budgets_decisions():
     assert len(demonstrations.actions) == 1 and 0 <= demonstrations.actions[0] <= COMMIT_ACTION
     assert demonstrations.observations["pokes_left"][0, 0] == 1.0
     assert demonstrations.observations["pokes_used"][0, 0] == 0.0
+    # From t = 0 the search played all seven pokes and the insertion: eight outcomes, and
+    # the teacher's action is one that turned out best.
+    outcomes = demonstrations.outcomes[0]
+    assert np.isin(outcomes, (0.0, 1.0)).all()
+    assert outcomes[demonstrations.actions[0]] == outcomes.max()
+
+
+def test_later_states_leave_out_the_pokes_already_made():
+    config = ImitationConfig(objects=("wrench",), grasps=1, budgets=(2,), particles=1)
+    demonstrations = collect_demonstrations(config, progress=False)
+    # Budget 2: the state at t = 0 and the state after the chain's first poke.
+    assert demonstrations.observations["pokes_used"][:, 0].tolist() == [0.0, 1.0]
+    first, second = demonstrations.outcomes
+    assert np.isfinite(first).all()
+    made = np.flatnonzero(np.isnan(second))
+    assert len(made) == 1 and first[made[0]] == first[:COMMIT_ACTION].max()
 
 
 @pytest.mark.slow
@@ -74,7 +140,8 @@ def test_train_bc_then_evaluate_and_fine_tune_it(tmp_path, capsys):
     out = tmp_path / "bc"
     argv = ["train", "--algo", "bc", "--object", "cylinder", "--grasps", "1"]
     assert main([*argv, "--particles", "1", "--out", str(out), "--quiet"]) == 0
-    assert "behaviour cloning on" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "behaviour cloning on" in printed and "the chosen action inserts from" in printed
     for name in ("model.zip", "demonstrations.npz", "config.json", "learning_curve.png"):
         assert (out / name).is_file()
     policy = make_policy(f"ppo:{out / 'model.zip'}")  # the discrete model evaluates
@@ -99,3 +166,26 @@ def test_the_numpy_actor_acts_as_sb3s_predict(scripted_states):
     for _ in range(200):
         observation = env.observation_space.sample()
         assert actor.act(observation) == int(model.predict(observation, deterministic=True)[0])
+
+
+def test_the_learned_policy_never_repeats_a_poke(scripted_states, tmp_path):
+    from stable_baselines3 import PPO
+
+    from policies.learned import LearnedPolicy
+
+    env, demonstrations = scripted_states
+    model = PPO("MultiInputPolicy", env, seed=3, device="cpu", policy_kwargs={"net_arch": [16]})
+    model.save(tmp_path / "model.zip")
+    policy = LearnedPolicy("ppo", tmp_path / "model.zip")
+    observation = {key: value[0] for key, value in demonstrations.observations.items()}
+    chosen = []
+    for _ in range(COMMIT_ACTION):
+        action = policy._discrete_action(observation)
+        if action == COMMIT_ACTION:
+            break
+        chosen.append(action)
+        policy._made.append(action)
+    # The same observation each time: without the mask it would poke the same way again.
+    assert len(chosen) == len(set(chosen)) >= 1
+    policy.reset(None, np.random.default_rng(0))  # type: ignore[arg-type]
+    assert policy._discrete_action(observation) == chosen[0]
