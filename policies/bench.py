@@ -4,7 +4,8 @@ The tables: a grasp (``TactileWorld.reset``, which includes rendering the t = 0 
 poke (``TactileWorld.poke``: approach, settle, observe, retract) and rendering both pads
 alone, per object; the learned tactile models on both pads; the estimator's update by
 particle count K and step T (TacGraph by K, the baselines with their own particle
-settings); the time the ``info-gain`` policy takes to choose a poke (TacGraph, K = 16); and a
+settings); the time a policy (``info-gain``, or those named) takes to choose a poke
+(TacGraph, K = 16); and a
 whole episode (grasp, pokes, estimation, insertion: ``scripted``, TacGraph, K = 16). They
 are printed as Markdown, stamped (:class:`policies.stamp.Stamp`), beside :data:`TARGETS_MS`.
 """
@@ -62,6 +63,7 @@ TARGETS_MS = {
     "pads_ms": 20.0,
     "update_ms_k16": 20.0,
     "choose_ms_k16": 30.0,
+    "choose_ms_learned": 1.0,
     "tactile_models_ms": 10.0,
     "episode_ms": 1000.0,
 }
@@ -86,6 +88,8 @@ class BenchConfig:
             the policy and episode tables need ``tacgraph``).
         particles: TacGraph's particle counts K in the estimator table.
         steps: Steps T of the estimator table (each the median over updates T-2..T+2).
+        policies: The policies whose choice of a poke to time (names
+            :func:`policies.scripted.make_policy` knows, e.g. ``ppo:PATH``).
 
     Raises:
         ValueError: For no objects, or a count that is not a positive integer.
@@ -97,6 +101,7 @@ class BenchConfig:
     estimators: tuple[str, ...] = ("tacgraph",)
     particles: tuple[int, ...] = ESTIMATOR_PARTICLES
     steps: tuple[int, ...] = ESTIMATOR_STEPS
+    policies: tuple[str, ...] = ("info-gain",)
 
     def __post_init__(self):
         if not self.objects:
@@ -108,7 +113,7 @@ class BenchConfig:
                 raise ValueError(f"{name} must list at least one count")
             for value in values:
                 check_positive_int(name, value)
-        for name in ("objects", "estimators", "particles", "steps"):
+        for name in ("objects", "estimators", "particles", "steps", "policies"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
 
     @property
@@ -320,38 +325,54 @@ def bench_tactile_models(name: str, repeats: int) -> dict[str, Any] | None:
     }
 
 
-def bench_policy(name: str, episodes: int) -> dict[str, Any]:
-    """The ``info-gain`` policy's time to choose a poke, median over ``episodes`` episodes.
+def bench_policy(name: str, episodes: int, policy_name: str = "info-gain") -> dict[str, Any]:
+    """A policy's time to choose a poke, median over ``episodes`` episodes of ``name``.
 
-    Every ``next_poke`` counts, the last decision (to insert) included.
+    Every ``next_poke`` counts, the last decision (to insert) included; the policy observes
+    each tactile observation first, as the evaluation has it do (not timed).
+
+    Args:
+        name: The object.
+        episodes: Grasps, seeds 0, 1, ...
+        policy_name: A name :func:`policies.scripted.make_policy` knows, e.g. ``info-gain``
+            or ``ppo:PATH``.
     """
-    from policies.info_gain import InfoGainPolicy
+    from policies.scripted import make_policy
+    from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
 
     choose_s, particles, pokes = [], [], []
+    candidates = None
     for seed in range(episodes):
         world, scene, estimator, source, rng = _episode_inputs(name, seed)
         with world:
-            policy = InfoGainPolicy()
+            policy = make_policy(policy_name)
             policy.reset(scene, rng)
-            estimate = estimator.reset(scene, source.observe(world.reset(seed=seed), rng), rng)
+            observation = source.observe(world.reset(seed=seed), rng)
+            estimate = estimator.reset(scene, observation, rng)
+            policy.observe(observation)
+            scored = getattr(policy, "scored_particles", None)
+            candidates = getattr(getattr(policy, "config", None), "candidates", CANONICAL_POKES)
             done = 0
             while True:
-                particles.append(len(policy.scored_particles(estimate)[1]))
+                if scored is not None:
+                    particles.append(len(scored(estimate)[1]))
                 start = time.perf_counter()
                 poke = policy.next_poke(estimate, done)
                 choose_s.append(time.perf_counter() - start)
                 if poke is None:
                     break
-                estimate = estimator.update(source.observe(world.poke(poke), rng))
+                observation = source.observe(world.poke(poke), rng)
+                estimate = estimator.update(observation)
+                policy.observe(observation)
                 done += 1
             pokes.append(done)
     return {
         "object": name,
-        "policy": InfoGainPolicy.name,
+        "policy": policy_name,
         "particles": POLICY_PARTICLES,
-        "candidates": len(policy.config.candidates),
+        "candidates": len(candidates) if candidates is not None else 0,
         "decisions": len(choose_s),
-        "scored_particles_mean": float(np.mean(particles)),
+        "scored_particles_mean": float(np.mean(particles)) if particles else None,
         "choose_ms_median": 1e3 * float(np.median(choose_s)),
         "choose_ms_max": 1e3 * float(np.max(choose_s)),
         "pokes_mean": float(np.mean(pokes)),
@@ -453,6 +474,10 @@ def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, 
         object), ``median_over_objects``, ``tactile_models``, ``estimator``, ``policy``,
         ``episode`` and ``env`` (lists of rows, empty where not run).
     """
+    from policies.scripted import make_policy
+
+    for policy in config.policies:
+        make_policy(policy)  # an unknown name or a missing model fails before the timing
     stamp = Stamp.collect(command)
     names = list(config.object_names)
     if config.one_core:
@@ -471,7 +496,9 @@ def run_benchmark(config: BenchConfig, command: str | None = None) -> dict[str, 
     policy_rows, episode_rows, env_rows = [], [], []
     if "tacgraph" in config.estimators:
         episodes = min(config.repeats, POLICY_EPISODES)
-        policy_rows = [bench_policy(name, episodes) for name in names]
+        policy_rows = [
+            bench_policy(name, episodes, policy) for policy in config.policies for name in names
+        ]
         episode_rows = [bench_episode(name, episodes) for name in names]
         env_rows = [bench_env(name, episodes) for name in names]
     return {
@@ -533,16 +560,18 @@ def bench_markdown(result: dict[str, Any]) -> str:
         ]  # fmt: skip
         parts += section("Estimator update by particles K and step T", header, rows)
     if result["policy"]:
-        header = ["object", "K", "candidates", "scored K", "decisions", "median ms", "max ms",
-                  "pokes"]  # fmt: skip
+        header = ["policy", "object", "K", "candidates", "scored K", "decisions", "median ms",
+                  "max ms", "pokes"]  # fmt: skip
         rows = [
-            [row["object"], str(row["particles"]), str(row["candidates"]),
-             f"{row['scored_particles_mean']:.1f}", str(row["decisions"]),
+            [row.get("policy", "info-gain"), row["object"], str(row["particles"]),
+             str(row["candidates"]),
+             "—" if row["scored_particles_mean"] is None else f"{row['scored_particles_mean']:.1f}",
+             str(row["decisions"]),
              f"{row['choose_ms_median']:.1f}", f"{row['choose_ms_max']:.1f}",
              f"{row['pokes_mean']:.1f}"]
             for row in result["policy"]
         ]  # fmt: skip
-        parts += section("info-gain: choosing a poke", header, rows)
+        parts += section("Choosing a poke", header, rows)
     if result["episode"]:
         header = ["object", "K", "grasp ms", "pokes ms", "estimation ms", "insertion ms",
                   "total ms"]  # fmt: skip
@@ -571,7 +600,8 @@ def bench_markdown(result: dict[str, Any]) -> str:
         f"Targets: grasp <= {targets['reset_ms']:.0f} ms, poke <= {targets['poke_ms']:.0f} ms, "
         f"pads <= {targets['pads_ms']:.0f} ms, TacGraph update at K = 16 <= "
         f"{targets['update_ms_k16']:.0f} ms, info-gain choice at K = 16 <= "
-        f"{targets['choose_ms_k16']:.0f} ms, learned models on both pads <= "
+        f"{targets['choose_ms_k16']:.0f} ms, a learned policy's choice <= "
+        f"{targets.get('choose_ms_learned', 1.0):.0f} ms, learned models on both pads <= "
         f"{targets['tactile_models_ms']:.0f} ms, scripted episode <= "
         f"{targets['episode_ms']:.0f} ms.",
     ]

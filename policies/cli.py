@@ -64,6 +64,7 @@ def _bench_config(args: argparse.Namespace) -> BenchConfig:
         estimators=() if args.estimators == "none" else tuple(_split(args.estimators)),
         particles=tuple(int(k) for k in _split(args.particles)),
         steps=tuple(int(t) for t in _split(args.steps)),
+        policies=tuple(_split(args.policies)),
     )
 
 
@@ -831,6 +832,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--steps",
         default=_joined(bench_defaults.steps),
         help="steps T of the estimator rows (each the median over updates T-2..T+2)",
+    )
+    bench.add_argument(
+        "--policies",
+        default=_joined(bench_defaults.policies),
+        help="policies whose choice of a poke to time (comma-separated; e.g. "
+        "info-gain,ppo:runs/bc/model.zip)",
     )
     bench.set_defaults(func=_bench)
 

@@ -40,6 +40,7 @@ def test_render_writes_the_scene_and_both_pads_for_rest_and_each_poke(tmp_path):
 def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     path, page = tmp_path / "bench.json", tmp_path / "bench.md"
     argv = ["bench", "--objects", "cylinder", "--repeats", "1", "--json", str(path)]
+    argv += ["--policies", "info-gain,scripted"]
     assert main([*argv, "--particles", "1,2", "--markdown", str(page)]) == 0
     result = json.loads(path.read_text())
     row = result["rows"][0]
@@ -69,6 +70,13 @@ def test_bench_reports_every_row_and_writes_json(tmp_path, capsys):
     markdown = page.read_text()
     assert markdown.startswith("## TacGraph-Gym benchmark") and stamp["machine"] in markdown
     assert "### Estimator update by particles K and step T" in markdown
+    # Each named policy's choice is timed; only info-gain scores particles.
+    policies = {row["policy"]: row for row in result["policy"]}
+    assert set(policies) == {"info-gain", "scripted"}
+    assert policies["info-gain"]["scored_particles_mean"] > 0
+    assert policies["scripted"]["scored_particles_mean"] is None
+    assert policies["scripted"]["pokes_mean"] == 3.0
+    assert "### Choosing a poke" in markdown and "| scripted " in markdown
     (env_row,) = result["env"]  # the env as tacgraph train makes it: three steps an episode
     assert env_row["steps"] == 3 and env_row["steps_per_s"] > 0
     assert "### The env in its training configuration" in markdown
@@ -79,6 +87,8 @@ def test_bad_object_is_a_clear_error_not_a_traceback(tmp_path, capsys):
     error = capsys.readouterr().err
     assert "teapot" in error and "cylinder" in error
     assert main(["bench", "--objects", "cylinder", "--repeats", "0"]) == 2
+    assert main(["bench", "--objects", "cylinder", "--policies", "teapot"]) == 2
+    assert "teapot" in capsys.readouterr().err
 
 
 def test_the_main_job_compares_scripted_and_info_gain_on_the_insertion_objects():

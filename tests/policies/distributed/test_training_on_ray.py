@@ -101,6 +101,7 @@ def test_demonstrations_on_ray_are_the_local_ones(ray_instance):
     local = collect_demonstrations(config, progress=False)
     remote = collect_demonstrations(config, progress=False, backend=Backend("ray", workers=2))
     assert np.array_equal(local.actions, remote.actions)
+    assert np.array_equal(local.outcomes, remote.outcomes, equal_nan=True)
     assert np.array_equal(local.grasps, remote.grasps) and list(local.grasps) == [0, 1]
     assert all(
         np.array_equal(local.observations[k], remote.observations[k]) for k in local.observations
