@@ -52,6 +52,7 @@ __all__ = [
     "behaviour_cloning",
     "collect_demonstrations",
     "demonstrate",
+    "fold_input_scaling",
     "reference_success",
     "train_imitation",
 ]
@@ -62,6 +63,8 @@ COMMIT_ACTION = len(CANONICAL_POKES)
 #: training set (each reset draws one peg), in turn. The paper's test objects and the
 #: procedural test set are never among them.
 TRAINING_OBJECTS = ("cylinder", "rectangle", "quarter_cylinder", "procedural-train")
+#: The :class:`ImitationConfig` fields that decide the demonstrations.
+DATA_FIELDS = ("objects", "clearances", "grasps", "seed", "budgets", "particles")
 #: What the logits are fitted to (:class:`ImitationConfig`).
 TARGETS = ("outcomes", "teacher")
 
@@ -84,6 +87,9 @@ class ImitationConfig:
         hidden: Widths of the policy's hidden layers.
         target: ``outcomes`` (each action's logit fitted to whether it inserted) or
             ``teacher`` (the teacher's action by cross-entropy).
+        normalise: Fit on inputs scaled to zero mean and unit variance over the training
+            examples, then fold the scaling into the first layers, so that the saved model
+            takes the env's observations as they are.
 
     Raises:
         ValueError: For a count that is not a positive integer, no objects, budgets or
@@ -100,6 +106,7 @@ class ImitationConfig:
     learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (64, 64)
     target: str = "outcomes"
+    normalise: bool = True
 
     def __post_init__(self):
         for name in ("objects", "clearances", "budgets", "hidden"):
@@ -357,6 +364,15 @@ def behaviour_cloning(
         key: torch.as_tensor(value, dtype=torch.float32)
         for key, value in demonstrations.observations.items()
     }
+    train_rows = np.flatnonzero(~held_out)
+    scaling = {}
+    if config.normalise:
+        for key, value in tensors.items():
+            rows = value[torch.as_tensor(train_rows)].reshape(len(train_rows), -1)
+            mean, std = rows.mean(dim=0), rows.std(dim=0, unbiased=False)
+            scale = torch.where(std > 1e-8, std, torch.ones_like(std))
+            scaling[key] = (mean, scale)
+            tensors[key] = ((value.reshape(len(value), -1) - mean) / scale).reshape(value.shape)
     actions = torch.as_tensor(demonstrations.actions, dtype=torch.long)
     mask = torch.as_tensor(played)
     outcomes = torch.as_tensor(np.nan_to_num(demonstrations.outcomes), dtype=torch.float32)
@@ -404,7 +420,36 @@ def behaviour_cloning(
             curve[f"{part}_accuracy"].append(accuracy)
             curve[f"{part}_success"].append(success)
     policy.set_training_mode(False)
+    if scaling:
+        fold_input_scaling(policy, scaling)
     return model, curve
+
+
+def fold_input_scaling(policy: Any, scaling: dict[str, tuple[Any, Any]]) -> None:
+    """Folds an input scaling into an SB3 ``MultiInputPolicy``'s first layers, in place.
+
+    A policy fitted on ``(x[key] - mean) / scale`` then gives the same outputs on ``x``:
+    each first linear layer's weights are divided by the scale and its bias takes the mean.
+
+    Args:
+        policy: The policy (``CombinedExtractor`` of flattened Box inputs, linear layers).
+        scaling: key -> (mean, scale), flat float tensors of each key's size.
+    """
+    import torch
+
+    extractor = policy.features_extractor
+    mean = torch.cat([scaling[key][0] for key in extractor.extractors])
+    scale = torch.cat([scaling[key][1] for key in extractor.extractors])
+    firsts = []
+    for net, head in ((policy.mlp_extractor.policy_net, policy.action_net),
+                      (policy.mlp_extractor.value_net, policy.value_net)):  # fmt: skip
+        linears = [module for module in net if isinstance(module, torch.nn.Linear)]
+        firsts.append(linears[0] if linears else head)
+    with torch.no_grad():
+        for layer in firsts:
+            weight = layer.weight / scale
+            layer.bias -= weight @ mean
+            layer.weight.copy_(weight)
 
 
 def reference_success(demonstrations: Demonstrations) -> dict[str, float]:
@@ -432,6 +477,9 @@ def train_imitation(
 ) -> dict[str, Any]:
     """Collects demonstrations (or reuses ``out/demonstrations.npz``), clones, and saves.
 
+    The demonstrations are reused when the saved ``config.json`` has the same
+    :data:`DATA_FIELDS`; the training fields (target, epochs, widths, ...) may differ.
+
     The demonstrations' grasps run on ``backend`` (:func:`collect_demonstrations`).
 
     Writes ``demonstrations.npz``, ``model.zip`` (a PPO zip), ``config.json`` and
@@ -450,13 +498,15 @@ def train_imitation(
     out.mkdir(parents=True, exist_ok=True)
     data_path = out / "demonstrations.npz"
     config_path = out / "config.json"
-    saved = json.loads(config_path.read_text()) if config_path.exists() else None
-    if data_path.exists() and saved == _jsonable(config):
-        demonstrations = Demonstrations.load(data_path)  # the same run's data: resume
+    saved = json.loads(config_path.read_text()) if config_path.exists() else {}
+    current = _jsonable(config)
+    same_data = all(saved.get(name) == current[name] for name in DATA_FIELDS)
+    if data_path.exists() and same_data:
+        demonstrations = Demonstrations.load(data_path)  # the same demonstrations: reuse
     else:
         demonstrations = collect_demonstrations(config, progress, backend)
         demonstrations.save(data_path)
-        config_path.write_text(json.dumps(_jsonable(config), indent=2) + "\n")
+    config_path.write_text(json.dumps(current, indent=2) + "\n")
     env = _make_env(config.objects[0], config)
     try:
         model, curve = behaviour_cloning(demonstrations, config, env)

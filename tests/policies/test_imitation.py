@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -189,3 +190,53 @@ def test_the_learned_policy_never_repeats_a_poke(scripted_states, tmp_path):
     assert len(chosen) == len(set(chosen)) >= 1
     policy.reset(None, np.random.default_rng(0))  # type: ignore[arg-type]
     assert policy._discrete_action(observation) == chosen[0]
+
+
+def test_folding_the_input_scaling_keeps_the_outputs(scripted_states):
+    import torch
+    from stable_baselines3 import PPO
+
+    from policies.imitation import fold_input_scaling
+
+    env, demonstrations = scripted_states
+    model = PPO("MultiInputPolicy", env, seed=1, device="cpu", policy_kwargs={"net_arch": [8]})
+    raw = {
+        k: torch.as_tensor(v, dtype=torch.float32) for k, v in demonstrations.observations.items()
+    }
+    generator = torch.Generator().manual_seed(0)
+    scaling = {
+        key: (torch.randn(value[0].numel(), generator=generator),
+              torch.rand(value[0].numel(), generator=generator) + 0.1)
+        for key, value in raw.items()
+    }  # fmt: skip
+    scaled = {
+        key: ((value.reshape(len(value), -1) - scaling[key][0]) / scaling[key][1]).reshape(
+            value.shape
+        )
+        for key, value in raw.items()
+    }
+    with torch.no_grad():
+        logits = model.policy.get_distribution(scaled).distribution.logits
+        values = model.policy.predict_values(scaled)
+        fold_input_scaling(model.policy, scaling)
+        torch.testing.assert_close(model.policy.get_distribution(raw).distribution.logits, logits)
+        torch.testing.assert_close(model.policy.predict_values(raw), values)
+
+
+def test_a_rerun_reuses_the_demonstrations_unless_their_fields_change(tmp_path, monkeypatch):
+    import policies.imitation as imitation
+
+    config = ImitationConfig(objects=("cylinder",), grasps=1, budgets=(1,), particles=1, epochs=2)
+    first = imitation.train_imitation(config, tmp_path, progress=False)
+
+    def collect(*args, **kwargs):
+        raise AssertionError("collected again")
+
+    monkeypatch.setattr(imitation, "collect_demonstrations", collect)
+    again = dataclasses.replace(config, target="teacher", epochs=3, hidden=(8,))
+    assert (
+        imitation.train_imitation(again, tmp_path, progress=False)["examples"] == first["examples"]
+    )
+    assert json.loads((tmp_path / "config.json").read_text())["target"] == "teacher"
+    with pytest.raises(AssertionError, match="collected again"):
+        imitation.train_imitation(dataclasses.replace(config, seed=7), tmp_path, progress=False)
