@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import os
 from collections.abc import Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -84,7 +85,8 @@ class ImitationConfig:
         particles: TacGraph's K inside the env.
         epochs: Full-batch Adam steps.
         learning_rate: Adam's step size.
-        hidden: Widths of the policy's hidden layers.
+        weight_decay: AdamW's decoupled weight decay (0: plain Adam).
+        hidden: Widths of the policy's hidden layers (none: a linear policy).
         target: ``outcomes`` (each action's logit fitted to whether it inserted) or
             ``teacher`` (the teacher's action by cross-entropy).
         normalise: Fit on inputs scaled to zero mean and unit variance over the training
@@ -104,6 +106,7 @@ class ImitationConfig:
     particles: int = 4
     epochs: int = 300
     learning_rate: float = 3e-3
+    weight_decay: float = 0.0
     hidden: tuple[int, ...] = (64, 64)
     target: str = "outcomes"
     normalise: bool = True
@@ -111,7 +114,7 @@ class ImitationConfig:
     def __post_init__(self):
         for name in ("objects", "clearances", "budgets", "hidden"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
-            if not getattr(self, name):
+            if name != "hidden" and not getattr(self, name):
                 raise ValueError(f"{name}: give at least one")
         for name in ("grasps", "epochs", "particles"):
             check_positive_int(name, getattr(self, name))
@@ -119,6 +122,8 @@ class ImitationConfig:
             check_positive_int("budgets and hidden widths", value)
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if not all(float(c) > 0 for c in self.clearances):
             raise ValueError(f"clearances must be positive (mm), got {self.clearances}")
         if self.target not in TARGETS:
@@ -157,11 +162,25 @@ class Demonstrations:
     outcomes: np.ndarray
 
     def save(self, path: str | Path) -> None:
-        """Writes an ``.npz`` (plain arrays: loading it runs no code)."""
+        """Writes an ``.npz`` (plain arrays: loading it runs no code), atomically."""
         arrays: dict[str, Any] = {f"obs.{key}": value for key, value in self.observations.items()}
         arrays |= {"actions": self.actions, "grasps": self.grasps, "budgets": self.budgets,
                    "inserted": self.inserted, "outcomes": self.outcomes}  # fmt: skip
-        np.savez_compressed(path, **arrays)
+        path = Path(path)
+        partial = path.with_name(path.name + ".partial")
+        with partial.open("wb") as file:
+            np.savez_compressed(file, **arrays)
+        os.replace(partial, path)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[Demonstrations]) -> Demonstrations:
+        """The parts' decisions one after another (``inserted`` likewise, grasp by grasp)."""
+        keys = list(parts[0].observations)
+        return cls(
+            {key: np.concatenate([part.observations[key] for part in parts]) for key in keys},
+            *(np.concatenate([getattr(part, name) for part in parts])
+              for name in ("actions", "grasps", "budgets", "inserted", "outcomes")),
+        )  # fmt: skip
 
     @classmethod
     def load(cls, path: str | Path) -> Demonstrations:
@@ -282,7 +301,10 @@ def _greedy_chain(
 
 
 def collect_demonstrations(
-    config: ImitationConfig, progress: bool = True, backend: Backend | None = None
+    config: ImitationConfig,
+    progress: bool = True,
+    backend: Backend | None = None,
+    cache: str | Path | None = None,
 ) -> Demonstrations:
     """Runs the hindsight search on ``config.grasps`` grasps and labels their decisions.
 
@@ -291,22 +313,39 @@ def collect_demonstrations(
         progress: Show a tqdm bar over grasps.
         backend: Where the grasps run, one task each (:class:`Backend`, e.g. Ray); None: one
             after another here. The demonstrations do not depend on it.
+        cache: A folder that keeps each finished grasp (``grasp_<i>.npz``) as it finishes;
+            grasps already there are read, not searched again, so a killed run resumes and
+            a run with more grasps reuses those of a smaller one. The caller checks that
+            the folder's grasps are of this config (:func:`train_imitation` does).
     """
-    grasps = list(range(config.grasps))
+    folder = None if cache is None else Path(cache)
+    parts: dict[int, Demonstrations] = {}
+    todo = []
+    for grasp in range(config.grasps):
+        path = None if folder is None else folder / f"grasp_{grasp:06d}.npz"
+        if path is not None and path.is_file():
+            parts[grasp] = Demonstrations.load(path)
+        else:
+            todo.append(grasp)
     search = functools.partial(demonstrate, config)
-    finished: dict[int, tuple[list[_Decision], bool]] = {}
-    with tqdm(total=len(grasps), desc="demonstrations", disable=not progress) as bar:
+    with tqdm(total=config.grasps, initial=len(parts), desc="demonstrations",
+              disable=not progress) as bar:  # fmt: skip
         results: Generator[tuple[int, tuple[list[_Decision], bool]], None, None]
         if backend is None:
-            results = ((grasp, search(grasp)) for grasp in grasps)
+            results = ((grasp, search(grasp)) for grasp in todo)
         else:
-            results = backend.map(search, grasps)
+            results = backend.map(search, todo)
         with contextlib.closing(results):  # an error here cancels the grasps under way
-            for grasp, result in results:
-                finished[grasp] = result
+            for grasp, (rows, inserted) in results:
+                parts[grasp] = _labelled(rows, inserted)
+                if folder is not None:
+                    parts[grasp].save(folder / f"grasp_{grasp:06d}.npz")
                 bar.update()
-    rows = [row for grasp in grasps for row in finished[grasp][0]]
-    inserted = [finished[grasp][1] for grasp in grasps]
+    return Demonstrations.concatenate([parts[grasp] for grasp in range(config.grasps)])
+
+
+def _labelled(rows: list[_Decision], inserted: bool) -> Demonstrations:
+    """One grasp's decisions as :class:`Demonstrations`."""
     keys = list(rows[0].observation)
     observations = {key: np.stack([row.observation[key] for row in rows]) for key in keys}
     # The decision's own budget, not the env's (the env's max_pokes is the largest budget).
@@ -318,7 +357,7 @@ def collect_demonstrations(
         np.array([row.action for row in rows]),
         np.array([row.grasp for row in rows]),
         budgets,
-        np.array(inserted),
+        np.array([inserted]),
         np.stack([row.outcomes for row in rows]).astype(np.float32),
     )
 
@@ -378,7 +417,9 @@ def behaviour_cloning(
     outcomes = torch.as_tensor(np.nan_to_num(demonstrations.outcomes), dtype=torch.float32)
     train_index = torch.as_tensor(np.flatnonzero(~held_out))
     valid_index = torch.as_tensor(np.flatnonzero(held_out))
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    optimizer = torch.optim.AdamW(
+        policy.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
     curve: dict[str, list[float]] = {
         key: [] for key in ("train_loss", "train_accuracy", "validation_accuracy",
                             "train_success", "validation_success")
@@ -477,8 +518,9 @@ def train_imitation(
 ) -> dict[str, Any]:
     """Collects demonstrations (or reuses ``out/demonstrations.npz``), clones, and saves.
 
-    The demonstrations are reused when the saved ``config.json`` has the same
-    :data:`DATA_FIELDS`; the training fields (target, epochs, widths, ...) may differ.
+    Each grasp's demonstrations are kept in ``out/grasps/`` as it finishes and read back by
+    a rerun (after a kill, or with more ``grasps``), whose training fields (target, epochs,
+    widths, ...) may differ; a rerun with other :data:`DATA_FIELDS` (grasps aside) is refused.
 
     The demonstrations' grasps run on ``backend`` (:func:`collect_demonstrations`).
 
@@ -490,23 +532,30 @@ def train_imitation(
 
     Raises:
         RuntimeError: Without stable-baselines3 (the ``train`` extra), before any work.
+        ValueError: If ``out/grasps/`` holds demonstrations of other data fields.
     """
     from policies.train import import_sb3
 
     import_sb3()  # fails before the demonstrations, with the command that installs it
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    data_path = out / "demonstrations.npz"
-    config_path = out / "config.json"
-    saved = json.loads(config_path.read_text()) if config_path.exists() else {}
     current = _jsonable(config)
-    same_data = all(saved.get(name) == current[name] for name in DATA_FIELDS)
-    if data_path.exists() and same_data:
-        demonstrations = Demonstrations.load(data_path)  # the same demonstrations: reuse
-    else:
-        demonstrations = collect_demonstrations(config, progress, backend)
-        demonstrations.save(data_path)
-    config_path.write_text(json.dumps(current, indent=2) + "\n")
+    cache = out / "grasps"
+    cache_config = cache / "config.json"
+    wanted = {name: current[name] for name in DATA_FIELDS if name != "grasps"}
+    if cache_config.is_file():
+        saved = json.loads(cache_config.read_text())
+        if saved != wanted:
+            changed = ", ".join(name for name in wanted if saved.get(name) != wanted[name])
+            raise ValueError(
+                f"{cache} holds demonstrations of another {changed}; give another --out, or "
+                "remove that folder to collect them again"
+            )
+    cache.mkdir(exist_ok=True)
+    cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
+    demonstrations = collect_demonstrations(config, progress, backend, cache=cache)
+    demonstrations.save(out / "demonstrations.npz")
+    (out / "config.json").write_text(json.dumps(current, indent=2) + "\n")
     env = _make_env(config.objects[0], config)
     try:
         model, curve = behaviour_cloning(demonstrations, config, env)

@@ -223,20 +223,32 @@ def test_folding_the_input_scaling_keeps_the_outputs(scripted_states):
         torch.testing.assert_close(model.policy.predict_values(raw), values)
 
 
-def test_a_rerun_reuses_the_demonstrations_unless_their_fields_change(tmp_path, monkeypatch):
+def test_a_rerun_reuses_the_grasps_done_and_refuses_other_data(tmp_path, monkeypatch):
     import policies.imitation as imitation
 
     config = ImitationConfig(objects=("cylinder",), grasps=1, budgets=(1,), particles=1, epochs=2)
     first = imitation.train_imitation(config, tmp_path, progress=False)
+    assert (tmp_path / "grasps" / "grasp_000000.npz").is_file()
+    searched = []
+    real = imitation.demonstrate
 
-    def collect(*args, **kwargs):
-        raise AssertionError("collected again")
+    def demonstrate(config, grasp):
+        searched.append(grasp)
+        return real(config, grasp)
 
-    monkeypatch.setattr(imitation, "collect_demonstrations", collect)
+    monkeypatch.setattr(imitation, "demonstrate", demonstrate)
+    # Other training fields: the grasp is read back, not searched again.
     again = dataclasses.replace(config, target="teacher", epochs=3, hidden=(8,))
     assert (
         imitation.train_imitation(again, tmp_path, progress=False)["examples"] == first["examples"]
     )
-    assert json.loads((tmp_path / "config.json").read_text())["target"] == "teacher"
-    with pytest.raises(AssertionError, match="collected again"):
+    assert (
+        searched == [] and json.loads((tmp_path / "config.json").read_text())["target"] == "teacher"
+    )
+    # One more grasp: only that one is searched (as after a kill, the finished ones stay).
+    more = imitation.train_imitation(
+        dataclasses.replace(config, grasps=2), tmp_path, progress=False
+    )
+    assert searched == [1] and more["grasps"] == 2
+    with pytest.raises(ValueError, match="another seed; give another --out"):
         imitation.train_imitation(dataclasses.replace(config, seed=7), tmp_path, progress=False)
