@@ -332,11 +332,12 @@ def collect_demonstrations(
               disable=not progress) as bar:  # fmt: skip
         results: Generator[tuple[int, tuple[list[_Decision], bool]], None, None]
         if backend is None:
-            results = ((grasp, search(grasp)) for grasp in todo)
+            results = ((index, search(grasp)) for index, grasp in enumerate(todo))
         else:
-            results = backend.map(search, todo)
+            results = backend.map(search, todo)  # yields (index into todo, result)
         with contextlib.closing(results):  # an error here cancels the grasps under way
-            for grasp, (rows, inserted) in results:
+            for index, (rows, inserted) in results:
+                grasp = todo[index]
                 parts[grasp] = _labelled(rows, inserted)
                 if folder is not None:
                     parts[grasp].save(folder / f"grasp_{grasp:06d}.npz")

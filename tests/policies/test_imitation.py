@@ -252,3 +252,21 @@ def test_a_rerun_reuses_the_grasps_done_and_refuses_other_data(tmp_path, monkeyp
     assert searched == [1] and more["grasps"] == 2
     with pytest.raises(ValueError, match="another seed; give another --out"):
         imitation.train_imitation(dataclasses.replace(config, seed=7), tmp_path, progress=False)
+
+
+def test_a_backend_resuming_a_cache_files_each_grasp_under_its_own_index(tmp_path):
+    from policies.distributed.tasks import Backend
+
+    config = ImitationConfig(objects=("cylinder", "wrench"), grasps=1, budgets=(1,), particles=1)
+    collect_demonstrations(config, progress=False, cache=tmp_path)
+    first = Demonstrations.load(tmp_path / "grasp_000000.npz")
+    # The backend yields positions in the list of grasps still to do (here [1, 2]), not grasps.
+    more = dataclasses.replace(config, grasps=3)
+    both = collect_demonstrations(more, progress=False, backend=Backend("process", workers=1),
+                                  cache=tmp_path)  # fmt: skip
+    assert sorted(set(both.grasps.tolist())) == [0, 1, 2]
+    for grasp in range(3):
+        assert Demonstrations.load(tmp_path / f"grasp_{grasp:06d}.npz").grasps.tolist() == [grasp]
+    np.testing.assert_array_equal(
+        Demonstrations.load(tmp_path / "grasp_000000.npz").outcomes, first.outcomes
+    )
