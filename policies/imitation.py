@@ -428,8 +428,12 @@ def behaviour_cloning(
     policy.set_training_mode(True)
 
     def logits_of(index: torch.Tensor) -> torch.Tensor:
+        # The action net's raw output: the Categorical's ``logits`` are normalised (a
+        # log-softmax), which would leave the level of each logit unfitted.
         batch = {key: value[index] for key, value in tensors.items()}
-        return policy.get_distribution(batch).distribution.logits  # type: ignore[union-attr]
+        features = policy.extract_features(batch, policy.pi_features_extractor)
+        assert isinstance(features, torch.Tensor)  # PPO's extractor is shared: one tensor
+        return policy.action_net(policy.mlp_extractor.forward_actor(features))
 
     def scores(index: torch.Tensor) -> tuple[float, float]:
         if len(index) == 0:
