@@ -104,10 +104,10 @@ class ImitationConfig:
     seed: int = 100_000
     budgets: tuple[int, ...] = (1, 2, 3)
     particles: int = 4
-    epochs: int = 50
+    epochs: int = 300
     learning_rate: float = 3e-3
     weight_decay: float = 0.0
-    hidden: tuple[int, ...] = (16,)
+    hidden: tuple[int, ...] = ()
     target: str = "outcomes"
     normalise: bool = True
 
