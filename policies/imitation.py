@@ -18,9 +18,11 @@ uses the simulator's truth; the policy learns to act without it. Grasp i is draw
 held out for validation. With ``target="outcomes"`` (the default) each action's logit is
 fitted, by binary cross-entropy, to whether that action inserted: the logits become the
 log-odds of success, so the deterministic action (the largest logit) is the one most likely
-to insert given what the policy sees. With ``target="teacher"`` the logits are fitted by
-cross-entropy to the teacher's action. The model is saved as a PPO zip, so ``--policies
-ppo:PATH`` evaluates it.
+to insert given what the policy sees. Inserting after k ≥ 1 pokes is left out of the fit:
+along the chain it is by construction the best outcome of the state before (the chain took
+that poke), a label biased upwards; so a fitted policy uses its budget. With
+``target="teacher"`` the logits are fitted by cross-entropy to the teacher's action. The
+model is saved as a PPO zip, so ``--policies ppo:PATH`` evaluates it.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ __all__ = [
     "behaviour_cloning",
     "collect_demonstrations",
     "demonstrate",
+    "fitted_outcomes",
     "fold_input_scaling",
     "reference_success",
     "train_imitation",
@@ -386,7 +389,7 @@ def behaviour_cloning(
     import torch
     from stable_baselines3 import PPO
 
-    played = np.isfinite(demonstrations.outcomes)
+    played = fitted_outcomes(demonstrations)
     if config.target == "outcomes" and not played.any():
         raise ValueError(
             "these demonstrations keep no outcomes (saved by an older version): collect them "
@@ -498,13 +501,24 @@ def fold_input_scaling(policy: Any, scaling: dict[str, tuple[Any, Any]]) -> None
             layer.weight.copy_(weight)
 
 
+def fitted_outcomes(demonstrations: Demonstrations) -> np.ndarray:
+    """(N, 8) bool: the outcomes the fit uses (module docstring).
+
+    Those played, but not inserting after k >= 1 pokes: along the chain that is the best
+    of the state before's pokes by construction (the chain took it), a label biased upwards.
+    """
+    played = np.isfinite(demonstrations.outcomes)
+    played[:, COMMIT_ACTION] &= demonstrations.observations["pokes_used"][:, 0] == 0
+    return played
+
+
 def reference_success(demonstrations: Demonstrations) -> dict[str, float]:
     """How often a random action and the best one in hindsight insert.
 
-    Over the decisions with outcomes: ``random`` is the mean outcome of the actions played
-    from each state, ``hindsight`` whether any of them inserted.
+    Over the decisions with outcomes (:func:`fitted_outcomes`): ``random`` is the mean
+    outcome of the actions from each state, ``hindsight`` whether any of them inserted.
     """
-    played = np.isfinite(demonstrations.outcomes)
+    played = fitted_outcomes(demonstrations)
     rows = played.any(axis=1)
     if not rows.any():
         return {"random": float("nan"), "hindsight": float("nan")}

@@ -17,6 +17,7 @@ from policies.imitation import (
     ImitationConfig,
     behaviour_cloning,
     collect_demonstrations,
+    fitted_outcomes,
     reference_success,
 )
 from policies.scripted import make_policy
@@ -65,18 +66,23 @@ def test_fitting_the_outcomes_chooses_the_action_that_inserted(scripted_states):
     for index, action in enumerate(demonstrations.actions):
         observation = {key: value[index] for key, value in demonstrations.observations.items()}
         assert int(model.predict(observation, deterministic=True)[0]) == action
-    # One action of eight inserts from each state: a random one 1/8 of the time.
-    assert reference_success(demonstrations) == {"random": 0.125, "hindsight": 1.0}
+    # One action inserts from each state: a random one 1/8 of the time at t = 0, and 1/7
+    # after a poke, where inserting is left out of the fit (its label is biased).
+    used = demonstrations.observations["pokes_used"][:, 0]
+    random = np.mean(np.where(used == 0, 1 / 8, 1 / 7))
+    assert reference_success(demonstrations) == pytest.approx({"random": random, "hindsight": 1.0})
     # The logits are log-odds of success, fitted level and all: near 1 for the action that
     # inserted and near 0 for the others (fitting a normalised log-softmax leaves them 0.1-0.5).
     from policies.learned import DiscreteActor
 
     actor = DiscreteActor.of(model.policy)
     assert actor is not None
+    fitted = fitted_outcomes(demonstrations)
     for index, action in enumerate(demonstrations.actions):
         logits = actor.logits({k: v[index] for k, v in demonstrations.observations.items()})
         probability = 1.0 / (1.0 + np.exp(-logits))
-        assert probability[action] > 0.9 and np.delete(probability, action).max() < 0.1
+        others = np.delete(probability[fitted[index]], np.flatnonzero(fitted[index]) == action)
+        assert probability[action] > 0.9 and others.max() < 0.1
 
 
 def test_demonstrations_round_trip_without_pickles(scripted_states, tmp_path):
