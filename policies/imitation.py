@@ -18,9 +18,10 @@ uses the simulator's truth; the policy learns to act without it. Grasp i is draw
 held out for validation. With ``target="outcomes"`` (the default) each action's logit is
 fitted, by binary cross-entropy, to whether that action inserted: the logits become the
 log-odds of success, so the deterministic action (the largest logit) is the one most likely
-to insert given what the policy sees. Inserting after k ≥ 1 pokes is left out of the fit:
-along the chain it is by construction the best outcome of the state before (the chain took
-that poke), a label biased upwards; so a fitted policy uses its budget. With
+to insert given what the policy sees. Inserting after k ≥ 1 pokes is labelled 0: along the
+chain its outcome is by construction the best of the state before (the chain took that
+poke), a label biased upwards, and the demonstrations hold no unbiased one; so a fitted
+policy spends its budget (:func:`fit_targets`). With
 ``target="teacher"`` the logits are fitted by cross-entropy to the teacher's action. The
 model is saved as a PPO zip, so ``--policies ppo:PATH`` evaluates it.
 """
@@ -55,6 +56,7 @@ __all__ = [
     "behaviour_cloning",
     "collect_demonstrations",
     "demonstrate",
+    "fit_targets",
     "fitted_outcomes",
     "fold_input_scaling",
     "reference_success",
@@ -418,7 +420,7 @@ def behaviour_cloning(
             tensors[key] = ((value.reshape(len(value), -1) - mean) / scale).reshape(value.shape)
     actions = torch.as_tensor(demonstrations.actions, dtype=torch.long)
     mask = torch.as_tensor(played)
-    outcomes = torch.as_tensor(np.nan_to_num(demonstrations.outcomes), dtype=torch.float32)
+    outcomes = torch.as_tensor(fit_targets(demonstrations))
     train_index = torch.as_tensor(np.flatnonzero(~held_out))
     valid_index = torch.as_tensor(np.flatnonzero(held_out))
     optimizer = torch.optim.AdamW(
@@ -502,14 +504,24 @@ def fold_input_scaling(policy: Any, scaling: dict[str, tuple[Any, Any]]) -> None
 
 
 def fitted_outcomes(demonstrations: Demonstrations) -> np.ndarray:
-    """(N, 8) bool: the outcomes the fit uses (module docstring).
+    """(N, 8) bool: the outcomes the fit uses (module docstring): every one played.
 
-    Those played, but not inserting after k >= 1 pokes: along the chain that is the best
-    of the state before's pokes by construction (the chain took it), a label biased upwards.
+    Inserting after k >= 1 pokes is among them, but :func:`fit_targets` replaces its label.
     """
-    played = np.isfinite(demonstrations.outcomes)
-    played[:, COMMIT_ACTION] &= demonstrations.observations["pokes_used"][:, 0] == 0
-    return played
+    return np.isfinite(demonstrations.outcomes)
+
+
+def fit_targets(demonstrations: Demonstrations) -> np.ndarray:
+    """(N, 8) float32: what each action's logit is fitted to (NaN as 0; masked anyway).
+
+    The outcomes, except inserting after k >= 1 pokes, labelled 0: along the chain that
+    outcome is by construction the best of the state before's pokes (the chain took it), a
+    label biased upwards that taught a fitted policy to insert after one poke whatever the
+    budget. With 0 the fitted policy spends its budget.
+    """
+    targets = np.nan_to_num(demonstrations.outcomes).astype(np.float32)
+    targets[demonstrations.observations["pokes_used"][:, 0] > 0, COMMIT_ACTION] = 0.0
+    return targets
 
 
 def reference_success(demonstrations: Demonstrations) -> dict[str, float]:

@@ -66,13 +66,11 @@ def test_fitting_the_outcomes_chooses_the_action_that_inserted(scripted_states):
     for index, action in enumerate(demonstrations.actions):
         observation = {key: value[index] for key, value in demonstrations.observations.items()}
         assert int(model.predict(observation, deterministic=True)[0]) == action
-    # One action inserts from each state: a random one 1/8 of the time at t = 0, and 1/7
-    # after a poke, where inserting is left out of the fit (its label is biased).
-    used = demonstrations.observations["pokes_used"][:, 0]
-    random = np.mean(np.where(used == 0, 1 / 8, 1 / 7))
-    assert reference_success(demonstrations) == pytest.approx({"random": random, "hindsight": 1.0})
+    # One action of eight inserts from each state: a random one 1/8 of the time.
+    assert reference_success(demonstrations) == {"random": 0.125, "hindsight": 1.0}
     # The logits are log-odds of success, fitted level and all: near 1 for the action that
-    # inserted and near 0 for the others (fitting a normalised log-softmax leaves them 0.1-0.5).
+    # inserted and near 0 for the others (fitting a normalised log-softmax leaves them 0.1-0.5);
+    # inserting after a poke is fitted to 0 (its demonstrated outcome is biased).
     from policies.learned import DiscreteActor
 
     actor = DiscreteActor.of(model.policy)
@@ -286,3 +284,16 @@ def test_a_backend_resuming_a_cache_files_each_grasp_under_its_own_index(tmp_pat
     np.testing.assert_array_equal(
         Demonstrations.load(tmp_path / "grasp_000000.npz").outcomes, first.outcomes
     )
+
+
+def test_inserting_after_a_poke_is_fitted_to_fail(scripted_states):
+    from policies.imitation import fit_targets
+
+    _, demonstrations = scripted_states
+    outcomes = demonstrations.outcomes.copy()
+    outcomes[:, COMMIT_ACTION] = 1.0  # as if inserting had succeeded from every state
+    targets = fit_targets(dataclasses.replace(demonstrations, outcomes=outcomes))
+    used = demonstrations.observations["pokes_used"][:, 0]
+    assert (targets[used == 0, COMMIT_ACTION] == 1.0).all()
+    assert (targets[used > 0, COMMIT_ACTION] == 0.0).all()
+    np.testing.assert_array_equal(targets[:, :COMMIT_ACTION], outcomes[:, :COMMIT_ACTION])
