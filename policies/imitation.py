@@ -110,7 +110,7 @@ class ImitationConfig:
     budgets: tuple[int, ...] = (1, 2, 3)
     particles: int = 4
     epochs: int = 300
-    learning_rate: float = 3e-3
+    learning_rate: float = 1e-2
     weight_decay: float = 0.0
     hidden: tuple[int, ...] = ()
     target: str = "outcomes"
