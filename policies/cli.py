@@ -290,6 +290,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         discrete=args.discrete,
         init=args.init,
         grasps=args.grasps,
+        dagger_grasps=args.dagger_grasps,
     )
 
 
@@ -297,9 +298,11 @@ def _imitate(config: TrainConfig, quiet: bool, backend: Backend, target: str) ->
     from policies.imitation import TRAINING_OBJECTS, ImitationConfig, train_imitation
 
     objects = TRAINING_OBJECTS if config.object == "training" else (config.object,)
+    dagger = config.algo == "dagger"
     imitation = ImitationConfig(
         objects=objects, grasps=config.grasps, seed=config.seed, particles=config.particles,
-        target=target,
+        target=target, init=config.init if dagger else None,
+        dagger_grasps=(config.dagger_grasps or config.grasps) if dagger else 0,
     )  # fmt: skip
     summary = train_imitation(imitation, config.out, progress=not quiet, backend=backend)
     if target == "outcomes":
@@ -314,9 +317,11 @@ def _imitate(config: TrainConfig, quiet: bool, backend: Backend, target: str) ->
             f"accuracy {summary['train_accuracy']:.2f} on them, "
             f"{summary['validation_accuracy']:.2f} on held-out grasps"
         )
+    own = summary["dagger_states"]
+    own_states = f", {own} of them the --init policy's own states" if own else ""
     print(
-        f"behaviour cloning on {summary['examples']} decisions of {summary['grasps']} grasps "
-        f"(the teacher inserted {summary['teacher_inserted']}): {fit}; wrote "
+        f"behaviour cloning on {summary['examples']} decisions of {summary['grasps']} grasps"
+        f"{own_states} (the teacher inserted {summary['teacher_inserted']}): {fit}; wrote "
         f"{config.out}/model.zip (a PPO zip: --policies "
         f"ppo:{config.out}/model.zip, or fine-tune with --algo ppo --discrete --init), "
         "demonstrations.npz, config.json, curve.json and learning_curve.png"
@@ -329,7 +334,7 @@ def _train(args: argparse.Namespace) -> int:
 
     config = _train_config(args)
     backend = _backend(args, config.n_envs)
-    if config.algo == "bc":
+    if config.algo in ("bc", "dagger"):
         return _imitate(config, quiet=args.quiet, backend=backend, target=args.bc_target)
     run = train(config, resume=args.resume, progress=not args.quiet, backend=backend)
     rows = [
@@ -979,8 +984,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--algo",
         default=train_defaults.algo,
-        help="ppo, a2c, sac, td3, ddpg, dqn, or bc (behaviour cloning from the hindsight "
-        "search; --object training: the paper's training objects and procedural-train)",
+        help="ppo, a2c, sac, td3, ddpg, dqn, bc (imitation of the hindsight search; --object "
+        "training: the paper's training objects and procedural-train) or dagger (bc's "
+        "demonstrations and the states the --init policy reaches, labelled alike)",
     )
     train.add_argument(
         "--timesteps", type=int, default=train_defaults.timesteps, help="total env steps"
@@ -1054,6 +1060,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=train_defaults.grasps,
         help="bc: demonstration grasps (the hindsight search on each)",
+    )
+    train.add_argument(
+        "--dagger-grasps",
+        type=int,
+        default=None,
+        help="dagger: grasps the --init policy plays for its own states (default: --grasps)",
     )
     train.add_argument(
         "--bc-target",

@@ -29,7 +29,9 @@ model is saved as a PPO zip, so ``--policies ppo:PATH`` evaluates it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
+import hashlib
 import json
 import os
 from collections.abc import Generator, Sequence
@@ -56,6 +58,7 @@ __all__ = [
     "behaviour_cloning",
     "collect_demonstrations",
     "demonstrate",
+    "demonstrate_on_policy",
     "fit_targets",
     "fitted_outcomes",
     "fold_input_scaling",
@@ -94,6 +97,10 @@ class ImitationConfig:
         hidden: Widths of the policy's hidden layers (none: a linear policy).
         target: ``outcomes`` (each action's logit fitted to whether it inserted) or
             ``teacher`` (the teacher's action by cross-entropy).
+        init: With ``dagger_grasps``: the learned policy (a discrete zip) whose own states
+            are labelled too.
+        dagger_grasps: DAgger: the first this many grasps are played by ``init`` and the
+            states it reaches labelled with every action's outcome (0: none).
         normalise: Fit on inputs scaled to zero mean and unit variance over the training
             examples, then fold the scaling into the first layers, so that the saved model
             takes the env's observations as they are.
@@ -114,6 +121,8 @@ class ImitationConfig:
     weight_decay: float = 0.0
     hidden: tuple[int, ...] = ()
     target: str = "outcomes"
+    init: str | None = None
+    dagger_grasps: int = 0
     normalise: bool = True
 
     def __post_init__(self):
@@ -131,6 +140,13 @@ class ImitationConfig:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if not all(float(c) > 0 for c in self.clearances):
             raise ValueError(f"clearances must be positive (mm), got {self.clearances}")
+        if self.dagger_grasps < 0 or int(self.dagger_grasps) != self.dagger_grasps:
+            raise ValueError(f"dagger_grasps must be a whole number >= 0, got {self.dagger_grasps}")
+        if self.dagger_grasps and (self.init is None or self.max_budget < 2):
+            raise ValueError(
+                "DAgger (dagger_grasps > 0) needs init, a learned policy's zip (--init PATH), "
+                "and a largest budget of at least 2"
+            )
         if self.target not in TARGETS:
             raise ValueError(f"target must be one of {', '.join(TARGETS)}, got {self.target!r}")
 
@@ -157,6 +173,9 @@ class Demonstrations:
         inserted: (G,) whether each grasp's best sequence at the largest budget inserted.
         outcomes: (N, 8) float32, whether each action from this state inserted (1 or 0; NaN
             for a poke already made, and everywhere in files saved before outcomes were kept).
+        on_policy: (N,) bool, states a learned policy reached with its own pokes (DAgger:
+            :func:`demonstrate_on_policy`; their ``actions`` are -1, no teacher's); None:
+            none are.
     """
 
     observations: dict[str, np.ndarray]
@@ -165,12 +184,18 @@ class Demonstrations:
     budgets: np.ndarray
     inserted: np.ndarray
     outcomes: np.ndarray
+    on_policy: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.on_policy is None:
+            object.__setattr__(self, "on_policy", np.zeros(len(self.actions), bool))
 
     def save(self, path: str | Path) -> None:
         """Writes an ``.npz`` (plain arrays: loading it runs no code), atomically."""
         arrays: dict[str, Any] = {f"obs.{key}": value for key, value in self.observations.items()}
         arrays |= {"actions": self.actions, "grasps": self.grasps, "budgets": self.budgets,
-                   "inserted": self.inserted, "outcomes": self.outcomes}  # fmt: skip
+                   "inserted": self.inserted, "outcomes": self.outcomes,
+                   "on_policy": self.on_policy}  # fmt: skip
         path = Path(path)
         partial = path.with_name(path.name + ".partial")
         with partial.open("wb") as file:
@@ -184,7 +209,8 @@ class Demonstrations:
         return cls(
             {key: np.concatenate([part.observations[key] for part in parts]) for key in keys},
             *(np.concatenate([getattr(part, name) for part in parts])
-              for name in ("actions", "grasps", "budgets", "inserted", "outcomes")),
+              for name in ("actions", "grasps", "budgets", "inserted", "outcomes",
+                           "on_policy")),
         )  # fmt: skip
 
     @classmethod
@@ -198,8 +224,9 @@ class Demonstrations:
                 if "outcomes" in data.files
                 else np.full((len(actions), COMMIT_ACTION + 1), np.nan, np.float32)
             )
+            on_policy = data["on_policy"] if "on_policy" in data.files else None
             return cls(observations, actions, data["grasps"], data["budgets"],
-                       data["inserted"], outcomes)  # fmt: skip
+                       data["inserted"], outcomes, on_policy)  # fmt: skip
 
 
 class _Decision(NamedTuple):
@@ -305,13 +332,73 @@ def _greedy_chain(
     return chain
 
 
+def demonstrate_on_policy(
+    config: ImitationConfig, model: str | Path, grasp: int
+) -> tuple[list[_Decision], bool]:
+    """DAgger's labels: the states a learned policy reaches on grasp ``grasp``.
+
+    The policy (a discrete zip, e.g. :func:`train_imitation`'s) makes its own pokes, each at
+    most once and never inserting early, up to ``max_budget - 1`` of them, seeing the
+    largest budget's ``pokes_left``; after each, every remaining poke is played and the
+    insertion, and so is inserting at once. Those outcomes are of the learner's states, so
+    none is biased by a teacher's choice. Each budget b above the state's k gives a row with
+    ``pokes_left`` = b − k and action -1 (no teacher's).
+
+    Returns:
+        The rows, and whether the policy's own pokes to the largest budget inserted.
+    """
+    from policies.learned import LearnedPolicy
+
+    actor = LearnedPolicy("ppo", model)._actor
+    if actor is None:
+        raise ValueError(f"{model}: DAgger needs a discrete model of linear and tanh layers")
+    object_spec, clearance_mm = config.grasp(grasp)
+    env = _make_env(object_spec, config, clearance_mm)
+    seed = config.seed + grasp
+    states: list[tuple[tuple[int, ...], dict[str, np.ndarray]]] = []
+    try:
+        observation, _ = env.reset(seed=seed)
+        made: tuple[int, ...] = ()
+        for _ in range(config.max_budget - 1):
+            logits = actor.logits(observation)
+            logits[[*made, COMMIT_ACTION]] = -np.inf
+            made = (*made, int(np.argmax(logits)))
+            observation, _, terminated, _, _ = env.step(made[-1])
+            if terminated:
+                break
+            states.append((made, observation))
+        rows = []
+        inserted = False
+        for prefix, seen in states:
+            outcomes = np.full(COMMIT_ACTION + 1, np.nan, np.float32)
+            for candidate in (c for c in range(COMMIT_ACTION) if c not in prefix):
+                _, info = _play(env, seed, (*prefix, candidate))
+                outcomes[candidate] = bool(info["is_success"])
+            _, info = _play(env, seed, prefix)
+            outcomes[COMMIT_ACTION] = bool(info["is_success"])
+            for budget in config.budgets:
+                if budget > len(prefix):
+                    rows.append(_Decision(seen, -1, grasp, budget, outcomes))
+            if len(prefix) == config.max_budget - 1:
+                logits = actor.logits(seen)
+                logits[[*prefix, COMMIT_ACTION]] = -np.inf
+                inserted = bool(outcomes[int(np.argmax(logits))] == 1.0)
+    finally:
+        env.close()
+    return rows, inserted
+
+
 def collect_demonstrations(
     config: ImitationConfig,
     progress: bool = True,
     backend: Backend | None = None,
     cache: str | Path | None = None,
+    model: str | Path | None = None,
 ) -> Demonstrations:
     """Runs the hindsight search on ``config.grasps`` grasps and labels their decisions.
+
+    With ``model``, the states that model reaches are labelled instead (DAgger:
+    :func:`demonstrate_on_policy`).
 
     Args:
         config: The demonstrations to collect.
@@ -322,6 +409,7 @@ def collect_demonstrations(
             grasps already there are read, not searched again, so a killed run resumes and
             a run with more grasps reuses those of a smaller one. The caller checks that
             the folder's grasps are of this config (:func:`train_imitation` does).
+        model: A learned policy's zip, for DAgger's states; None: the hindsight search's.
     """
     folder = None if cache is None else Path(cache)
     parts: dict[int, Demonstrations] = {}
@@ -332,8 +420,12 @@ def collect_demonstrations(
             parts[grasp] = Demonstrations.load(path)
         else:
             todo.append(grasp)
-    search = functools.partial(demonstrate, config)
-    with tqdm(total=config.grasps, initial=len(parts), desc="demonstrations",
+    if model is None:
+        search = functools.partial(demonstrate, config)
+    else:
+        search = functools.partial(demonstrate_on_policy, config, str(model))
+    desc = "demonstrations" if model is None else "DAgger states"
+    with tqdm(total=config.grasps, initial=len(parts), desc=desc,
               disable=not progress) as bar:  # fmt: skip
         results: Generator[tuple[int, tuple[list[_Decision], bool]], None, None]
         if backend is None:
@@ -343,15 +435,15 @@ def collect_demonstrations(
         with contextlib.closing(results):  # an error here cancels the grasps under way
             for index, (rows, inserted) in results:
                 grasp = todo[index]
-                parts[grasp] = _labelled(rows, inserted)
+                parts[grasp] = _labelled(rows, inserted, on_policy=model is not None)
                 if folder is not None:
                     parts[grasp].save(folder / f"grasp_{grasp:06d}.npz")
                 bar.update()
     return Demonstrations.concatenate([parts[grasp] for grasp in range(config.grasps)])
 
 
-def _labelled(rows: list[_Decision], inserted: bool) -> Demonstrations:
-    """One grasp's decisions as :class:`Demonstrations`."""
+def _labelled(rows: list[_Decision], inserted: bool, on_policy: bool = False) -> Demonstrations:
+    """One grasp's decisions as :class:`Demonstrations` (a learner's states: ``on_policy``)."""
     keys = list(rows[0].observation)
     observations = {key: np.stack([row.observation[key] for row in rows]) for key in keys}
     # The decision's own budget, not the env's (the env's max_pokes is the largest budget).
@@ -365,6 +457,7 @@ def _labelled(rows: list[_Decision], inserted: bool) -> Demonstrations:
         budgets,
         np.array([inserted]),
         np.stack([row.outcomes for row in rows]).astype(np.float32),
+        np.full(len(rows), on_policy),
     )
 
 
@@ -445,7 +538,9 @@ def behaviour_cloning(
             return float("nan"), float("nan")
         with torch.no_grad():
             logits = logits_of(index)
-            accuracy = float((logits.argmax(dim=1) == actions[index]).float().mean())
+            taught = actions[index] >= 0  # the teacher's states (a learner's have -1)
+            matched = logits.argmax(dim=1)[taught] == actions[index][taught]
+            accuracy = float(matched.float().mean()) if bool(taught.any()) else float("nan")
             playable = mask[index]
             rows = playable.any(dim=1)
             chosen = logits.masked_fill(~playable, -torch.inf).argmax(dim=1, keepdim=True)
@@ -461,7 +556,8 @@ def behaviour_cloning(
             )
             loss = losses[mask[train_index]].mean()
         else:
-            loss = torch.nn.functional.cross_entropy(logits, actions[train_index])
+            taught = actions[train_index] >= 0
+            loss = torch.nn.functional.cross_entropy(logits[taught], actions[train_index][taught])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -514,13 +610,14 @@ def fitted_outcomes(demonstrations: Demonstrations) -> np.ndarray:
 def fit_targets(demonstrations: Demonstrations) -> np.ndarray:
     """(N, 8) float32: what each action's logit is fitted to (NaN as 0; masked anyway).
 
-    The outcomes, except inserting after k >= 1 pokes, labelled 0: along the chain that
-    outcome is by construction the best of the state before's pokes (the chain took it), a
-    label biased upwards that taught a fitted policy to insert after one poke whatever the
-    budget. With 0 the fitted policy spends its budget.
+    The outcomes, except inserting after k >= 1 pokes of the hindsight chain, labelled 0:
+    there that outcome is by construction the best of the state before's pokes (the chain
+    took it), a label biased upwards that taught a fitted policy to insert after one poke
+    whatever the budget. With 0 the fitted policy spends its budget.
     """
     targets = np.nan_to_num(demonstrations.outcomes).astype(np.float32)
-    targets[demonstrations.observations["pokes_used"][:, 0] > 0, COMMIT_ACTION] = 0.0
+    chain = ~np.asarray(demonstrations.on_policy, bool)  # a learner's states are unbiased
+    targets[chain & (demonstrations.observations["pokes_used"][:, 0] > 0), COMMIT_ACTION] = 0.0
     return targets
 
 
@@ -552,6 +649,8 @@ def train_imitation(
     Each grasp's demonstrations are kept in ``out/grasps/`` as it finishes and read back by
     a rerun (after a kill, or with more ``grasps``), whose training fields (target, epochs,
     widths, ...) may differ; a rerun with other :data:`DATA_FIELDS` (grasps aside) is refused.
+    DAgger (``dagger_grasps``) in a new ``out`` uses the ``grasps/`` beside its ``init`` model
+    where their fields match, so a bc run's demonstrations serve its DAgger run too.
 
     The demonstrations' grasps run on ``backend`` (:func:`collect_demonstrations`).
 
@@ -572,8 +671,14 @@ def train_imitation(
     out.mkdir(parents=True, exist_ok=True)
     current = _jsonable(config)
     cache = out / "grasps"
-    cache_config = cache / "config.json"
     wanted = {name: current[name] for name in DATA_FIELDS if name != "grasps"}
+    if config.init is not None and not cache.exists():
+        # DAgger in a folder of its own: the init's run's demonstrations, where they match.
+        theirs = Path(config.init).parent / "grasps"
+        if (theirs / "config.json").is_file():
+            if json.loads((theirs / "config.json").read_text()) == wanted:
+                cache = theirs
+    cache_config = cache / "config.json"
     if cache_config.is_file():
         saved = json.loads(cache_config.read_text())
         if saved != wanted:
@@ -585,6 +690,11 @@ def train_imitation(
     cache.mkdir(exist_ok=True)
     cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
     demonstrations = collect_demonstrations(config, progress, backend, cache=cache)
+    if config.dagger_grasps:
+        assert config.init is not None  # ImitationConfig checks it
+        demonstrations = Demonstrations.concatenate(
+            [demonstrations, _dagger_states(config, out, progress, backend)]
+        )
     demonstrations.save(out / "demonstrations.npz")
     (out / "config.json").write_text(json.dumps(current, indent=2) + "\n")
     env = _make_env(config.objects[0], config)
@@ -599,6 +709,7 @@ def train_imitation(
                 references)  # fmt: skip
     return {
         "examples": int(len(demonstrations.actions)),
+        "dagger_states": int(np.asarray(demonstrations.on_policy, bool).sum()),
         "grasps": int(config.grasps),
         "teacher_inserted": int(demonstrations.inserted.sum()),
         "target": config.target,
@@ -610,6 +721,32 @@ def train_imitation(
         "hindsight_success": references["hindsight"],
         "model": str(out / "model.zip"),
     }
+
+
+def _dagger_states(
+    config: ImitationConfig, out: Path, progress: bool, backend: Backend | None
+) -> Demonstrations:
+    """The states ``config.init`` reaches on the first ``dagger_grasps`` grasps, labelled.
+
+    Kept in ``out/dagger/`` grasp by grasp; the folder holds one model's states only.
+    """
+    assert config.init is not None
+    model = Path(config.init)
+    if not model.is_file():
+        raise FileNotFoundError(f"--init {model}: no such model (train one with --algo bc)")
+    cache = out / "dagger"
+    wanted = {name: _jsonable(config)[name] for name in DATA_FIELDS if name != "grasps"}
+    wanted["init_sha256"] = hashlib.sha256(model.read_bytes()).hexdigest()
+    cache_config = cache / "config.json"
+    if cache_config.is_file() and json.loads(cache_config.read_text()) != wanted:
+        raise ValueError(
+            f"{cache} holds DAgger states of another model or data; give another --out, or "
+            "remove that folder to collect them again"
+        )
+    cache.mkdir(exist_ok=True)
+    cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
+    playing = dataclasses.replace(config, grasps=config.dagger_grasps)
+    return collect_demonstrations(playing, progress, backend, cache=cache, model=model)
 
 
 def _jsonable(config: ImitationConfig) -> dict[str, Any]:

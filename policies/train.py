@@ -53,9 +53,10 @@ ALGORITHMS = {
     "ddpg": "TacGraph/PegInsertion-v0",
     "dqn": "TacGraph/PegInsertionDiscrete-v0",
     "bc": "TacGraph/PegInsertionDiscrete-v0",
+    "dagger": "TacGraph/PegInsertionDiscrete-v0",
 }
 #: The imitation algorithms (:mod:`policies.imitation`): no SB3 ``learn``, no env steps.
-IMITATION = ("bc",)
+IMITATION = ("bc", "dagger")
 _ON_POLICY = ("ppo", "a2c")
 
 #: Checkpoints, and evaluations, in a run whose intervals are left to its length.
@@ -91,7 +92,9 @@ class TrainConfig:
             insert); ``dqn`` and ``bc`` always do.
         init: Start from this saved model of the same algorithm (e.g. a ``bc`` run's
             ``model.zip``, for ``ppo`` with ``discrete``) instead of a fresh network.
-        grasps: ``bc`` only: the demonstration grasps (:mod:`policies.imitation`).
+        grasps: ``bc`` and ``dagger``: the demonstration grasps (:mod:`policies.imitation`).
+        dagger_grasps: ``dagger``: the grasps the ``init`` policy plays for its own states
+            (None: ``grasps``).
 
     Raises:
         ValueError: For an unknown algorithm or a count that is not a positive integer.
@@ -111,14 +114,22 @@ class TrainConfig:
     discrete: bool = False
     init: str | None = None
     grasps: int = 60
+    dagger_grasps: int | None = None
 
     def __post_init__(self):
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown --algo {self.algo!r}; choose one of {', '.join(ALGORITHMS)}")
         if self.init is not None and not Path(self.init).is_file():
             raise ValueError(f"--init {self.init}: no such model file")
-        if self.init is not None and self.algo in IMITATION:
-            raise ValueError("--init starts an SB3 algorithm from a model; bc starts afresh")
+        if self.init is not None and self.algo == "bc":
+            raise ValueError(
+                "--init starts an SB3 algorithm or dagger from a model; bc starts afresh"
+            )
+        if self.algo == "dagger" and self.init is None:
+            raise ValueError("--algo dagger labels a learned policy's states: give --init PATH "
+                             "(e.g. a --algo bc run's model.zip)")  # fmt: skip
+        if self.dagger_grasps is not None:
+            check_positive_int("dagger_grasps", self.dagger_grasps)
         for name in ("timesteps", "n_envs", "eval_episodes", "particles", "grasps"):
             check_positive_int(name, getattr(self, name))
         for name in ("checkpoint_every", "eval_every", "n_steps"):

@@ -297,3 +297,58 @@ def test_inserting_after_a_poke_is_fitted_to_fail(scripted_states):
     assert (targets[used == 0, COMMIT_ACTION] == 1.0).all()
     assert (targets[used > 0, COMMIT_ACTION] == 0.0).all()
     np.testing.assert_array_equal(targets[:, :COMMIT_ACTION], outcomes[:, :COMMIT_ACTION])
+
+
+def test_dagger_labels_the_states_its_policy_reaches(tmp_path, monkeypatch):
+    import policies.imitation as imitation
+    from policies.learned import LearnedPolicy
+
+    # Budget 3, the env's max_pokes that LearnedPolicy's observation space is built for.
+    base = ImitationConfig(objects=("wrench",), grasps=1, budgets=(3,), particles=1, epochs=5)
+    imitation.train_imitation(base, tmp_path / "bc", progress=False)
+    model = tmp_path / "bc" / "model.zip"
+    dagger = dataclasses.replace(base, init=str(model), dagger_grasps=1)
+    summary = imitation.train_imitation(dagger, tmp_path / "bc", progress=False)
+    assert summary["dagger_states"] == 2  # the states after the policy's first two pokes
+    data = Demonstrations.load(tmp_path / "bc" / "demonstrations.npz")
+    row, second = np.flatnonzero(data.on_policy)
+    assert data.observations["pokes_used"][second, 0] == 2.0
+    assert data.actions[row] == -1 and data.observations["pokes_used"][row, 0] == 1.0
+    # The poke made is the policy's own first choice, so its outcome is the one left out.
+    start = np.flatnonzero(~data.on_policy & (data.observations["pokes_used"][:, 0] == 0))[0]
+    logits = LearnedPolicy("ppo", model)._actor.logits(  # type: ignore[union-attr]
+        {k: v[start] for k, v in data.observations.items()}
+    )
+    logits[COMMIT_ACTION] = -np.inf
+    assert np.flatnonzero(np.isnan(data.outcomes[row])).tolist() == [int(np.argmax(logits))]
+    # Inserting from a learner's state is a real outcome: fitted as it is, not as 0.
+    assert np.isfinite(data.outcomes[row, COMMIT_ACTION])
+    assert fit_targets_of(data)[row, COMMIT_ACTION] == data.outcomes[row, COMMIT_ACTION]
+
+    # In a folder of its own, DAgger reads the demonstrations beside its model.
+    def search(config, grasp):
+        raise AssertionError("searched again")
+
+    monkeypatch.setattr(imitation, "demonstrate", search)
+    again = imitation.train_imitation(dagger, tmp_path / "dagger", progress=False)
+    assert (
+        again["examples"] == summary["examples"] and not (tmp_path / "dagger" / "grasps").exists()
+    )
+    # Another model's states are not mixed into the same folder.
+    other = tmp_path / "other.zip"
+    other.write_bytes(model.read_bytes() + b"\0")
+    with pytest.raises(ValueError, match="another model"):
+        imitation.train_imitation(dataclasses.replace(dagger, init=str(other)), tmp_path / "bc",
+                                  progress=False)  # fmt: skip
+
+
+def fit_targets_of(data):
+    from policies.imitation import fit_targets
+
+    return fit_targets(data)
+
+
+def test_dagger_needs_a_model_to_play():
+    with pytest.raises(ValueError, match="needs init"):
+        ImitationConfig(budgets=(1, 2), dagger_grasps=3)
+    assert main(["train", "--algo", "dagger", "--grasps", "1"]) == 2
