@@ -690,6 +690,7 @@ def train_imitation(
     cache.mkdir(exist_ok=True)
     cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
     demonstrations = collect_demonstrations(config, progress, backend, cache=cache)
+    teacher_inserted = int(demonstrations.inserted.sum())  # the hindsight grasps' alone
     if config.dagger_grasps:
         assert config.init is not None  # ImitationConfig checks it
         demonstrations = Demonstrations.concatenate(
@@ -711,7 +712,7 @@ def train_imitation(
         "examples": int(len(demonstrations.actions)),
         "dagger_states": int(np.asarray(demonstrations.on_policy, bool).sum()),
         "grasps": int(config.grasps),
-        "teacher_inserted": int(demonstrations.inserted.sum()),
+        "teacher_inserted": teacher_inserted,
         "target": config.target,
         "train_accuracy": curve["train_accuracy"][-1],
         "validation_accuracy": curve["validation_accuracy"][-1],

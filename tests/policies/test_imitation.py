@@ -310,6 +310,7 @@ def test_dagger_labels_the_states_its_policy_reaches(tmp_path, monkeypatch):
     dagger = dataclasses.replace(base, init=str(model), dagger_grasps=1)
     summary = imitation.train_imitation(dagger, tmp_path / "bc", progress=False)
     assert summary["dagger_states"] == 2  # the states after the policy's first two pokes
+    assert summary["teacher_inserted"] <= summary["grasps"] == 1  # the search's grasps only
     data = Demonstrations.load(tmp_path / "bc" / "demonstrations.npz")
     row, second = np.flatnonzero(data.on_policy)
     assert data.observations["pokes_used"][second, 0] == 2.0
