@@ -333,3 +333,25 @@ def test_the_shipped_checkpoint_still_loads_and_acts_on_the_keys_it_knows():
         poke = policy.next_poke(step.estimate, 0)
         assert poke is None or poke.tilt_rad >= 0.0
         assert policy.next_poke(step.estimate, 1) is None  # the budget is spent
+
+
+def test_the_shipped_active_touch_policy_pokes_its_budget_without_repeats():
+    """The learned active-touch checkpoint loads, acts in numpy and spends its budget."""
+    from estimation.registry import make_estimator
+    from tacgraph_gym.envs.episode import EpisodeRunner
+    from tacgraph_gym.sim.poke_catalogue import CANONICAL_POKES
+    from tacgraph_gym.sim.world import TactileWorld, WorldConfig
+    from tacgraph_gym.tactile.source import make_tactile_source
+
+    policy = make_policy("ppo:policies/checkpoints/active_touch.zip")
+    assert policy._actor is not None  # the linear model runs without torch's predict
+    with TactileWorld(WorldConfig(object="wrench")) as world:
+        runner = EpisodeRunner(world, make_tactile_source("oracle"), make_estimator("tacgraph"))
+        step = runner.reset(0, np.random.default_rng(0), np.random.default_rng(1))
+        policy.reset(runner.scene, np.random.default_rng(2), budget=3)
+        policy.observe(step.observation)
+        candidates = [named.poke for named in CANONICAL_POKES]
+        chosen = [policy.next_poke(step.estimate, done) for done in range(3)]
+        assert all(poke in candidates for poke in chosen)
+        assert len({candidates.index(poke) for poke in chosen}) == 3  # never the same twice
+        assert policy.next_poke(step.estimate, 3) is None  # the budget is spent
