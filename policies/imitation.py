@@ -60,7 +60,6 @@ __all__ = [
     "demonstrate",
     "demonstrate_on_policy",
     "fit_targets",
-    "fitted_outcomes",
     "fold_input_scaling",
     "reference_success",
     "train_imitation",
@@ -360,9 +359,7 @@ def demonstrate_on_policy(
         observation, _ = env.reset(seed=seed)
         made: tuple[int, ...] = ()
         for _ in range(config.max_budget - 1):
-            logits = actor.logits(observation)
-            logits[[*made, COMMIT_ACTION]] = -np.inf
-            made = (*made, int(np.argmax(logits)))
+            made = (*made, _learner_poke(actor, observation, made))
             observation, _, terminated, _, _ = env.step(made[-1])
             if terminated:
                 break
@@ -380,12 +377,17 @@ def demonstrate_on_policy(
                 if budget > len(prefix):
                     rows.append(_Decision(seen, -1, grasp, budget, outcomes))
             if len(prefix) == config.max_budget - 1:
-                logits = actor.logits(seen)
-                logits[[*prefix, COMMIT_ACTION]] = -np.inf
-                inserted = bool(outcomes[int(np.argmax(logits))] == 1.0)
+                inserted = bool(outcomes[_learner_poke(actor, seen, prefix)] == 1.0)
     finally:
         env.close()
     return rows, inserted
+
+
+def _learner_poke(actor: Any, observation: dict[str, np.ndarray], made: tuple[int, ...]) -> int:
+    """The learner's next poke in DAgger: its largest logit among the pokes not made yet."""
+    logits = actor.logits(observation)
+    logits[[*made, COMMIT_ACTION]] = -np.inf
+    return int(np.argmax(logits))
 
 
 def collect_demonstrations(
@@ -484,7 +486,7 @@ def behaviour_cloning(
     import torch
     from stable_baselines3 import PPO
 
-    played = fitted_outcomes(demonstrations)
+    played = np.isfinite(demonstrations.outcomes)
     if config.target == "outcomes" and not played.any():
         raise ValueError(
             "these demonstrations keep no outcomes (saved by an older version): collect them "
@@ -513,7 +515,7 @@ def behaviour_cloning(
             tensors[key] = ((value.reshape(len(value), -1) - mean) / scale).reshape(value.shape)
     actions = torch.as_tensor(demonstrations.actions, dtype=torch.long)
     mask = torch.as_tensor(played)
-    outcomes = torch.as_tensor(fit_targets(demonstrations))
+    targets = torch.as_tensor(fit_targets(demonstrations))
     train_index = torch.as_tensor(np.flatnonzero(~held_out))
     valid_index = torch.as_tensor(np.flatnonzero(held_out))
     optimizer = torch.optim.AdamW(
@@ -544,7 +546,7 @@ def behaviour_cloning(
             playable = mask[index]
             rows = playable.any(dim=1)
             chosen = logits.masked_fill(~playable, -torch.inf).argmax(dim=1, keepdim=True)
-            won = outcomes[index].gather(1, chosen)[:, 0]
+            won = targets[index].gather(1, chosen)[:, 0]
             success = float(won[rows].mean()) if bool(rows.any()) else float("nan")
             return accuracy, success
 
@@ -552,7 +554,7 @@ def behaviour_cloning(
         logits = logits_of(train_index)
         if config.target == "outcomes":
             losses = torch.nn.functional.binary_cross_entropy_with_logits(
-                logits, outcomes[train_index], reduction="none"
+                logits, targets[train_index], reduction="none"
             )
             loss = losses[mask[train_index]].mean()
         else:
@@ -599,14 +601,6 @@ def fold_input_scaling(policy: Any, scaling: dict[str, tuple[Any, Any]]) -> None
             layer.weight.copy_(weight)
 
 
-def fitted_outcomes(demonstrations: Demonstrations) -> np.ndarray:
-    """(N, 8) bool: the outcomes the fit uses (module docstring): every one played.
-
-    Inserting after k >= 1 pokes is among them, but :func:`fit_targets` replaces its label.
-    """
-    return np.isfinite(demonstrations.outcomes)
-
-
 def fit_targets(demonstrations: Demonstrations) -> np.ndarray:
     """(N, 8) float32: what each action's logit is fitted to (NaN as 0; masked anyway).
 
@@ -624,10 +618,10 @@ def fit_targets(demonstrations: Demonstrations) -> np.ndarray:
 def reference_success(demonstrations: Demonstrations) -> dict[str, float]:
     """How often a random action and the best one in hindsight insert.
 
-    Over the decisions with outcomes (:func:`fitted_outcomes`): ``random`` is the mean
+    Over the decisions with outcomes: ``random`` is the mean
     outcome of the actions from each state, ``hindsight`` whether any of them inserted.
     """
-    played = fitted_outcomes(demonstrations)
+    played = np.isfinite(demonstrations.outcomes)
     rows = played.any(axis=1)
     if not rows.any():
         return {"random": float("nan"), "hindsight": float("nan")}

@@ -17,7 +17,7 @@ from policies.imitation import (
     ImitationConfig,
     behaviour_cloning,
     collect_demonstrations,
-    fitted_outcomes,
+    fit_targets,
     reference_success,
 )
 from policies.scripted import make_policy
@@ -48,14 +48,19 @@ def scripted_states():
     env.close()
 
 
+def _assert_acts_as_the_teacher(model, demonstrations):
+    """SB3's deterministic action on each demonstrated state is the teacher's."""
+    for index, action in enumerate(demonstrations.actions):
+        observation = {key: value[index] for key, value in demonstrations.observations.items()}
+        assert int(model.predict(observation, deterministic=True)[0]) == action
+
+
 def test_cloning_a_fixed_teacher_reproduces_its_choices(scripted_states):
     env, demonstrations = scripted_states
     config = ImitationConfig(epochs=150, hidden=(32, 32), target="teacher")
     model, curve = behaviour_cloning(demonstrations, config, env)
     assert curve["train_accuracy"][-1] == 1.0 and curve["train_loss"][-1] < curve["train_loss"][0]
-    for index, action in enumerate(demonstrations.actions):
-        observation = {key: value[index] for key, value in demonstrations.observations.items()}
-        assert int(model.predict(observation, deterministic=True)[0]) == action
+    _assert_acts_as_the_teacher(model, demonstrations)
 
 
 def test_fitting_the_outcomes_chooses_the_action_that_inserted(scripted_states):
@@ -63,9 +68,7 @@ def test_fitting_the_outcomes_chooses_the_action_that_inserted(scripted_states):
     config = ImitationConfig(epochs=200, hidden=(32, 32), target="outcomes")
     model, curve = behaviour_cloning(demonstrations, config, env)
     assert curve["train_success"][-1] == 1.0 and curve["train_loss"][-1] < curve["train_loss"][0]
-    for index, action in enumerate(demonstrations.actions):
-        observation = {key: value[index] for key, value in demonstrations.observations.items()}
-        assert int(model.predict(observation, deterministic=True)[0]) == action
+    _assert_acts_as_the_teacher(model, demonstrations)
     # One action of eight inserts from each state: a random one 1/8 of the time.
     assert reference_success(demonstrations) == {"random": 0.125, "hindsight": 1.0}
     # The logits are log-odds of success, fitted level and all: near 1 for the action that
@@ -75,7 +78,7 @@ def test_fitting_the_outcomes_chooses_the_action_that_inserted(scripted_states):
 
     actor = DiscreteActor.of(model.policy)
     assert actor is not None
-    fitted = fitted_outcomes(demonstrations)
+    fitted = np.isfinite(demonstrations.outcomes)
     for index, action in enumerate(demonstrations.actions):
         logits = actor.logits({k: v[index] for k, v in demonstrations.observations.items()})
         probability = 1.0 / (1.0 + np.exp(-logits))
@@ -287,8 +290,6 @@ def test_a_backend_resuming_a_cache_files_each_grasp_under_its_own_index(tmp_pat
 
 
 def test_inserting_after_a_poke_is_fitted_to_fail(scripted_states):
-    from policies.imitation import fit_targets
-
     _, demonstrations = scripted_states
     outcomes = demonstrations.outcomes.copy()
     outcomes[:, COMMIT_ACTION] = 1.0  # as if inserting had succeeded from every state
@@ -324,7 +325,7 @@ def test_dagger_labels_the_states_its_policy_reaches(tmp_path, monkeypatch):
     assert np.flatnonzero(np.isnan(data.outcomes[row])).tolist() == [int(np.argmax(logits))]
     # Inserting from a learner's state is a real outcome: fitted as it is, not as 0.
     assert np.isfinite(data.outcomes[row, COMMIT_ACTION])
-    assert fit_targets_of(data)[row, COMMIT_ACTION] == data.outcomes[row, COMMIT_ACTION]
+    assert fit_targets(data)[row, COMMIT_ACTION] == data.outcomes[row, COMMIT_ACTION]
 
     # In a folder of its own, DAgger reads the demonstrations beside its model.
     def search(config, grasp):
@@ -341,12 +342,6 @@ def test_dagger_labels_the_states_its_policy_reaches(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="another model"):
         imitation.train_imitation(dataclasses.replace(dagger, init=str(other)), tmp_path / "bc",
                                   progress=False)  # fmt: skip
-
-
-def fit_targets_of(data):
-    from policies.imitation import fit_targets
-
-    return fit_targets(data)
 
 
 def test_dagger_needs_a_model_to_play():
