@@ -272,6 +272,17 @@ def _headline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_field(text: str) -> tuple[str, Any]:
+    """``FIELD=VALUE`` as (field, value): VALUE read as JSON (2, 0.5, true, null), else a string."""
+    name, equals, value = text.partition("=")
+    if not equals or not name:
+        raise argparse.ArgumentTypeError(f"{text!r}: write FIELD=VALUE, e.g. max_pokes=2")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     from policies.train import TrainConfig
 
@@ -291,6 +302,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         init=args.init,
         grasps=args.grasps,
         dagger_grasps=args.dagger_grasps,
+        env=tuple(args.env),
     )
 
 
@@ -1066,6 +1078,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="dagger: grasps the --init policy plays for its own states (default: --grasps)",
+    )
+    train.add_argument(
+        "--env",
+        action="append",
+        type=_env_field,
+        default=[],
+        metavar="FIELD=VALUE",
+        help="another field of the training and evaluation envs (PegInsertionConfig), "
+        "repeatable: e.g. --env max_pokes=2 --env clearance_mm=2 --env information_weight=0",
     )
     train.add_argument(
         "--bc-target",

@@ -10,7 +10,8 @@ writes, in ``--out``:
 - ``checkpoints/model_<steps>_steps.zip`` (with ``model_replay_buffer_<steps>_steps.npz``
   for the off-policy algorithms): every ``checkpoint_every`` steps and at the end;
 - ``eval/evaluations.npz``: SB3's evaluation log (``timesteps``, ``results``,
-  ``ep_lengths``, ``successes``), every ``eval_every`` steps and at the end;
+  ``ep_lengths``, ``successes``), before the first step, every ``eval_every`` steps and at
+  the end, each on the same grasps;
 - ``monitor/<env>.monitor.csv``: every training episode (return, length, time);
 - ``tb/``: TensorBoard logs; ``config.json``: the :class:`TrainConfig`;
 - ``learning_curve.png``: evaluation return and insertion success rate over steps.
@@ -65,8 +66,45 @@ POINTS_PER_RUN = 10
 #: The fields a resumed run must share with the run it continues (the checkpoint, the Monitor
 #: logs and the carried evaluations depend on them); the others may change.
 _FIXED_ON_RESUME = (
-    "algo", "n_envs", "seed", "object", "particles", "eval_episodes", "n_steps", "discrete",
+    "algo", "n_envs", "seed", "object", "particles", "eval_episodes", "n_steps", "discrete", "env",
 )  # fmt: skip
+#: The env fields a training run sets from its own options (``--object``, ``--particles``).
+RUN_ENV_FIELDS = ("object", "estimator_kwargs", "score_steps")
+
+
+def check_env_fields(fields: Any) -> tuple[tuple[str, Any], ...]:
+    """``fields`` as (name, value) pairs of a valid PegInsertionConfig, or ValueError saying why.
+
+    Values must be JSON scalars (numbers, strings, booleans, None), the form ``--env
+    NAME=VALUE`` gives and ``config.json`` keeps.
+    """
+    import dataclasses
+
+    from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
+
+    try:
+        pairs = tuple((str(name), value) for name, value in fields)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"env must be (name, value) pairs, got {fields!r}") from error
+    known = {field.name for field in dataclasses.fields(PegInsertionConfig)}
+    names = [name for name, _ in pairs]
+    for name, value in pairs:
+        if name not in known:
+            raise ValueError(
+                f"--env {name}: not a PegInsertionConfig field; choose from "
+                f"{', '.join(sorted(known - set(RUN_ENV_FIELDS)))}"
+            )
+        if name in RUN_ENV_FIELDS:
+            raise ValueError(f"--env {name}: set by the run itself (--object, --particles)")
+        if names.count(name) > 1:
+            raise ValueError(f"--env {name}: given twice")
+        if value is not None and not isinstance(value, (bool, int, float, str)):
+            raise ValueError(f"--env {name}={value!r}: a number, string, true/false or null")
+    try:
+        PegInsertionConfig(**dict(pairs))
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"--env: {error}") from error
+    return pairs
 
 
 @dataclass(frozen=True)
@@ -95,6 +133,11 @@ class TrainConfig:
         grasps: ``bc`` and ``dagger``: the demonstration grasps (:mod:`policies.imitation`).
         dagger_grasps: ``dagger``: the grasps the ``init`` policy plays for its own states
             (None: ``grasps``).
+        env: Other :class:`~tacgraph_gym.envs.peg_insertion.PegInsertionConfig` fields of the
+            training and evaluation envs, as (name, value) pairs: e.g. ``(("max_pokes", 2),
+            ("clearance_mm", 2.0), ("information_weight", 0.0))`` trains at a budget of 2
+            pokes and 2 mm clearance on the success bonus and the poke cost alone. The fields
+            this run sets itself (:data:`RUN_ENV_FIELDS`) are refused.
 
     Raises:
         ValueError: For an unknown algorithm or a count that is not a positive integer.
@@ -115,6 +158,7 @@ class TrainConfig:
     init: str | None = None
     grasps: int = 60
     dagger_grasps: int | None = None
+    env: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self):
         if self.algo not in ALGORITHMS:
@@ -135,6 +179,7 @@ class TrainConfig:
         for name in ("checkpoint_every", "eval_every", "n_steps"):
             if getattr(self, name) is not None:
                 check_positive_int(name, getattr(self, name))
+        object.__setattr__(self, "env", check_env_fields(self.env))
 
     @property
     def checkpoint_interval(self) -> int:
@@ -194,7 +239,7 @@ def import_sb3() -> ModuleType:
 
 
 def env_kwargs(config: TrainConfig) -> dict[str, Any]:
-    """The env's fields for a training run: its object and K, no per-step scoring.
+    """The env's fields for a training run: ``config.env``, its object and K, no per-step scoring.
 
     Training reads no per-step errors from ``info``, so the env scores only the last step
     of each episode (``score_steps=False``). ``tacgraph bench`` times this configuration.
@@ -202,6 +247,7 @@ def env_kwargs(config: TrainConfig) -> dict[str, Any]:
     from estimation.tacgraph.config import TacGraphConfig
 
     return {
+        **dict(config.env),
         "object": config.object,
         "estimator_kwargs": {"config": TacGraphConfig(particles=config.particles)},
         "score_steps": False,
@@ -340,7 +386,7 @@ def _check_resumable(config: TrainConfig, out: Path) -> None:
     if not path.exists():
         return
     earlier = json.loads(path.read_text())
-    now = asdict(config)
+    now = json.loads(json.dumps(asdict(config), default=str))  # as config.json holds it
     changed = [
         f"{name} was {earlier[name]!r}, now {now[name]!r}"
         for name in _FIXED_ON_RESUME
@@ -430,7 +476,7 @@ def train(
         monitor_kwargs["override_existing"] = False
         try:
             eval_env = make_vec_env(
-                env_id, n_envs=1, seed=config.seed + 10_000, env_kwargs=kwargs_of_env
+                env_id, n_envs=1, seed=eval_seed_of(config), env_kwargs=kwargs_of_env
             )
         except BaseException:
             env.close()
@@ -640,6 +686,11 @@ def _stop_callback(request: _StopRequest) -> BaseCallback:
     return StopOnSignal()
 
 
+def eval_seed_of(config: TrainConfig) -> int:
+    """The seed of the evaluation env's grasps, the same at every evaluation of a run."""
+    return config.seed + 10_000
+
+
 def _final_eval_callback(
     config: TrainConfig,
     out: Path,
@@ -649,24 +700,41 @@ def _final_eval_callback(
 ) -> EvalCallback:
     """SB3's EvalCallback, which starts from ``earlier`` and also evaluates as training ends.
 
+    A new run is evaluated before its first step too, so the curve starts from the initial
+    (e.g. ``--init``) policy. Every evaluation plays the same grasps (the eval env reseeded
+    with ``eval_seed``), so the points differ by the policy alone, not by the grasps drawn.
     SB3 rewrites ``evaluations.npz`` from its own lists at each evaluation, so a resumed run's
     callback starts with the earlier points in them; its best return starts at theirs, so
     ``best_model.zip`` is replaced only by a better one.
     """
     from stable_baselines3.common.callbacks import EvalCallback
 
+    eval_seed = eval_seed_of(config)
+
     class FinalEval(EvalCallback):
+        def _on_step(self) -> bool:
+            if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+                self.eval_env.seed(eval_seed)  # every evaluation plays the same grasps
+            return super()._on_step()
+
+        def _on_training_start(self) -> None:
+            if self.model.num_timesteps == 0 and not self.evaluations_timesteps:
+                self._evaluate_now()  # the curve starts where the policy starts
+
         def _on_training_end(self) -> None:
             self.num_timesteps = self.model.num_timesteps
             if request is not None and request.signal is not None:
                 return  # stopped by a signal: checkpoint and go, the resumed run evaluates
             if self.evaluations_timesteps[-1:] != [self.num_timesteps]:
-                # The parent evaluates when n_calls is a multiple of eval_freq: make it one.
-                every, self.eval_freq = self.eval_freq, max(1, self.n_calls)
-                try:
-                    self._on_step()
-                finally:
-                    self.eval_freq = every
+                self._evaluate_now()
+
+        def _evaluate_now(self) -> None:
+            # The parent evaluates when n_calls is a multiple of eval_freq: make it one.
+            every, self.eval_freq = self.eval_freq, max(1, self.n_calls)
+            try:
+                self._on_step()
+            finally:
+                self.eval_freq = every
 
     callback = FinalEval(
         eval_env,

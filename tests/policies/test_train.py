@@ -22,6 +22,8 @@ from policies.cli import main
 from policies.train import (
     Evaluations,
     TrainConfig,
+    _final_eval_callback,
+    env_kwargs,
     interval_for,
     latest_checkpoint,
     learning_curve_figure,
@@ -64,8 +66,8 @@ def test_a_short_run_writes_checkpoints_evaluations_and_a_curve(short_run):
     assert latest_checkpoint(out) == (out / "checkpoints" / "model_16_steps.zip", 16)
     assert len(list((out / "checkpoints").glob("model_*_steps.zip"))) == 8  # every 2 steps
     with np.load(out / "eval" / "evaluations.npz") as data:
-        assert list(data["timesteps"]) == [2, 4, 6, 8, 10, 12, 14, 16]
-        assert data["results"].shape == data["successes"].shape == (8, 1)
+        assert list(data["timesteps"]) == [0, 2, 4, 6, 8, 10, 12, 14, 16]  # 0: the start
+        assert data["results"].shape == data["successes"].shape == (9, 1)
     assert (out / "learning_curve.png").read_bytes().startswith(b"\x89PNG")
     assert json.loads((out / "config.json").read_text())["timesteps"] == 16
     assert message.startswith("PPO on TacGraph/PegInsertion-v0, wrench, 16 steps: trained to step")
@@ -73,7 +75,7 @@ def test_a_short_run_writes_checkpoints_evaluations_and_a_curve(short_run):
         assert str(out / name) in message and (out / name).exists()
     for name in ("best_model.zip", "learning_curve.png", "config.json", "monitor", "tb"):
         assert str(out / name) in message and (out / name).exists()
-    assert "8 evaluations of 1 episode" in message and "8 checkpoints" in message
+    assert "9 evaluations of 1 episode" in message and "8 checkpoints" in message
 
 
 def test_the_trained_model_acts_and_is_an_evaluation_policy(short_run):
@@ -139,7 +141,7 @@ def test_resume_appends_to_the_monitor_log_and_keeps_the_evaluations(short_run, 
     evaluations = load_evaluations(out / "eval" / "evaluations.npz")
     assert list(evaluations.timesteps) == [*earlier.timesteps, 20, 24]
     assert np.array_equal(evaluations.results[: len(earlier.timesteps)], earlier.results)
-    assert evaluations.successes is not None and len(evaluations.successes) == 10
+    assert evaluations.successes is not None and len(evaluations.successes) == 11
     assert latest_checkpoint(out)[1] == 24
 
 
@@ -185,6 +187,49 @@ def test_bad_training_requests_are_clear_errors(tmp_path, capsys):
     (run / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
     code = main(["train", "--out", str(run), "--n-envs", "2", "--resume", "--timesteps", "16"])
     assert code == 2 and "n_envs was 1, now 2" in capsys.readouterr().err
+    code = main(["train", "--out", str(run), "--n-envs", "1", "--resume", "--env", "max_pokes=2"])
+    assert code == 2 and "env was [], now [['max_pokes', 2]]" in capsys.readouterr().err
+
+
+def test_every_evaluation_plays_the_same_grasps(tmp_path):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+
+    config = TrainConfig(n_envs=1, particles=2, eval_episodes=2, out=str(tmp_path))
+    env = make_vec_env("TacGraph/PegInsertion-v0", n_envs=1, env_kwargs=env_kwargs(config))
+    model = PPO("MultiInputPolicy", env, n_steps=8, batch_size=8, seed=0)
+    model.set_logger(configure(None, []))
+    callback = _final_eval_callback(config, tmp_path, env, None)
+    callback.init_callback(model)
+    callback._evaluate_now()
+    env.reset()  # the env moves on, as training moves it, between evaluations
+    callback._evaluate_now()
+    first, second = callback.evaluations_results
+    # The information term makes every grasp's return its own: equal returns, equal grasps.
+    assert len(set(first)) == 2 and first == second
+    env.close()
+
+
+def test_env_fields_reach_the_training_env_and_bad_ones_are_refused(tmp_path, capsys):
+    config = TrainConfig(env=(("max_pokes", 2), ("information_weight", 0)))
+    kwargs = env_kwargs(config)
+    assert kwargs["max_pokes"] == 2 and kwargs["information_weight"] == 0
+    assert kwargs["object"] == config.object and kwargs["score_steps"] is False
+    for env, match in [
+        ((("max_poke", 2),), "not a PegInsertionConfig field.*max_pokes"),
+        ((("object", "cylinder"),), "set by the run itself"),
+        ((("max_pokes", -1),), "max_pokes"),
+        ((("poke_cost", 1.0), ("poke_cost", 2.0)), "given twice"),
+        ((("render_size_px", [4, 4]),), "a number, string"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(env=env)
+    argv = ["train", "--out", str(tmp_path / "run"), "--timesteps", "8"]
+    assert main([*argv, "--env", "max_pokes"]) == 2
+    assert "FIELD=VALUE" in capsys.readouterr().err
+    assert main([*argv, "--env", "clearance_mm=-2"]) == 2
+    assert "clearance_mm" in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
 @pytest.mark.slow
