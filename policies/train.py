@@ -78,14 +78,16 @@ def check_env_fields(fields: Any) -> tuple[tuple[str, Any], ...]:
     Values must be JSON scalars (numbers, strings, booleans, None), the form ``--env
     NAME=VALUE`` gives and ``config.json`` keeps.
     """
-    import dataclasses
-
-    from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
-
     try:
         pairs = tuple((str(name), value) for name, value in fields)
     except (TypeError, ValueError) as error:
         raise ValueError(f"env must be (name, value) pairs, got {fields!r}") from error
+    if not pairs:
+        return pairs  # nothing to check: the CLI's defaults import no simulator
+    import dataclasses
+
+    from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
+
     known = {field.name for field in dataclasses.fields(PegInsertionConfig)}
     names = [name for name, _ in pairs]
     for name, value in pairs:
