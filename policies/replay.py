@@ -30,7 +30,7 @@ from estimation.registry import ESTIMATORS
 from estimation.validate import check_choice
 from policies.evaluation.config import EvaluationConfig
 from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult
-from policies.evaluation.rngs import episode_rngs
+from policies.evaluation.rngs import SHARED_KEYS, episode_rngs
 from policies.stamp import Stamp
 from tacgraph_gym.envs.recording import Recording, read_recording
 from tacgraph_gym.envs.scoring import EpisodeStep, StepScorer
@@ -94,9 +94,10 @@ def replay_episode(
     start = time.perf_counter()
     names = recording.episode
     source_name = names["tactile"] if tactile == "recorded" else tactile
+    keyed_by_policy = None if names.get("rng_keys") == SHARED_KEYS else names["policy"]
     sensor_rng, estimator_rng = episode_rngs(
         int(names["seed"]), names["object"], estimator, names["regime"], source_name,
-        names["policy"],
+        keyed_by_policy,
     )  # fmt: skip
     source = None
     if tactile == "learned":

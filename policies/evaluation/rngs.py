@@ -9,19 +9,43 @@ import zlib
 
 import numpy as np
 
-__all__ = ["episode_rngs", "policy_rng"]
+__all__ = ["SHARED_KEYS", "episode_rngs", "policy_rng"]
+
+#: A recording's ``rng_keys``: its generators were keyed without the policy (see
+#: :func:`episode_rngs`). Recordings without it were keyed with the policy's name.
+SHARED_KEYS = "shared-across-policies"
 
 
 def episode_rngs(
-    episode_seed: int, object_name: str, estimator: str, regime: str, tactile: str, policy: str
+    episode_seed: int,
+    object_name: str,
+    estimator: str,
+    regime: str,
+    tactile: str,
+    policy: str | None = None,
 ) -> tuple[np.random.Generator, np.random.Generator]:
-    """The (tactile-source, estimator) generators of one episode (see the module docstring).
+    """The (tactile-source, estimator) generators of one episode.
 
-    Keys are ``zlib.crc32`` of the "|"-joined names, so they are stable across processes and
-    Python versions (``hash()`` of a string is not).
+    Keyed by the episode seed and the names, not by the policy: every policy of a grasp sees
+    the same sensor noise and the estimator the same draws, so two policies that make the
+    same pokes get the same episode, and a difference between policies is their choices'
+    alone (common random numbers). The tactile source's generator is not keyed by the
+    estimator either, so every estimator sees the same observations. Keys are
+    ``zlib.crc32`` of the "|"-joined names, so they are stable across processes and Python
+    versions (``hash()`` of a string is not).
+
+    Args:
+        episode_seed: The episode's grasp seed.
+        object_name: The object's label.
+        estimator: The estimator's name.
+        regime: The regime's name.
+        tactile: The tactile source's name.
+        policy: Key by this policy's name too, as episodes recorded before the generators
+            were shared were keyed (a recording without ``rng_keys``); None: shared.
     """
-    return _keyed_rng(episode_seed, object_name, regime, tactile, policy), _keyed_rng(
-        episode_seed, object_name, estimator, regime, tactile, policy
+    names = () if policy is None else (policy,)
+    return _keyed_rng(episode_seed, object_name, regime, tactile, *names), _keyed_rng(
+        episode_seed, object_name, estimator, regime, tactile, *names
     )
 
 

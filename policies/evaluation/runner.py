@@ -20,13 +20,15 @@ each runs once per grasp for all budgets together::
 
 Repeatability: episode i of every (object, regime) grasps with seed ``seed + i``, so every
 estimator and policy sees the same grasps. The tactile source's noise comes from its own
-generator keyed by (episode seed, object, regime, tactile source, policy), not by the estimator:
-the paper ran every method on the same logged data, and so does this. The estimator's
-generator is keyed by (episode seed, object, estimator, regime, tactile source, policy), the
-policy's by (episode seed, object, regime, tactile source, policy). None depends on the order
-of the runs or on the worker, so ``workers=W`` gives what ``workers=1`` gives, bit for bit (the
-timing fields aside); each episode also runs in a world of its own, so none depends on the one
-run before it.
+generator keyed by (episode seed, object, regime, tactile source), neither by the estimator
+nor by the policy: the paper ran every method on the same logged data, and so does this. The
+estimator's generator is keyed by (episode seed, object, estimator, regime, tactile source),
+not by the policy, so policies that make the same pokes get the same episode and differ by
+their choices alone (:func:`~policies.evaluation.rngs.episode_rngs`); the policy's own
+generator is keyed by (episode seed, object, regime, tactile source, policy). None depends on
+the order of the runs or on the worker, so ``workers=W`` gives what ``workers=1`` gives, bit for
+bit (the timing fields aside); each episode also runs in a world of its own, so none depends on
+the one run before it.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ from policies.evaluation.config import BEST_FIXED, HINDSIGHT, EvaluationConfig, 
 from policies.evaluation.hindsight import hindsight_best
 from policies.evaluation.journal import Journal
 from policies.evaluation.results import EpisodeResult, EvaluationResult, StepResult, _jsonable
-from policies.evaluation.rngs import episode_rngs, policy_rng
+from policies.evaluation.rngs import SHARED_KEYS, episode_rngs, policy_rng
 from policies.scripted import make_policy
 from policies.stamp import Stamp
 from tacgraph_gym.envs.episode import EpisodeRunner, EpisodeStep
@@ -166,7 +168,7 @@ def _play(
     start = time.perf_counter()
     label = object_label(task.object_spec)
     sensor_rng, estimator_rng = episode_rngs(
-        task.seed, label, task.estimator, task.regime, config.tactile, task.policy
+        task.seed, label, task.estimator, task.regime, config.tactile
     )
     sensors = config.sensors(task.seed)
     source = config.tactile_source(sensors)
@@ -289,7 +291,8 @@ def _record(
     assert extras.record_dir is not None
     episode = {"object": label, "estimator": task.estimator, "regime": task.regime,
                "tactile": config.tactile, "policy": task.policy, "seed": task.seed,
-               "budget": budget, "clearance_mm": task.clearance_mm}  # fmt: skip
+               "budget": budget, "clearance_mm": task.clearance_mm,
+               "rng_keys": SHARED_KEYS}  # fmt: skip
     recording = Recording(
         episode=episode,
         object_mesh=world.object.mesh,

@@ -90,7 +90,8 @@ class Recording:
 
     Attributes:
         episode: ``object``, ``estimator``, ``regime``, ``tactile``, ``policy``, ``seed``,
-            ``budget``, ``clearance_mm``.
+            ``budget``, ``clearance_mm``; optionally ``rng_keys`` (how the evaluation keyed
+            its generators: :data:`policies.evaluation.rngs.SHARED_KEYS`).
         object_mesh: The object, object frame, m.
         environment_mesh: The environment, world frame, m.
         steps: t = 0 (the grasp), then one per poke.

@@ -4,7 +4,9 @@ the stamp, and the README's headline block."""
 from __future__ import annotations
 
 import json
+import zlib
 
+import numpy as np
 import pytest
 
 from policies.cli import main
@@ -191,12 +193,37 @@ def test_objects_expand_and_are_named():
 
 
 def test_tactile_noise_is_shared_across_estimators_but_not_episodes():
-    sensor, estimator = episode_rngs(3, "wrench", "tacgraph", "tactile", "oracle", "scripted")
-    sensor_icp, estimator_icp = episode_rngs(3, "wrench", "icp", "tactile", "oracle", "scripted")
-    sensor_next, _ = episode_rngs(4, "wrench", "tacgraph", "tactile", "oracle", "scripted")
+    sensor, estimator = episode_rngs(3, "wrench", "tacgraph", "tactile", "oracle")
+    sensor_icp, estimator_icp = episode_rngs(3, "wrench", "icp", "tactile", "oracle")
+    sensor_next, _ = episode_rngs(4, "wrench", "tacgraph", "tactile", "oracle")
     draws = [rng.random() for rng in (sensor, estimator, sensor_icp, estimator_icp, sensor_next)]
     assert draws[0] == draws[2]  # the same observations for every estimator
     assert len(set(draws[:2] + draws[3:])) == 4
+    # Recordings made before the generators were shared were keyed by the policy too.
+    old_sensor, old_estimator = episode_rngs(3, "wrench", "tacgraph", "tactile", "oracle", "random")
+    assert {old_sensor.random(), old_estimator.random()}.isdisjoint(draws)
+    # ... exactly as they were: old recordings keep replaying bit for bit.
+    key = zlib.crc32(b"wrench|tacgraph|tactile|oracle|random")
+    old_estimator = episode_rngs(3, "wrench", "tacgraph", "tactile", "oracle", "random")[1]
+    assert old_estimator.random() == np.random.default_rng([3, key]).random()
+
+
+def test_policies_that_make_the_same_pokes_get_the_same_episode():
+    """Common random numbers: a difference between policies is their choices' alone."""
+    from policies.evaluation.runner import _play, _preflight, _Task
+    from tacgraph_gym.sim.poke_catalogue import PAPER_POKES
+
+    config = EvaluationConfig(objects=("wrench",), episodes=1, seed=5, workers=1)
+    specs = _preflight(config)
+    episodes = [
+        _play(config, specs, _Task("wrench", "tactile", 3.0, (1,), "tacgraph", policy, 5), 1,
+              (PAPER_POKES[1],))
+        for policy in ("scripted", "random", "hindsight")
+    ]  # fmt: skip
+    first = episodes[0]
+    for other in episodes[1:]:
+        assert other.final_add_mm == first.final_add_mm and other.inserted == first.inserted
+        assert [s.add_mm for s in other.steps] == [s.add_mm for s in first.steps]
 
 
 @pytest.mark.parametrize(
@@ -313,6 +340,13 @@ def test_budgets_and_clearances_with_the_references(tmp_path):
     assert {(e["budget"], e["clearance_mm"]) for e in episodes.values()} == {(1, 2.0)}
     assert len(episodes["scripted"]["pokes"]) == 1 and len(episodes["random"]["pokes"]) == 1
     assert len(episodes["hindsight"]["pokes"]) <= 1
+
+    # The same noise for every policy: exhaustive at budget 1 over the canonical pokes (the
+    # paper's among them), hindsight is a true ceiling of the scripted poke.
+    def key(episode):
+        return (episode["inserted"], -episode["final_add_mm"])
+
+    assert key(episodes["hindsight"]) >= key(episodes["scripted"])
     markdown = evaluation_markdown(
         run_evaluation(
             EvaluationConfig(
