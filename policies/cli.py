@@ -360,13 +360,15 @@ def _train(args: argparse.Namespace) -> int:
     if run.replay_buffer is not None:
         rows.append((run.replay_buffer, "its replay buffer"))
     if run.best_model is not None:
-        rows.append((run.best_model, "the model of the best mean evaluation return so far"))
+        rows.append(
+            (run.best_model, "the model of the best mean evaluation return (step 0's included)")
+        )
     rows += [
         (
             run.evaluations,
             f"{_count(run.evaluation_points, 'evaluation')} of "
-            f"{_count(config.eval_episodes, 'episode')} (every {run.eval_every} steps "
-            "and at the end)",
+            f"{_count(config.eval_episodes, 'episode')} on the same grasps (at the start, "
+            f"every {run.eval_every} steps and at the end)",
         ),
         (run.curve, "evaluation return and success rate over steps"),
         (run.config_path, "this run's config"),
@@ -1086,7 +1088,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="FIELD=VALUE",
         help="another field of the training and evaluation envs (PegInsertionConfig), "
-        "repeatable: e.g. --env max_pokes=2 --env clearance_mm=2 --env information_weight=0",
+        "repeatable: e.g. --env clearance_mm=2 --env information_weight=0 --env poke_cost=0.5",
     )
     train.add_argument(
         "--bc-target",

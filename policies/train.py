@@ -182,6 +182,11 @@ class TrainConfig:
             if getattr(self, name) is not None:
                 check_positive_int(name, getattr(self, name))
         object.__setattr__(self, "env", check_env_fields(self.env))
+        if self.env and self.algo in IMITATION:
+            raise ValueError(
+                f"--env sets the env of an SB3 run; --algo {self.algo} demonstrates in the "
+                "discrete env at its own settings (policies.imitation.ImitationConfig)"
+            )
 
     @property
     def checkpoint_interval(self) -> int:
@@ -720,6 +725,7 @@ def _final_eval_callback(
             return super()._on_step()
 
         def _on_training_start(self) -> None:
+            super()._on_training_start()
             if self.model.num_timesteps == 0 and not self.evaluations_timesteps:
                 self._evaluate_now()  # the curve starts where the policy starts
 

@@ -91,6 +91,11 @@ class EvaluationConfig:
         simulate_return: Simulate each poke's move back and the object's return to rest
             (:class:`~tacgraph_gym.sim.world.MotionConfig`); False places it at rest, the
             faster path (``tacgraph agreement`` compares the two).
+        rngs_by_policy: Key the tactile source's and the estimator's generators by the
+            policy's name too, as runs before they were shared did (a results file without
+            the field is read so); False, the default: every policy of a grasp sees the same
+            noise and draws (:func:`~policies.evaluation.rngs.episode_rngs`). Runs that
+            differ here are not merged.
         check_files: Check that mesh files and trained models exist and load (False: a
             config read back from a results file that another machine made).
 
@@ -114,6 +119,7 @@ class EvaluationConfig:
     sensor_band: tuple[float, float] | None = None
     marker_field: str = "renderer"
     simulate_return: bool = False
+    rngs_by_policy: bool = False
     check_files: InitVar[bool] = True
 
     def __post_init__(self, check_files: bool):
@@ -176,6 +182,8 @@ class EvaluationConfig:
         fields = dict(data)
         # A file from before the field existed ran the simulated return, the only path then.
         fields.setdefault("simulate_return", True)
+        # ... and keyed its generators by the policy.
+        fields.setdefault("rngs_by_policy", True)
         try:
             if "oracle_noise" in fields:
                 fields["oracle_noise"] = OracleNoiseConfig(**fields["oracle_noise"])

@@ -36,7 +36,9 @@ __all__ = ["load_result", "merge_results"]
 #: The axes a sweep is split along, as EvaluationConfig fields.
 _AXES = ("objects", "regimes", "clearances_mm", "budgets", "estimators", "policies")
 #: Fields every run must share.
-_SHARED = ("tactile", "oracle_noise", "sensor_band", "marker_field", "simulate_return")
+_SHARED = (
+    "tactile", "oracle_noise", "sensor_band", "marker_field", "simulate_return", "rngs_by_policy",
+)  # fmt: skip
 
 
 def load_result(path: str | os.PathLike) -> EvaluationResult:

@@ -168,8 +168,9 @@ def _play(
     start = time.perf_counter()
     label = object_label(task.object_spec)
     sensor_rng, estimator_rng = episode_rngs(
-        task.seed, label, task.estimator, task.regime, config.tactile
-    )
+        task.seed, label, task.estimator, task.regime, config.tactile,
+        task.policy if config.rngs_by_policy else None,
+    )  # fmt: skip
     sensors = config.sensors(task.seed)
     source = config.tactile_source(sensors)
     estimator: Estimator = estimator_specs[task.estimator].build(task.estimator)
@@ -291,8 +292,9 @@ def _record(
     assert extras.record_dir is not None
     episode = {"object": label, "estimator": task.estimator, "regime": task.regime,
                "tactile": config.tactile, "policy": task.policy, "seed": task.seed,
-               "budget": budget, "clearance_mm": task.clearance_mm,
-               "rng_keys": SHARED_KEYS}  # fmt: skip
+               "budget": budget, "clearance_mm": task.clearance_mm}  # fmt: skip
+    if not config.rngs_by_policy:
+        episode["rng_keys"] = SHARED_KEYS
     recording = Recording(
         episode=episode,
         object_mesh=world.object.mesh,

@@ -9,7 +9,8 @@ written in it with h5py alone, and reading a file executes nothing. SI units; po
 ```
 /                      attrs: format, version, commit, date, machine, command,
                               episode (JSON: object, estimator, regime, tactile, policy,
-                              seed, budget, clearance_mm), config (JSON)
+                              seed, budget, clearance_mm, optionally rng_keys),
+                              config (JSON)
 /scene/object          vertices (V, 3) m object frame, faces (F, 3)
 /scene/environment     vertices (V, 3) m world frame, faces (F, 3)
 /steps/000, 001, ...   attrs: t, travel_m, gripper_gap_m

@@ -225,6 +225,8 @@ def test_env_fields_reach_the_training_env_and_bad_ones_are_refused(tmp_path, ca
     ]:
         with pytest.raises(ValueError, match=match):
             TrainConfig(env=env)
+    with pytest.raises(ValueError, match="demonstrates in the discrete env"):
+        TrainConfig(algo="bc", env=(("clearance_mm", 2.0),))
     argv = ["train", "--out", str(tmp_path / "run"), "--timesteps", "8"]
     assert main([*argv, "--env", "max_pokes"]) == 2
     assert "FIELD=VALUE" in capsys.readouterr().err

@@ -93,7 +93,8 @@ def test_oversampled_particles_are_culled_to_the_k_lowest_costs_at_the_first_con
 
 def _evaluation_episode_final_adds(name: str, seed: int, configs: list) -> list[float]:
     """Final ADDs, m, of the evaluation's episode ``seed`` (oracle inputs, the paper's pokes)
-    with each of ``configs``, all from the same estimator random state."""
+    with each of ``configs``, all from the same estimator random state (keyed by the scripted
+    policy, as evaluations keyed it when these episodes were picked)."""
     config = EvaluationConfig(objects=(name,))
     sensor_rng, estimator_rng = episode_rngs(
         seed, name, "tacgraph", "tactile", "oracle", "scripted"

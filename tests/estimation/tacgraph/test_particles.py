@@ -149,7 +149,9 @@ def test_the_fused_bounded_icp_is_the_numpy_one(wrench, monkeypatch):
     ],
 )
 def test_the_heuristic_puts_a_particle_near_a_curved_or_edge_grasp(name, seed, within_m):
-    """Evaluation episodes whose grasps only the closing-direction heuristic covers: one of
+    """Evaluation episodes (their generators keyed by the scripted policy, as evaluations
+    keyed them when the episodes were picked) whose grasps only the closing-direction
+    heuristic covers: one of
     the initial particles lies within ``within_m`` of the true rest pose, since TacGraph
     ends in the basin of its nearest particle. Quarter cylinder 9: its curved faces match
     the observed width along many normals, and it takes the 16 closing directions to put a

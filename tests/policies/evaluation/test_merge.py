@@ -149,3 +149,11 @@ def test_agreement_pairs_a_fast_run_with_the_full_one(runs, tmp_path, capsys):
     old = json.loads((runs / "whole.json").read_text())["config"]
     del old["simulate_return"]
     assert EvaluationConfig.from_json(old).simulate_return
+    # ... and keyed its generators by the policy: it is not merged with a newer run.
+    del old["rngs_by_policy"]
+    assert EvaluationConfig.from_json(old).rngs_by_policy
+    older = json.loads((runs / "whole.json").read_text())
+    del older["config"]["rngs_by_policy"]
+    (tmp_path / "older.json").write_text(json.dumps(older))
+    assert main(["report", str(tmp_path / "older.json"), str(runs / "seed1_scripted.json")]) == 2
+    assert "rngs_by_policy" in capsys.readouterr().err
