@@ -8,7 +8,11 @@ the floor-to-ceiling gap that a policy closes is
 
     gap closed = (policy's successes − random's) / (hindsight's − random's)
 
-over the same grasps, undefined (—) where the ceiling does not rise above the floor.
+over the same grasps, undefined (—) where the ceiling does not rise above the floor. Beside it
+stands a 95 % interval from a paired bootstrap: the grasps resampled with replacement, each
+resample scoring all three policies on the same grasps (the evaluation gives every policy of
+a grasp the same noise, so the grasps are the unit that varies). With 80 grasps the interval
+of a share is tens of points wide: it says which differences one run can resolve.
 """
 
 from __future__ import annotations
@@ -32,11 +36,14 @@ __all__ = [
     "active_touch_markdown",
     "draw_active_touch",
     "gap_closed",
+    "gap_interval",
     "wanted",
 ]
 
 #: The floor's policy name.
 RANDOM = "random"
+#: Resamples of the grasps behind a gap's interval.
+BOOTSTRAP_RESAMPLES = 2000
 
 
 def wanted(result: EvaluationResult) -> bool:
@@ -70,6 +77,55 @@ def gap_closed(policy: int, floor: int, ceiling: int) -> float | None:
         ceiling: The hindsight policy's, on the same grasps.
     """
     return None if ceiling <= floor else (policy - floor) / (ceiling - floor)
+
+
+def gap_interval(
+    policy: np.ndarray,
+    floor: np.ndarray,
+    ceiling: np.ndarray,
+    rng: np.random.Generator,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+) -> tuple[float, float] | None:
+    """The 95 % paired-bootstrap interval of :func:`gap_closed`, or None.
+
+    Args:
+        policy: (G,) whether the policy inserted on each grasp.
+        floor: (G,) the random policy's outcomes on the same grasps, in the same order.
+        ceiling: (G,) the hindsight policy's, likewise.
+        rng: Draws the resampled grasps.
+        resamples: How many resamples of the G grasps.
+
+    Returns:
+        The 2.5th and 97.5th percentiles of the share over the resamples where the ceiling
+        rises above the floor; None if fewer than half of them do, or G is 0.
+
+    Raises:
+        ValueError: For arrays of different lengths.
+    """
+    outcomes = np.stack([np.asarray(a, float) for a in (policy, floor, ceiling)])
+    count = outcomes.shape[1]
+    if count == 0:
+        return None
+    picks = rng.integers(count, size=(resamples, count))
+    successes = outcomes[:, picks].sum(axis=2)  # (3, resamples)
+    rises = successes[2] > successes[1]
+    if rises.mean() < 0.5:
+        return None
+    shares = (successes[0] - successes[1])[rises] / (successes[2] - successes[1])[rises]
+    low, high = np.percentile(shares, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def _paired_outcomes(
+    result: EvaluationResult, policies: Iterable[str], budget: int, clearance_mm: float
+) -> list[np.ndarray]:
+    """Each policy's (G,) insertion outcomes on the grasps (object, seed) they all played."""
+    by_policy = [
+        {(e.object, e.seed): bool(e.inserted) for e in _cell(result, name, budget, clearance_mm)}
+        for name in policies
+    ]
+    grasps = sorted(set.intersection(*(set(outcomes) for outcomes in by_policy)))
+    return [np.array([outcomes[g] for g in grasps], bool) for outcomes in by_policy]
 
 
 def active_touch_markdown(result: EvaluationResult, level: int = 3) -> list[str]:
@@ -133,11 +189,19 @@ def _gap_table(result: EvaluationResult, level: int) -> list[str]:
                 for name in (policy, RANDOM, HINDSIGHT)
             ]
             share = gap_closed(*counts)
-            cells.append("—" if share is None else f"{100 * share:.0f} %")
+            mine, floor, ceiling = _paired_outcomes(
+                result, (policy, RANDOM, HINDSIGHT), budget, clearance
+            )
+            interval = gap_interval(mine, floor, ceiling, np.random.default_rng(0))
+            text = "—" if share is None else f"{100 * share:.0f} %"
+            if share is not None and interval is not None:
+                text += f" ({100 * interval[0]:.0f} to {100 * interval[1]:.0f})"
+            cells.append(text)
         rows.append([policy, *cells])
     note = (
         "(policy − random) / (hindsight − random) in successes on the same grasps; — where "
-        "hindsight does no better than random."
+        "hindsight does no better than random. In brackets, the 95 % interval of a paired "
+        f"bootstrap over the grasps ({BOOTSTRAP_RESAMPLES:,} resamples)."
     )
     return section("Share of the random-to-hindsight gap closed", header, rows, note, level + 1)
 

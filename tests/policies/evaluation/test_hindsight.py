@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
-from policies.evaluation.active_touch import gap_closed
+from policies.evaluation.active_touch import gap_closed, gap_interval
 from policies.evaluation.hindsight import hindsight_best, outcome_key
 from policies.evaluation.results import EpisodeResult
 from tacgraph_gym.sim.pokes import Poke
@@ -77,3 +78,24 @@ def test_budgets_beyond_the_candidates_keep_the_best_found():
 )
 def test_gap_closed(policy, floor, ceiling, share):
     assert gap_closed(policy, floor, ceiling) == (None if share is None else pytest.approx(share))
+
+
+def test_the_gap_interval_is_paired_over_the_grasps():
+    rng = np.random.default_rng(3)
+    floor = rng.random(80) < 0.8
+    ceiling = floor | (rng.random(80) < 0.8)  # the ceiling inserts wherever the floor does
+    assert gap_interval(ceiling, floor, ceiling, np.random.default_rng(0)) == (1.0, 1.0)
+    assert gap_interval(floor, floor, ceiling, np.random.default_rng(0)) == (0.0, 0.0)
+    # A policy that takes half of the gap's grasps: its interval holds one half, and with
+    # 80 grasps it is wide.
+    gained = np.flatnonzero(ceiling & ~floor)
+    half = floor.copy()
+    half[gained[::2]] = True
+    low, high = gap_interval(half, floor, ceiling, np.random.default_rng(0))
+    share = gap_closed(half.sum(), floor.sum(), ceiling.sum())
+    assert low < share < high and high - low > 0.3
+    # No rise above the floor, or no grasps: no interval.
+    assert gap_interval(floor, floor, floor, np.random.default_rng(0)) is None
+    assert gap_interval(np.zeros(0), np.zeros(0), np.zeros(0), np.random.default_rng(0)) is None
+    with pytest.raises(ValueError):
+        gap_interval(floor, floor[:-1], ceiling, np.random.default_rng(0))
