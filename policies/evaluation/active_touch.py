@@ -240,7 +240,7 @@ def draw_active_touch(result: EvaluationResult) -> Figure:
     references dashed).
     """
     from matplotlib.figure import Figure
-    from matplotlib.ticker import ScalarFormatter
+    from matplotlib.ticker import LogLocator, ScalarFormatter
 
     config = result.config
     budgets = list(config.budgets)
@@ -273,6 +273,8 @@ def draw_active_touch(result: EvaluationResult) -> Figure:
         top.grid(alpha=0.3)
         bottom.set_yscale("log")  # a few lost grasps would flatten everything else
         bottom.yaxis.set_major_formatter(ScalarFormatter())
+        # Labels at 1, 2 and 5 of each decade only: every minor tick labelled crowds near 1.
+        bottom.yaxis.set_minor_locator(LogLocator(base=10.0, subs=(2.0, 5.0)))
         bottom.yaxis.set_minor_formatter(ScalarFormatter())
         bottom.grid(alpha=0.3, which="both")
         bottom.set_xlabel("poke budget")
