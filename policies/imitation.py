@@ -348,7 +348,7 @@ def demonstrate_on_policy(
     """
     from policies.learned import LearnedPolicy
 
-    actor = LearnedPolicy("ppo", model)._actor
+    actor = LearnedPolicy("ppo", model).actor
     if actor is None:
         raise ValueError(f"{model}: DAgger needs a discrete model of linear and tanh layers")
     object_spec, clearance_mm = config.grasp(grasp)
@@ -665,24 +665,14 @@ def train_imitation(
     out.mkdir(parents=True, exist_ok=True)
     current = _jsonable(config)
     cache = out / "grasps"
-    wanted = {name: current[name] for name in DATA_FIELDS if name != "grasps"}
+    wanted = _data_fields(config)
     if config.init is not None and not cache.exists():
         # DAgger in a folder of its own: the init's run's demonstrations, where they match.
         theirs = Path(config.init).parent / "grasps"
         if (theirs / "config.json").is_file():
             if json.loads((theirs / "config.json").read_text()) == wanted:
                 cache = theirs
-    cache_config = cache / "config.json"
-    if cache_config.is_file():
-        saved = json.loads(cache_config.read_text())
-        if saved != wanted:
-            changed = ", ".join(name for name in wanted if saved.get(name) != wanted[name])
-            raise ValueError(
-                f"{cache} holds demonstrations of another {changed}; give another --out, or "
-                "remove that folder to collect them again"
-            )
-    cache.mkdir(exist_ok=True)
-    cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
+    _claim_cache(cache, wanted, "demonstrations")
     demonstrations = collect_demonstrations(config, progress, backend, cache=cache)
     teacher_inserted = int(demonstrations.inserted.sum())  # the hindsight grasps' alone
     if config.dagger_grasps:
@@ -730,18 +720,31 @@ def _dagger_states(
     if not model.is_file():
         raise FileNotFoundError(f"--init {model}: no such model (train one with --algo bc)")
     cache = out / "dagger"
-    wanted = {name: _jsonable(config)[name] for name in DATA_FIELDS if name != "grasps"}
-    wanted["init_sha256"] = hashlib.sha256(model.read_bytes()).hexdigest()
-    cache_config = cache / "config.json"
-    if cache_config.is_file() and json.loads(cache_config.read_text()) != wanted:
-        raise ValueError(
-            f"{cache} holds DAgger states of another model or data; give another --out, or "
-            "remove that folder to collect them again"
-        )
-    cache.mkdir(exist_ok=True)
-    cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
+    wanted = {**_data_fields(config), "model": hashlib.sha256(model.read_bytes()).hexdigest()}
+    _claim_cache(cache, wanted, "DAgger states")
     playing = dataclasses.replace(config, grasps=config.dagger_grasps)
     return collect_demonstrations(playing, progress, backend, cache=cache, model=model)
+
+
+def _data_fields(config: ImitationConfig) -> dict[str, Any]:
+    """The :data:`DATA_FIELDS` that a folder of kept grasps is of (any count of grasps)."""
+    current = _jsonable(config)
+    return {name: current[name] for name in DATA_FIELDS if name != "grasps"}
+
+
+def _claim_cache(cache: Path, wanted: dict[str, Any], what: str) -> None:
+    """Makes ``cache`` the folder of ``wanted``'s grasps, or ValueError if it holds others'."""
+    cache_config = cache / "config.json"
+    if cache_config.is_file():
+        saved = json.loads(cache_config.read_text())
+        if saved != wanted:
+            changed = ", ".join(name for name in wanted if saved.get(name) != wanted[name])
+            raise ValueError(
+                f"{cache} holds {what} of another {changed}; give another --out, or remove "
+                "that folder to collect them again"
+            )
+    cache.mkdir(exist_ok=True)
+    cache_config.write_text(json.dumps(wanted, indent=2) + "\n")
 
 
 def _jsonable(config: ImitationConfig) -> dict[str, Any]:

@@ -75,6 +75,14 @@ class LearnedPolicy:
         self._actor = DiscreteActor.of(self._model.policy) if self._discrete else None
         self._made: list[int] = []
 
+    @property
+    def actor(self) -> DiscreteActor | None:
+        """The model's actor in numpy, or None (SB3's ``predict`` acts instead).
+
+        A discrete model of linear, tanh and ReLU layers has one (:class:`DiscreteActor`).
+        """
+        return self._actor
+
     def reset(self, scene: Scene, rng: np.random.Generator, budget: int = 3) -> None:
         """Deterministic actions: nothing to draw; the model sees the budget's pokes left."""
         self._observation = None

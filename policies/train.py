@@ -28,7 +28,7 @@ import json
 import re
 import signal
 import threading
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -72,23 +72,21 @@ _FIXED_ON_RESUME = (
 RUN_ENV_FIELDS = ("object", "estimator_kwargs", "score_steps")
 
 
-def check_env_fields(fields: Any) -> tuple[tuple[str, Any], ...]:
-    """``fields`` as (name, value) pairs of a valid PegInsertionConfig, or ValueError saying why.
+def check_env_fields(env: Any) -> tuple[tuple[str, Any], ...]:
+    """``env`` as (name, value) pairs of a valid PegInsertionConfig, or ValueError saying why.
 
     Values must be JSON scalars (numbers, strings, booleans, None), the form ``--env
     NAME=VALUE`` gives and ``config.json`` keeps.
     """
     try:
-        pairs = tuple((str(name), value) for name, value in fields)
+        pairs = tuple((str(name), value) for name, value in env)
     except (TypeError, ValueError) as error:
-        raise ValueError(f"env must be (name, value) pairs, got {fields!r}") from error
+        raise ValueError(f"env must be (name, value) pairs, got {env!r}") from error
     if not pairs:
         return pairs  # nothing to check: the CLI's defaults import no simulator
-    import dataclasses
-
     from tacgraph_gym.envs.peg_insertion import PegInsertionConfig
 
-    known = {field.name for field in dataclasses.fields(PegInsertionConfig)}
+    known = {field.name for field in fields(PegInsertionConfig)}
     names = [name for name, _ in pairs]
     for name, value in pairs:
         if name not in known:

@@ -184,14 +184,10 @@ def _gap_table(result: EvaluationResult, level: int) -> list[str]:
             continue
         cells = []
         for clearance, budget in columns:
-            counts = [
-                insertions(_cell(result, name, budget, clearance))[0]
-                for name in (policy, RANDOM, HINDSIGHT)
-            ]
-            share = gap_closed(*counts)
             mine, floor, ceiling = _paired_outcomes(
                 result, (policy, RANDOM, HINDSIGHT), budget, clearance
             )
+            share = gap_closed(int(mine.sum()), int(floor.sum()), int(ceiling.sum()))
             interval = gap_interval(mine, floor, ceiling, np.random.default_rng(0))
             text = "—" if share is None else f"{100 * share:.0f} %"
             if share is not None and interval is not None:

@@ -318,7 +318,7 @@ def test_dagger_labels_the_states_its_policy_reaches(tmp_path, monkeypatch):
     assert data.actions[row] == -1 and data.observations["pokes_used"][row, 0] == 1.0
     # The poke made is the policy's own first choice, so its outcome is the one left out.
     start = np.flatnonzero(~data.on_policy & (data.observations["pokes_used"][:, 0] == 0))[0]
-    logits = LearnedPolicy("ppo", model)._actor.logits(  # type: ignore[union-attr]
+    logits = LearnedPolicy("ppo", model).actor.logits(  # type: ignore[union-attr]
         {k: v[start] for k, v in data.observations.items()}
     )
     logits[COMMIT_ACTION] = -np.inf

@@ -344,7 +344,7 @@ def test_the_shipped_active_touch_policy_pokes_its_budget_without_repeats():
     from tacgraph_gym.tactile.source import make_tactile_source
 
     policy = make_policy("ppo:policies/checkpoints/active_touch.zip")
-    assert policy._actor is not None  # the linear model runs without torch's predict
+    assert policy.actor is not None  # the linear model runs without torch's predict
     with TactileWorld(WorldConfig(object="wrench")) as world:
         runner = EpisodeRunner(world, make_tactile_source("oracle"), make_estimator("tacgraph"))
         step = runner.reset(0, np.random.default_rng(0), np.random.default_rng(1))
