@@ -63,11 +63,42 @@ def add_m(object_points, world_T_estimate, world_T_truth, symmetries=None) -> fl
     estimate = check_rigid_transform("world_T_estimate", world_T_estimate)
     truth = check_rigid_transform("world_T_truth", world_T_truth)
     true_p = transform_points(truth, object_p)
+    if symmetries is None:
+        return _mean_distance_m(transform_points(estimate, object_p), true_p)
+    symmetries = list(symmetries)
+    # A symmetry's ADD is at least the weighted distance between the means of the points'
+    # groups (the mean of norms bounds the norm of the mean, group by group), so only those
+    # whose bound is below the best ADD so far need their points placed, lowest bound first.
+    # A cylinder's 256 symmetries need a handful: the same minimum as trying every one.
+    means, weights = _group_means(object_p)
+    true_means = transform_points(truth, means)
+    placements = estimate @ np.asarray(symmetries)
+    placed_means = np.einsum("sij,cj->sci", placements[:, :3, :3], means)
+    placed_means += placements[:, None, :3, 3]
+    bounds = np.linalg.norm(placed_means - true_means, axis=2) @ weights
     best = np.inf
-    for symmetry in symmetries if symmetries is not None else (np.eye(4),):
-        offsets_m = transform_points(estimate @ symmetry, object_p) - true_p
-        best = min(best, float(np.mean(np.linalg.norm(offsets_m, axis=1))))
+    for index in np.argsort(bounds, kind="stable"):
+        if bounds[index] * (1.0 - 1e-9) >= best:
+            break
+        placed = transform_points(estimate @ symmetries[index], object_p)
+        best = min(best, _mean_distance_m(placed, true_p))
     return best
+
+
+def _mean_distance_m(a_p: np.ndarray, b_p: np.ndarray) -> float:
+    """Mean distance between (N, 3) corresponding points, m."""
+    return float(np.mean(np.linalg.norm(a_p - b_p, axis=1)))
+
+
+def _group_means(points: np.ndarray, cells: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 3) points grouped by a ``cells``³ grid over their box: (G, 3) means, (G,) shares."""
+    low, high = points.min(axis=0), points.max(axis=0)
+    cell = np.floor((points - low) / np.maximum(high - low, 1e-12) * cells).astype(int)
+    cell = np.clip(cell, 0, cells - 1) @ np.array([cells * cells, cells, 1])
+    order = np.argsort(cell, kind="stable")
+    _, starts, counts = np.unique(cell[order], return_index=True, return_counts=True)
+    means = np.add.reduceat(points[order], starts, axis=0) / counts[:, None]
+    return means, counts / len(points)
 
 
 def symmetry_group(

@@ -117,6 +117,22 @@ def _interpolate(grid, gx, gy, gz, n, out_value, out_gradient, with_gradient):
     The coordinates lie on the grid; the gradient goes to ``out_gradient[n]`` where
     ``with_gradient``.
     """
+    value, d_dx, d_dy, d_dz = trilinear_at(grid, gx, gy, gz)
+    out_value[n] = value
+    if with_gradient:
+        out_gradient[n, 0] = d_dx
+        out_gradient[n, 1] = d_dy
+        out_gradient[n, 2] = d_dz
+
+
+@compiled.njit(inline="always")
+def trilinear_at(grid, gx, gy, gz):
+    """The trilinear value at grid coordinates (gx, gy, gz) on the grid, and its gradient.
+
+    Returns:
+        The value (m) and its derivatives along x, y and z (per m), as four floats; inlined
+        into a kernel, the derivatives cost nothing where the kernel does not use them.
+    """
     flat_values, strides, last_cell, inv_voxel = (
         grid.flat_values, grid.strides, grid.last_cell, grid.inv_voxel
     )  # fmt: skip
@@ -139,13 +155,14 @@ def _interpolate(grid, gx, gy, gz, n, out_value, out_gradient, with_gradient):
     z00, z01, z10, z11 = c000 + tz * s00, c010 + tz * s01, c100 + tz * s10, c110 + tz * s11
     y0_step, y1_step = z01 - z00, z11 - z10
     y0, y1 = z00 + ty * y0_step, z10 + ty * y1_step
-    out_value[n] = y0 + tx * (y1 - y0)
-    if with_gradient:
-        sz0 = s00 + ty * (s01 - s00)
-        sz1 = s10 + ty * (s11 - s10)
-        out_gradient[n, 0] = (y1 - y0) * inv_voxel
-        out_gradient[n, 1] = (y0_step + tx * (y1_step - y0_step)) * inv_voxel
-        out_gradient[n, 2] = (sz0 + tx * (sz1 - sz0)) * inv_voxel
+    sz0 = s00 + ty * (s01 - s00)
+    sz1 = s10 + ty * (s11 - s10)
+    return (
+        y0 + tx * (y1 - y0),
+        (y1 - y0) * inv_voxel,
+        (y0_step + tx * (y1_step - y0_step)) * inv_voxel,
+        (sz0 + tx * (sz1 - sz0)) * inv_voxel,
+    )
 
 
 @compiled.njit

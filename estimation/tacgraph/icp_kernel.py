@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from estimation import compiled
-from estimation.geometry.sdf_kernels import GridArrays, _clamp, _interpolate
+from estimation.geometry.sdf_kernels import GridArrays, _clamp, trilinear_at
 
 
 @compiled.njit
@@ -43,40 +41,41 @@ def icp_normal_equations(grid, poses, points_m, huber_m, with_jacobian, cost, he
     grid = GridArrays(*grid)
     origin_m, last_node, inv_voxel = grid.origin_m, grid.last_node, grid.inv_voxel
     voxel_m = 1.0 / inv_voxel
+    # The grid's scalars as locals: read from their arrays at every point, they cost a third.
+    o0, o1, o2 = origin_m[0], origin_m[1], origin_m[2]
+    l0, l1, l2 = last_node[0], last_node[1], last_node[2]
     count = points_m.shape[0]
-    value = np.empty(1)
-    sdf_gradient = np.empty((1, 3))
-    jac = np.empty(6)
     for b in range(poses.shape[0]):
         pose = poses[b]
+        r00, r01, r02, t0 = pose[0, 0], pose[0, 1], pose[0, 2], pose[0, 3]
+        r10, r11, r12, t1 = pose[1, 0], pose[1, 1], pose[1, 2], pose[1, 3]
+        r20, r21, r22, t2 = pose[2, 0], pose[2, 1], pose[2, 2], pose[2, 3]
         total = 0.0
-        if with_jacobian:
-            for i in range(6):
-                gradient[b, i] = 0.0
-                for j in range(6):
-                    hessian[b, i, j] = 0.0
+        # The gradient and the upper triangle of the Gauss-Newton matrix, as locals (held in
+        # registers, where the arrays' elements were loaded and stored at every point).
+        e0 = e1 = e2 = e3 = e4 = e5 = 0.0
+        h00 = h01 = h02 = h03 = h04 = h05 = h11 = h12 = h13 = h14 = h15 = 0.0
+        h22 = h23 = h24 = h25 = h33 = h34 = h35 = h44 = h45 = h55 = 0.0
         for n in range(count):
-            dx = points_m[n, 0] - pose[0, 3]
-            dy = points_m[n, 1] - pose[1, 3]
-            dz = points_m[n, 2] - pose[2, 3]
-            qx = dx * pose[0, 0] + dy * pose[1, 0] + dz * pose[2, 0]
-            qy = dx * pose[0, 1] + dy * pose[1, 1] + dz * pose[2, 1]
-            qz = dx * pose[0, 2] + dy * pose[1, 2] + dz * pose[2, 2]
-            gx, bx = _clamp((qx - origin_m[0]) * inv_voxel, last_node[0], voxel_m)
-            gy, by = _clamp((qy - origin_m[1]) * inv_voxel, last_node[1], voxel_m)
-            gz, bz = _clamp((qz - origin_m[2]) * inv_voxel, last_node[2], voxel_m)
-            _interpolate(grid, gx, gy, gz, 0, value, sdf_gradient, with_jacobian)
-            residual = value[0]
+            dx = points_m[n, 0] - t0
+            dy = points_m[n, 1] - t1
+            dz = points_m[n, 2] - t2
+            qx = dx * r00 + dy * r10 + dz * r20
+            qy = dx * r01 + dy * r11 + dz * r21
+            qz = dx * r02 + dy * r12 + dz * r22
+            gx, bx = _clamp((qx - o0) * inv_voxel, l0, voxel_m)
+            gy, by = _clamp((qy - o1) * inv_voxel, l1, voxel_m)
+            gz, bz = _clamp((qz - o2) * inv_voxel, l2, voxel_m)
+            residual, g0, g1, g2 = trilinear_at(grid, gx, gy, gz)
             distance = math.sqrt(bx * bx + by * by + bz * bz)
             if distance > 0.0:
                 residual += distance
-                if with_jacobian:
-                    if bx != 0.0:
-                        sdf_gradient[0, 0] = bx / distance
-                    if by != 0.0:
-                        sdf_gradient[0, 1] = by / distance
-                    if bz != 0.0:
-                        sdf_gradient[0, 2] = bz / distance
+                if bx != 0.0:
+                    g0 = bx / distance
+                if by != 0.0:
+                    g1 = by / distance
+                if bz != 0.0:
+                    g2 = bz / distance
             scale = 1.0
             magnitude = abs(residual)
             if huber_m > 0.0 and magnitude > huber_m:
@@ -86,17 +85,48 @@ def icp_normal_equations(grid, poses, points_m, huber_m, with_jacobian, cost, he
             total += residual * residual
             if not with_jacobian:
                 continue
-            g0, g1, g2 = sdf_gradient[0, 0], sdf_gradient[0, 1], sdf_gradient[0, 2]
-            jac[0] = (g1 * qz - g2 * qy) * scale
-            jac[1] = (g2 * qx - g0 * qz) * scale
-            jac[2] = (g0 * qy - g1 * qx) * scale
-            jac[3], jac[4], jac[5] = -g0 * scale, -g1 * scale, -g2 * scale
-            for i in range(6):
-                gradient[b, i] += jac[i] * residual
-                for j in range(i, 6):
-                    hessian[b, i, j] += jac[i] * jac[j]
+            j0 = (g1 * qz - g2 * qy) * scale
+            j1 = (g2 * qx - g0 * qz) * scale
+            j2 = (g0 * qy - g1 * qx) * scale
+            j3, j4, j5 = -g0 * scale, -g1 * scale, -g2 * scale
+            e0 += j0 * residual
+            e1 += j1 * residual
+            e2 += j2 * residual
+            e3 += j3 * residual
+            e4 += j4 * residual
+            e5 += j5 * residual
+            h00 += j0 * j0
+            h01 += j0 * j1
+            h02 += j0 * j2
+            h03 += j0 * j3
+            h04 += j0 * j4
+            h05 += j0 * j5
+            h11 += j1 * j1
+            h12 += j1 * j2
+            h13 += j1 * j3
+            h14 += j1 * j4
+            h15 += j1 * j5
+            h22 += j2 * j2
+            h23 += j2 * j3
+            h24 += j2 * j4
+            h25 += j2 * j5
+            h33 += j3 * j3
+            h34 += j3 * j4
+            h35 += j3 * j5
+            h44 += j4 * j4
+            h45 += j4 * j5
+            h55 += j5 * j5
         cost[b] = total / count
         if with_jacobian:
+            gradient[b, 0], gradient[b, 1], gradient[b, 2] = e0, e1, e2
+            gradient[b, 3], gradient[b, 4], gradient[b, 5] = e3, e4, e5
+            upper = (
+                h00, h01, h02, h03, h04, h05, h11, h12, h13, h14, h15,
+                h22, h23, h24, h25, h33, h34, h35, h44, h45, h55,
+            )  # fmt: skip
+            k = 0
             for i in range(6):
-                for j in range(i):
-                    hessian[b, i, j] = hessian[b, j, i]
+                for j in range(i, 6):
+                    hessian[b, i, j] = upper[k]
+                    hessian[b, j, i] = upper[k]
+                    k += 1

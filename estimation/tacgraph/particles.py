@@ -192,6 +192,9 @@ def icp_refine_many(
     # then need no pass of their own.
     fused = tuple(object_sdf.kernel_arrays()) if bounded and _has_grid(object_sdf) else None
     costs, hessians, gradients = cost_and_system(np.ascontiguousarray(poses), fused is not None)
+    # Poses whose stored system is not theirs: the trials just before the pruning are costed
+    # alone, and only the candidates that go on get their systems after it.
+    stale = np.zeros(count, dtype=bool)
     active = np.arange(count)
     for iteration in range(iterations):
         if prune_keep is not None and iteration == prune_after and len(active) > prune_keep:
@@ -201,6 +204,10 @@ def icp_refine_many(
             break
         if fused is not None:
             assert hessians is not None and gradients is not None
+            redo = active[stale[active]]
+            if len(redo):
+                _, hessians[redo], gradients[redo] = cost_and_system(poses[redo], True)
+                stale[redo] = False
             hessian, gradient = hessians[active], gradients[active]
         else:
             _, hessian, gradient = cost_and_system(poses[active], jacobian=True)
@@ -210,15 +217,19 @@ def icp_refine_many(
             ..., 0
         ]
         candidates = poses[active] @ _exp_many(step)
-        new_costs, new_hessians, new_gradients = cost_and_system(candidates, fused is not None)
+        defer = prune_keep is not None and iteration + 1 == prune_after and len(active) > prune_keep
+        with_system = fused is not None and not defer
+        new_costs, new_hessians, new_gradients = cost_and_system(candidates, with_system)
         better = new_costs < costs[active]
         poses[active[better]] = candidates[better]
         costs[active[better]] = new_costs[better]
-        if fused is not None:
+        if with_system:
             assert hessians is not None and gradients is not None
             assert new_hessians is not None and new_gradients is not None
             hessians[active[better]] = new_hessians[better]
             gradients[active[better]] = new_gradients[better]
+        elif fused is not None:
+            stale[active[better]] = True
         keep = better & (np.linalg.norm(step, axis=1) >= 1e-7)
         active = active[keep]
     return poses, costs

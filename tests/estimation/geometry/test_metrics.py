@@ -137,3 +137,19 @@ def test_symmetry_group_is_every_rotation_that_maps_the_mesh_onto_itself(mesh, o
     for a in rotations:
         for b in rotations[:4]:
             assert np.min(np.abs(rotations - a @ b).max(axis=(1, 2))) < 1e-6
+
+
+def test_add_over_symmetries_is_the_smallest_of_every_symmetry_s():
+    """The bound that skips symmetries never skips the best one: the same minimum, to the
+    bit, as placing the points under every symmetry (a 64-gon's 128 rotations, poses from
+    near the truth to far off it)."""
+    mesh = trimesh.creation.cylinder(radius=0.012, height=0.05, sections=64)
+    group = symmetry_group(mesh)
+    points = surface_points(mesh, 500)
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        truth = make_pose(pose_from_rotvec(rng.normal(0.0, 1.0, 3))[:3, :3], rng.normal(0, 0.1, 3))
+        offset = pose_from_rotvec(rng.normal(0.0, 0.3 * (trial % 4), 3), rng.normal(0, 0.003, 3))
+        estimate = truth @ offset
+        every = [add_m(points, estimate @ symmetry, truth) for symmetry in group]
+        assert add_m(points, estimate, truth, group) == min(every)

@@ -69,13 +69,16 @@ def test_batched_icp_is_the_one_at_a_time_icp(wrench):
     assert len({round(float(c), 14) for c in costs}) > 1  # the starts did not all converge alike
 
 
-def test_pruned_icp_finishes_the_best_candidates_as_the_unpruned_one(wrench):
+@pytest.mark.parametrize("bounded", [False, True])
+def test_pruned_icp_finishes_the_best_candidates_as_the_unpruned_one(wrench, bounded):
+    """Bit for bit; bounded, the compiled kernel's path, whose trials just before the
+    pruning are costed alone and the candidates that go on get their systems after it."""
     mesh, sdf = wrench
     points = _cloud(mesh, TRUTH)
     starts = _starts_about_truth(2, 40, 0.3, 0.01)
-    full_poses, full_costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3)
-    four_poses, four_costs = icp_refine_many(starts, points, sdf, 4, 1e-3, 1.5e-3)
-    poses, costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, False, 4, 10)
+    full_poses, full_costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, bounded)
+    four_poses, four_costs = icp_refine_many(starts, points, sdf, 4, 1e-3, 1.5e-3, bounded)
+    poses, costs = icp_refine_many(starts, points, sdf, 12, 1e-3, 1.5e-3, bounded, 4, 10)
     going_on = np.argsort(four_costs, kind="stable")[:10]
     stopped = np.setdiff1d(np.arange(40), going_on)
     np.testing.assert_array_equal(poses[going_on], full_poses[going_on])
