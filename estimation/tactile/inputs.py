@@ -39,6 +39,7 @@ __all__ = [
     "deproject",
     "depth_at_markers",
     "depth_inputs",
+    "depth_inputs_last",
     "marker_inputs",
     "pool_depth",
     "pool_rgb",
@@ -175,11 +176,20 @@ def depth_inputs(rgb_pooled: np.ndarray, background_pooled: np.ndarray) -> np.nd
         Channels 0-2: the image minus the no-contact image in units of :data:`DEPTH_SCALE`
         levels; 3-5: the no-contact image, scaled to about [-1, 1].
     """
+    last = depth_inputs_last(rgb_pooled, background_pooled)
+    return np.ascontiguousarray(np.moveaxis(last, -1, -3))
+
+
+def depth_inputs_last(rgb_pooled: np.ndarray, background_pooled: np.ndarray) -> np.ndarray:
+    """:func:`depth_inputs` with the channels last: (..., h, w, 6) float32, the same values.
+
+    Laid out as oneDNN's channels-last convolutions read them, with no copy between.
+    """
     rgb = np.asarray(rgb_pooled, dtype=np.float32)
     background = np.asarray(background_pooled, dtype=np.float32)
-    difference = np.moveaxis((rgb - background) / DEPTH_SCALE, -1, -3)
-    light = np.broadcast_to(np.moveaxis(background / 128.0 - 1.0, -1, -3), difference.shape)
-    return np.concatenate([difference, light], axis=-3)
+    difference = (rgb - background) / DEPTH_SCALE
+    light = np.broadcast_to(background / 128.0 - 1.0, difference.shape)
+    return np.concatenate([difference, light], axis=-1)
 
 
 def depth_at_markers(depth_mm: np.ndarray, geometry: PadGeometry) -> np.ndarray:

@@ -31,7 +31,7 @@ from estimation.tactile.inputs import (
     DEG_PER_RAD,
     PadGeometry,
     depth_at_markers,
-    depth_inputs,
+    depth_inputs_last,
     marker_inputs,
     pool_rgb,
 )
@@ -269,10 +269,11 @@ class TactileModels:
     def _predict_batch(self, rgb_pooled, background_pooled, marker_shift_px, gap_m):
         h, w = self.geometry.pooled_px
         count = rgb_pooled.shape[0]
-        inputs = depth_inputs(rgb_pooled, background_pooled).reshape(count * 2, -1, h, w)
-        # Channels last: oneDNN's faster convolutions on one core (the same values to 1e-6 mm).
-        images = torch.from_numpy(np.ascontiguousarray(inputs))
-        depth_mm = self._inference_depth()(images.contiguous(memory_format=torch.channels_last))
+        inputs = depth_inputs_last(rgb_pooled, background_pooled).reshape(count * 2, h, w, -1)
+        # Channels last: oneDNN's faster convolutions on one core (the same values to 1e-6 mm);
+        # the (B, h, w, 6) array seen as (B, 6, h, w) is already in that layout.
+        images = torch.from_numpy(inputs).permute(0, 3, 1, 2)
+        depth_mm = self._inference_depth()(images)
         depth_mm = depth_mm.clamp_min(0.0).contiguous().numpy()
         depth_mm = depth_mm.reshape(count, 2, *depth_mm.shape[1:])
         grid, globals_ = marker_inputs(

@@ -25,6 +25,18 @@ def test_pooling_is_the_float_mean_rounded():
         np.testing.assert_array_equal(pool_rgb(rgb, pool), expected)
 
 
+def test_the_channels_last_inputs_are_the_channels_first_ones_moved():
+    """Inference reads the depth model's inputs channels last; training, channels first."""
+    from estimation.tactile.inputs import depth_inputs, depth_inputs_last
+
+    rng = np.random.default_rng(5)
+    rgb = rng.integers(0, 256, (3, 2, 6, 8, 3), dtype=np.uint8)
+    for background in (rgb[0, 0], rgb[0]):  # one image for both pads, or each pad's own
+        last = depth_inputs_last(rgb, background)
+        assert last.shape == (3, 2, 6, 8, 6)
+        np.testing.assert_array_equal(np.moveaxis(last, -1, -3), depth_inputs(rgb, background))
+
+
 def test_the_frozen_depth_model_follows_its_weights():
     """Inference runs a traced copy of the depth model; a weight update must reach it."""
     models = TactileModels.load()
