@@ -17,10 +17,12 @@ moved since the sensor's rest image) is measured from the images alone:
 3. **Tracking** (:class:`MarkerTracker`): each new frame's detections are matched to the
    markers' predicted places with the Hungarian assignment
    (``scipy.optimize.linear_sum_assignment``) inside a gate of ``gate_px``. The prediction is
-   the last frame's field plus its last change (constant velocity). Tracked frame to frame, as
-   a camera at 25 Hz sees a poke, a shear of a whole marker pitch (the paper's pokes reach 18
-   px on an 18 px grid) is followed a few pixels at a time; matched from the rest image alone
-   it would land dots on their neighbours' places.
+   the last frame's field plus its last change (constant velocity); the markers it leaves
+   unmatched get a second assignment among the unclaimed dots from the last frame's field
+   (a dot that stopped or turned, where the shear's gradient is steep). Tracked frame to
+   frame, as a camera at 25 Hz sees a poke, a shear of a whole marker pitch (the paper's
+   pokes reach 18 px on an 18 px grid) is followed a few pixels at a time; matched from the
+   rest image alone it would land dots on their neighbours' places.
 
 A marker without a match in a frame is *lost* for that frame: it was pushed out of the image
 (or far enough that the image's edge cuts its dot), moved farther than the gate, or merged
@@ -401,21 +403,19 @@ class MarkerTracker:
         Raises:
             ValueError: For an array that is not an (H, W, 3) image (the tracker is unchanged).
         """
-        from scipy.optimize import linear_sum_assignment
-
         detected = detect_markers(rgb, self.config)
         predicted = self.shift_px + self._velocity_px
         found = np.zeros(len(self.rest_px), bool)
         shift = predicted.copy()
         if len(detected):
-            where = self.rest_px + predicted
-            offset = where[:, None, :] - detected[None, :, :]
-            distance = np.hypot(offset[..., 0], offset[..., 1])
-            cost = np.where(distance <= self.config.gate_px, distance, _NO_MATCH)
-            rows, cols = linear_sum_assignment(cost)
-            good = cost[rows, cols] < _NO_MATCH
-            found[rows[good]] = True
-            shift[rows[good]] = detected[cols[good]] - self.rest_px[rows[good]]
+            claimed = self._match(detected, predicted, np.arange(len(self.rest_px)), found, shift)
+            # A dot whose motion stopped or turned (where the shear's gradient is steep) can
+            # lie beyond the gate of its constant-velocity prediction: the markers still
+            # unmatched get a second look from where they were last, among the dots unclaimed.
+            unmatched = np.flatnonzero(~found)
+            free = np.setdiff1d(np.arange(len(detected)), claimed)
+            if len(unmatched) and len(free):
+                self._match(detected[free], self.shift_px, unmatched, found, shift)
         change = shift - predicted
         lost = np.flatnonzero(~found)
         if len(lost):
@@ -423,6 +423,35 @@ class MarkerTracker:
         self._velocity_px = shift - self.shift_px
         self.shift_px = shift
         return TrackedMarkers(shift.copy(), found, detected)
+
+    def _match(
+        self,
+        detected: np.ndarray,
+        predicted: np.ndarray,
+        markers: np.ndarray,
+        found: np.ndarray,
+        shift: np.ndarray,
+    ) -> np.ndarray:
+        """Matches ``markers`` to the (D, 2) ``detected`` dots near their predicted places.
+
+        A marker matches within the gate of ``predicted`` (M, 2) shifts; the matched ones are
+        marked in ``found`` and their ``shift`` written.
+
+        Returns:
+            The indices of the detected dots that were matched.
+        """
+        from scipy.optimize import linear_sum_assignment
+
+        where = self.rest_px[markers] + predicted[markers]
+        offset = where[:, None, :] - detected[None, :, :]
+        distance = np.hypot(offset[..., 0], offset[..., 1])
+        cost = np.where(distance <= self.config.gate_px, distance, _NO_MATCH)
+        rows, cols = linear_sum_assignment(cost)
+        good = cost[rows, cols] < _NO_MATCH
+        matched = markers[rows[good]]
+        found[matched] = True
+        shift[matched] = detected[cols[good]] - self.rest_px[matched]
+        return cols[good]
 
     def track(self, images: list[np.ndarray] | tuple[np.ndarray, ...]) -> TrackedMarkers:
         """Tracks a whole stream from rest; returns the last frame's field.

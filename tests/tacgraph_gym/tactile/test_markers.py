@@ -155,6 +155,27 @@ def test_a_shear_of_a_whole_pitch_is_followed_through_a_stream():
     assert np.linalg.norm(alone.shift_px - truth, axis=1).max() > 3.0
 
 
+def test_a_dot_that_stops_beyond_its_predictions_gate_is_still_found():
+    """The centre dot moves 3 px, 4 px, then stops: its constant-velocity prediction lands
+    4 px past it, beyond a 3.5 px gate, and its neighbours (which keep still) do not pull it
+    back either; the second look from where it was last finds it, and no other dot is
+    taken."""
+    rng = np.random.default_rng(6)
+    rest = _rest_grid()
+    centre = 31
+    path = [3.0, 7.0, 7.0]
+    stream = []
+    for u in path:
+        moved = rest.copy()
+        moved[centre, 0] += u
+        stream.append(_image(moved, rng))
+    tracker = MarkerTracker(rest, GRID, MarkerTrackerConfig(gate_px=3.5))
+    tracked = tracker.track(stream)
+    assert tracked.found.all()
+    assert abs(tracked.shift_px[centre, 0] - 7.0) < 0.3
+    assert np.abs(np.delete(tracked.shift_px, centre, axis=0)).max() < 0.3
+
+
 def test_a_dot_pushed_off_the_image_is_lost_and_carried_by_its_neighbours():
     rng = np.random.default_rng(4)
     rest = _rest_grid()

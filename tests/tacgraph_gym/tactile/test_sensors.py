@@ -28,6 +28,32 @@ def test_a_draw_is_seeded_and_moves_every_parameter_within_its_spread():
     assert NOMINAL.image_noise_std <= first.image_noise_std <= NOMINAL.image_noise_std + 1.0
 
 
+def test_a_draw_about_another_sensor_moves_its_print_and_camera_from_that_sensor_s():
+    """The marker print and the camera pose move from the nominal's own values (a grid
+    printed smaller or a camera rolled stays so), by the same deviations as about the
+    default pad: the default's draws, and so the shipped data's sensors, are unchanged."""
+    variation = SensorVariation()
+    custom = dataclasses.replace(
+        NOMINAL,
+        marker_spacing_scale=0.8,
+        marker_offset_px=(1.0, -2.0),
+        camera_offset_px=(0.5, 0.25),
+        camera_roll_rad=0.05,
+    )
+    about_default = variation.draw(np.random.default_rng(4))
+    about_custom = variation.draw(np.random.default_rng(4), custom)
+    assert about_custom.marker_spacing_scale == pytest.approx(
+        0.8 * about_default.marker_spacing_scale
+    )
+    np.testing.assert_allclose(
+        np.subtract(about_custom.marker_offset_px, about_default.marker_offset_px), (1.0, -2.0)
+    )
+    np.testing.assert_allclose(
+        np.subtract(about_custom.camera_offset_px, about_default.camera_offset_px), (0.5, 0.25)
+    )
+    assert about_custom.camera_roll_rad == pytest.approx(0.05 + about_default.camera_roll_rad)
+
+
 def test_held_out_sensors_lie_outside_every_training_sensors_range():
     variation = SensorVariation()
     rng = np.random.default_rng(2)
