@@ -43,6 +43,7 @@ __all__ = [
     "marker_inputs",
     "pool_depth",
     "pool_rgb",
+    "printed_grid_px",
 ]
 
 #: The image difference is divided by this many uint8 levels before the depth model.
@@ -55,6 +56,29 @@ MARKER_GLOBALS = 3
 DEG_PER_RAD = 180.0 / math.pi
 
 
+def printed_grid_px(
+    resolution_px: tuple[int, int], marker_grid: tuple[int, int], spacing_scale: float = 1.0
+) -> np.ndarray:
+    """(M, 2) centres (u, v), px, of an evenly printed marker grid, row-major.
+
+    Args:
+        resolution_px: (H, W) of the image.
+        marker_grid: (rows, cols) of markers; at a ``spacing_scale`` of 1 they keep a
+            half-pitch margin to the image's edges.
+        spacing_scale: The pitch relative to that, about the image centre.
+    """
+    height, width = resolution_px
+    rows, cols = marker_grid
+    marker_v = (np.arange(rows) + 0.5) * height / rows - 0.5
+    marker_u = (np.arange(cols) + 0.5) * width / cols - 0.5
+    mu, mv = np.meshgrid(marker_u, marker_v)
+    centres_px = np.stack([mu.ravel(), mv.ravel()], axis=1)
+    if spacing_scale != 1.0:
+        middle_px = np.array([width / 2 - 0.5, height / 2 - 0.5])
+        centres_px = middle_px + spacing_scale * (centres_px - middle_px)
+    return centres_px
+
+
 @dataclass(frozen=True)
 class PadGeometry:
     """The pad the models were trained for. Lengths in m, pixels at the native resolution.
@@ -62,7 +86,10 @@ class PadGeometry:
     Attributes:
         resolution_px: (H, W) of the rendered images.
         size_m: (extent along image rows / pad y, along columns / pad x).
-        marker_grid: (rows, cols) of markers, evenly spaced with a half-pitch margin.
+        marker_grid: (rows, cols) of markers, evenly spaced (a half-pitch margin at a spacing
+            scale of 1).
+        marker_spacing_scale: The grid's pitch relative to that margin's, about the image
+            centre (``GelPadConfig.marker_spacing_scale``).
         pool: The models see the images average-pooled by this factor.
         contact_threshold_m: Depth above which a pixel is in contact (the point cloud).
     """
@@ -70,6 +97,7 @@ class PadGeometry:
     resolution_px: tuple[int, int] = (120, 160)
     size_m: tuple[float, float] = (0.018, 0.024)
     marker_grid: tuple[int, int] = (7, 9)
+    marker_spacing_scale: float = 1.0
     pool: int = 2
     contact_threshold_m: float = 5e-5
 
@@ -102,12 +130,7 @@ class PadGeometry:
 
     def marker_rest_px(self) -> np.ndarray:
         """(M, 2) marker centres (u, v) at rest, native px, row-major (as the renderer's)."""
-        height, width = self.resolution_px
-        rows, cols = self.marker_grid
-        marker_v = (np.arange(rows) + 0.5) * height / rows - 0.5
-        marker_u = (np.arange(cols) + 0.5) * width / cols - 0.5
-        mu, mv = np.meshgrid(marker_u, marker_v)
-        return np.stack([mu.ravel(), mv.ravel()], axis=1)
+        return printed_grid_px(self.resolution_px, self.marker_grid, self.marker_spacing_scale)
 
     def marker_index(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols), (M,) each, of the pixel under each marker's rest centre.

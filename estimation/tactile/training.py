@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import math
 import time
@@ -373,7 +374,8 @@ def _train_marker(
     from tqdm import tqdm
 
     torch.manual_seed(int(np.random.default_rng([config.seed, index]).integers(2**62)))
-    model = MarkerNet(config.marker)
+    # The grid is the data's (its pad's), whatever the config says.
+    model = MarkerNet(dataclasses.replace(config.marker, grid=tuple(inputs[0].shape[-2:])))
     grid, globals_ = (torch.from_numpy(a) for a in inputs)
     target = _targets(data, kind)
     train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)

@@ -187,6 +187,7 @@ def pad_geometry(pad: GelPadConfig | None = None, pool: int = 2) -> PadGeometry:
         resolution_px=pad.resolution_px,
         size_m=pad.size_m,
         marker_grid=pad.marker_grid,
+        marker_spacing_scale=pad.marker_spacing_scale,
         pool=pool,
         contact_threshold_m=pad.contact_threshold_m,
     )

@@ -41,6 +41,7 @@ from estimation.geometry.se3 import (
     rotate_vectors,
     transform_points,
 )
+from estimation.tactile.inputs import printed_grid_px
 from estimation.validate import (
     check_choice,
     check_number,
@@ -74,7 +75,8 @@ class GelPadConfig:
         size_m: (rows extent along pad y, cols extent along pad x) of the sensing area.
         resolution_px: (H, W) of the images; the native GelSight Mini is 240 x 320.
         gel_thickness_m: Elastomer thickness; indentation depth saturates at this value.
-        marker_grid: (rows, cols) of markers, evenly spaced with a half-pitch margin.
+        marker_grid: (rows, cols) of markers, evenly spaced (with a half-pitch margin at a
+            ``marker_spacing_scale`` of 1).
         contact_threshold_m: Depth above which a pixel is in contact (point cloud, patch).
         marker_fade_m: Marker motion decays as exp(-(d / marker_fade_m)^2) at a distance d
             outside the contact patch.
@@ -99,8 +101,8 @@ class GelPadConfig:
         marker_rgb: Colour of the marker dots.
         marker_opacity: How much a marker dot covers the gel behind it, in [0, 1].
         marker_offset_px: (du, dv) shift of the printed grid from its nominal place, px.
-        marker_spacing_scale: The printed grid's pitch relative to nominal, about the image
-            centre.
+        marker_spacing_scale: The printed grid's pitch relative to that half-pitch margin's,
+            about the image centre.
         marker_jitter_px: Standard deviation of each printed dot's own misplacement, px.
         marker_seed: Which print: seeds the dots' misplacements (a sensor keeps its own).
         camera_offset_px: (du, dv) how far the camera is shifted against the gel, px: pixel
@@ -316,14 +318,9 @@ class PadRenderer:
         grid_x, grid_y = (pixel_xy[:, i].reshape(height, width) for i in range(2))
 
         # The printed dots, on the gel: the nominal grid offset, scaled and jittered.
-        marker_rows, marker_cols = config.marker_grid
-        marker_v = (np.arange(marker_rows) + 0.5) * height / marker_rows - 0.5
-        marker_u = (np.arange(marker_cols) + 0.5) * width / marker_cols - 0.5
-        mu, mv = np.meshgrid(marker_u, marker_v)
-        printed_px = np.stack([mu.ravel(), mv.ravel()], axis=1)
-        if config.marker_spacing_scale != 1.0:
-            centre_px = np.array([width / 2 - 0.5, height / 2 - 0.5])
-            printed_px = centre_px + config.marker_spacing_scale * (printed_px - centre_px)
+        printed_px = printed_grid_px(
+            config.resolution_px, config.marker_grid, config.marker_spacing_scale
+        )
         if any(config.marker_offset_px):
             printed_px = printed_px + np.asarray(config.marker_offset_px, float)
         if config.marker_jitter_px > 0:

@@ -113,6 +113,23 @@ def test_identity_in_hand_displacement_leaves_markers_at_rest(cylinder_renderer)
         np.testing.assert_array_equal(reading.marker_shift_px, np.zeros((63, 2)))
 
 
+@pytest.mark.parametrize("grid, scale", [((7, 9), 1.0), ((6, 8), 0.75)])
+def test_the_models_geometry_puts_the_markers_where_the_renderer_prints_them(grid, scale):
+    """The depth under each marker and the markers' positions, which the marker models read,
+    come from the pad's geometry: for a grid printed smaller (inset from the edges) too."""
+    from tacgraph_gym.tactile.data import pad_geometry
+
+    pad = GelPadConfig(marker_grid=grid, marker_spacing_scale=scale)
+    renderer = PadRenderer(trimesh.creation.box((0.01, 0.01, 0.01)), pad)
+    reading = renderer.render(np.eye(4), np.eye(4), 0.03, np.random.default_rng(0))[0]
+    np.testing.assert_allclose(
+        pad_geometry(pad).marker_rest_px(), reading.marker_rest_px, atol=1e-9
+    )
+    margin_px = reading.marker_rest_px.min(axis=0)
+    if scale < 1.0:  # the inset grid's outer dots lie farther inside than a half pitch
+        assert np.all(margin_px > np.array([160 / grid[1], 120 / grid[0]]) / 2 + 5)
+
+
 def test_sliding_along_the_fingers_shifts_contact_markers_along_the_columns(cylinder_renderer):
     in_hand_T = make_pose(None, [0.0, 0.0, 0.001])  # 1 mm toward the fingertips
     gripper_T_object = in_hand_T @ make_pose(ROT_Y_90)
