@@ -16,6 +16,7 @@ from policies.cli import main
 from policies.evaluation.results import EpisodeResult
 from policies.replay import replay
 from tacgraph_gym.envs.recording import RECORDING_FORMAT, read_recording
+from tacgraph_gym.tactile.pad import GelPadConfig
 
 RUN = ["evaluate", "--objects", "wrench", "--policies", "scripted", "--budgets", "2"]
 RUN += ["--episodes", "1", "--seed", "5", "--workers", "1", "--tactile"]
@@ -109,6 +110,7 @@ def test_a_recording_written_by_hand_with_h5py_replays(tmp_path):
     world_T_gripper = np.eye(4)
     world_T_gripper[:3, 3] = (0.0, 0.0, 0.1)
     path = tmp_path / "robot.h5"
+    markers = int(np.prod(GelPadConfig().marker_grid))  # the grid the models read
     with h5py.File(path, "w") as file:
         file.attrs["format"] = RECORDING_FORMAT
         file.attrs["episode"] = json.dumps({
@@ -125,8 +127,8 @@ def test_a_recording_written_by_hand_with_h5py_replays(tmp_path):
         for side in ("left", "right"):
             pad = step.create_group(f"pads/{side}")
             pad["rgb"] = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
-            pad["marker_rest_px"] = rng.uniform(0, 160, (63, 2))
-            pad["marker_shift_px"] = np.zeros((63, 2))
+            pad["marker_rest_px"] = rng.uniform(0, 160, (markers, 2))
+            pad["marker_shift_px"] = np.zeros((markers, 2))
             pad["gripper_T_pad"] = np.eye(4)
         truth = step.create_group("truth")
         truth["gripper_T_object_rest"] = gripper_T_rest

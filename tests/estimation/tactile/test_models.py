@@ -44,7 +44,8 @@ def test_the_frozen_depth_model_follows_its_weights():
     rng = np.random.default_rng(3)
     rgb = rng.integers(0, 256, (2, 2, h, w, 3), dtype=np.uint8)
     background = rng.integers(0, 256, (2, h, w, 3), dtype=np.uint8)
-    fields, gap = np.zeros((2, 2, 63, 2)), np.full(2, 0.03)
+    markers = int(np.prod(models.geometry.marker_grid))
+    fields, gap = np.zeros((2, 2, markers, 2)), np.full(2, 0.03)
     from estimation.tactile.inputs import depth_inputs
 
     inputs = torch.from_numpy(depth_inputs(rgb, background).reshape(4, -1, h, w).copy())

@@ -205,7 +205,8 @@ def test_two_dots_merged_into_one_blob_leave_one_of_them_lost():
 def test_the_tracker_reads_the_renderer_to_within_its_truth():
     """On the pad renderer's own images: a sheared press, streamed, against its true field."""
     renderer = PadRenderer(trimesh.creation.cylinder(radius=0.01, height=0.04, sections=128))
-    rest = rest_markers(renderer.background_rgb("left"), GRID)
+    grid = renderer.config.marker_grid
+    rest = rest_markers(renderer.background_rgb("left"), grid)
     np.testing.assert_allclose(rest, renderer._marker_rest_px, atol=0.2)
     gripper_T_rest = np.eye(4)
     gap = 0.02 - 2 * 0.001  # each gel pressed 1 mm
@@ -218,7 +219,7 @@ def test_the_tracker_reads_the_renderer_to_within_its_truth():
         stream.append(left.rgb)
     truth, _ = renderer.render(in_hand @ gripper_T_rest, in_hand, gap, rng)
     assert np.linalg.norm(truth.marker_shift_px, axis=1).max() > 8.0
-    tracked = MarkerTracker(rest, GRID).track(stream)
+    tracked = MarkerTracker(rest, grid).track(stream)
     error = np.linalg.norm(tracked.shift_px - truth.marker_shift_px, axis=1)
     where = truth.marker_rest_px + truth.marker_shift_px
     inside = ((where >= 3.0) & (where <= np.array([160, 120]) - 4.0)).all(axis=1)

@@ -107,10 +107,11 @@ def test_identity_in_hand_displacement_leaves_markers_at_rest(cylinder_renderer)
     readings = cylinder_renderer.render(
         make_pose(ROT_Y_90), np.eye(4), 0.018, np.random.default_rng(0)
     )
+    markers = int(np.prod(cylinder_renderer.config.marker_grid))
     for reading in readings:
-        assert reading.marker_rest_px.shape == (63, 2)
+        assert reading.marker_rest_px.shape == (markers, 2)
         assert np.any(reading.depth_m > 0)
-        np.testing.assert_array_equal(reading.marker_shift_px, np.zeros((63, 2)))
+        np.testing.assert_array_equal(reading.marker_shift_px, np.zeros((markers, 2)))
 
 
 @pytest.mark.parametrize("grid, scale", [((7, 9), 1.0), ((6, 8), 0.75)])
@@ -130,12 +131,14 @@ def test_the_models_geometry_puts_the_markers_where_the_renderer_prints_them(gri
         assert np.all(margin_px > np.array([160 / grid[1], 120 / grid[0]]) / 2 + 5)
 
 
-def test_sliding_along_the_fingers_shifts_contact_markers_along_the_columns(cylinder_renderer):
+def test_sliding_along_the_fingers_shifts_contact_markers_along_the_columns():
+    # A grid printed over the whole pad, so that some markers lie 5 mm past the contact strip.
+    full_grid = GelPadConfig(marker_grid=(7, 9), marker_spacing_scale=1.0)
+    cylinder = trimesh.creation.cylinder(radius=0.01, height=0.04, sections=128)
+    renderer = PadRenderer(cylinder, full_grid)
     in_hand_T = make_pose(None, [0.0, 0.0, 0.001])  # 1 mm toward the fingertips
     gripper_T_object = in_hand_T @ make_pose(ROT_Y_90)
-    readings = cylinder_renderer.render(
-        gripper_T_object, in_hand_T, 0.018, np.random.default_rng(0)
-    )
+    readings = renderer.render(gripper_T_object, in_hand_T, 0.018, np.random.default_rng(0))
     half_width_m = np.sqrt(0.01**2 - 0.009**2)  # of the contact strip, around z_g = 1 mm
     for reading in readings:
         marker_x = (reading.marker_rest_px[:, 0] + 0.5 - 80) * PITCH_M
@@ -167,7 +170,8 @@ def test_a_sphere_barely_touching_gives_a_small_patch():
         assert contact.sum() < 0.02 * contact.size
         assert abs(reading.depth_m.max() - squeeze) < 2e-5
         assert np.count_nonzero(reading.depth_m) < 0.05 * contact.size
-        corners = [0, 8, 54, 62]
+        rows, cols = CONFIG.marker_grid
+        corners = [0, cols - 1, (rows - 1) * cols, rows * cols - 1]
         assert np.abs(reading.marker_shift_px[corners]).max() < 1e-6
 
 

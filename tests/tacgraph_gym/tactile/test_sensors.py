@@ -42,8 +42,8 @@ def test_a_draw_about_another_sensor_moves_its_print_and_camera_from_that_sensor
     )
     about_default = variation.draw(np.random.default_rng(4))
     about_custom = variation.draw(np.random.default_rng(4), custom)
-    assert about_custom.marker_spacing_scale == pytest.approx(
-        0.8 * about_default.marker_spacing_scale
+    assert about_custom.marker_spacing_scale / 0.8 == pytest.approx(
+        about_default.marker_spacing_scale / NOMINAL.marker_spacing_scale
     )
     np.testing.assert_allclose(
         np.subtract(about_custom.marker_offset_px, about_default.marker_offset_px), (1.0, -2.0)
@@ -86,15 +86,15 @@ def test_two_sensors_of_one_renderer_see_different_rest_images_and_grids():
     renderer = PadRenderer(BOX, pair.left, pair.right)
     left, right = renderer.background_rgb("left"), renderer.background_rgb("right")
     assert np.abs(left.astype(int) - right.astype(int)).mean() > 2.0
-    grids = [rest_markers(image, (7, 9)) for image in (left, right)]
+    grids = [rest_markers(image, NOMINAL.marker_grid) for image in (left, right)]
     assert np.abs(grids[0] - grids[1]).max() > 0.5  # the prints and cameras differ
 
 
 def test_a_camera_offset_moves_the_image_and_the_markers_together():
     shifted = dataclasses.replace(NOMINAL, camera_offset_px=(3.0, 0.0), image_noise_std=0.0)
-    nominal = rest_markers(PadRenderer(BOX).background_rgb("left"), (7, 9))
-    moved = rest_markers(PadRenderer(BOX, shifted).background_rgb("left"), (7, 9))
-    np.testing.assert_allclose(moved - nominal, np.tile([-3.0, 0.0], (63, 1)), atol=0.25)
+    nominal = rest_markers(PadRenderer(BOX).background_rgb("left"), NOMINAL.marker_grid)
+    moved = rest_markers(PadRenderer(BOX, shifted).background_rgb("left"), NOMINAL.marker_grid)
+    np.testing.assert_allclose(moved - nominal, np.tile([-3.0, 0.0], (len(nominal), 1)), atol=0.25)
 
 
 def test_a_marker_offset_moves_the_markers_and_not_the_contact():
@@ -105,7 +105,9 @@ def test_a_marker_offset_moves_the_markers_and_not_the_contact():
     a, _ = PadRenderer(cylinder).render(np.eye(4), np.eye(4), gap, rng)
     b, _ = PadRenderer(cylinder, printed).render(np.eye(4), np.eye(4), gap, rng)
     np.testing.assert_array_equal(a.depth_m, b.depth_m)
-    np.testing.assert_allclose(b.marker_rest_px - a.marker_rest_px, np.tile([0.0, 2.0], (63, 1)))
+    np.testing.assert_allclose(
+        b.marker_rest_px - a.marker_rest_px, np.tile([0.0, 2.0], (len(a.marker_rest_px), 1))
+    )
 
 
 def test_shot_noise_grows_with_the_light():
