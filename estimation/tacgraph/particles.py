@@ -196,8 +196,12 @@ def icp_refine_many(
     # alone, and only the candidates that go on get their systems after it.
     stale = np.zeros(count, dtype=bool)
     active = np.arange(count)
+
+    def prunes_at(iteration: int) -> bool:
+        return prune_keep is not None and iteration == prune_after and len(active) > prune_keep
+
     for iteration in range(iterations):
-        if prune_keep is not None and iteration == prune_after and len(active) > prune_keep:
+        if prunes_at(iteration):
             best = np.argsort(costs, kind="stable")[:prune_keep]
             active = active[np.isin(active, best)]
         if len(active) == 0:
@@ -217,8 +221,7 @@ def icp_refine_many(
             ..., 0
         ]
         candidates = poses[active] @ _exp_many(step)
-        defer = prune_keep is not None and iteration + 1 == prune_after and len(active) > prune_keep
-        with_system = fused is not None and not defer
+        with_system = fused is not None and not prunes_at(iteration + 1)
         new_costs, new_hessians, new_gradients = cost_and_system(candidates, with_system)
         better = new_costs < costs[active]
         poses[active[better]] = candidates[better]
